@@ -1,0 +1,129 @@
+"""The device physics, written once, as CasADi expressions.
+
+Everything the plant FMU computes and everything the controllers predict comes from the functions
+in this module: the FMU's C code is generated from them (see ``plant_fmu.model``) and the
+controllers call them with their nominal parameters. Equations and their sources: PHYSICS.md.
+
+All quantities are SI. Functions accept CasADi SX/MX/DM or plain floats.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+EPS0 = 8.8541878128e-12  # vacuum permittivity, F/m
+K_BOLTZMANN = 1.380649e-23  # J/K
+
+
+
+def disk_terms(r2, z, a):
+    """Shared sub-expressions of the disk-electrode solution, as functions of rho^2.
+
+    Written through rho^2 = dx^2 + dy^2 (never rho itself) so that the field and its derivatives are
+    finite on the electrode axis: d1*d2 = sqrt((rho^2 + a^2 + z^2)^2 - 4 a^2 rho^2) and
+    S^2 = (d1 + d2)^2 = 2 (rho^2 + a^2 + z^2 + d1 d2).
+    """
+    q = r2 + a * a + z * z
+    d1d2 = ca.sqrt(q * q - 4.0 * a * a * r2)
+    s2 = 2.0 * (q + d1d2)
+    return d1d2, s2
+
+
+def disk_potential(dx, dy, z, a):
+    """Potential of one disk electrode of radius a at unit voltage, at offset (dx, dy) and height z.
+
+    phi = (2 / pi) asin(2 a / S) (PHYSICS.md section 1).
+    """
+    _, s2 = disk_terms(dx * dx + dy * dy, z, a)
+    return (2.0 / math.pi) * ca.asin(2.0 * a / ca.sqrt(s2))
+
+
+def disk_field(dx, dy, z, a):
+    """In-plane field (E_x, E_y) of one disk electrode at unit voltage, in V/m.
+
+    E_rho = 4 a / (pi S sqrt(S^2 - 4a^2)) ((rho - a)/d1 + (rho + a)/d2); with
+    (rho - a)/d1 + (rho + a)/d2 = rho (S^2 - 4 a^2) / (S d1 d2) this becomes
+    E_rho / rho = 4 a sqrt(S^2 - 4 a^2) / (pi S^2 d1 d2), which has no 1/rho: no NaN on the axis.
+    """
+    d1d2, s2 = disk_terms(dx * dx + dy * dy, z, a)
+    g = 4.0 * a * ca.sqrt(s2 - 4.0 * a * a) / (math.pi * s2 * d1d2)
+    return g * dx, g * dy
+
+
+def electrode_centres(rows: int, cols: int, pitch) -> list[tuple]:
+    """Centres of the electrodes, row-major (index j = row * cols + col), x along columns."""
+    return [(col * pitch, row * pitch) for row in range(rows) for col in range(cols)]
+
+
+def field_gain(x, y, rows: int, cols: int, pitch, radius, height):
+    """Field per unit voltage of every electrode at point (x, y): a 2 x (rows*cols) matrix.
+
+    Its columns are E_j(r) of the paper's Eq. 2; the array field is field_gain(...) @ u.
+    """
+    cols_ex, cols_ey = [], []
+    for cx, cy in electrode_centres(rows, cols, pitch):
+        ex, ey = disk_field(x - cx, y - cy, height, radius)
+        cols_ex.append(ex)
+        cols_ey.append(ey)
+    return ca.vertcat(ca.horzcat(*cols_ex), ca.horzcat(*cols_ey))
+
+
+def permittivity(relative_permittivity):
+    return relative_permittivity * EPS0
+
+
+def velocity(theta, ex, ey, zeta_par, zeta_perp, eps_fluid, mu):
+    """Electrophoretic velocity (v_x, v_y) of a wire with heading theta in field (ex, ey).
+
+    v = (eps/mu) (zeta_par (p.E) p + zeta_perp (E - (p.E) p)), p = (cos theta, sin theta).
+    """
+    c, s = ca.cos(theta), ca.sin(theta)
+    e_par = c * ex + s * ey
+    k = eps_fluid / mu
+    vx = k * (zeta_par * e_par * c + zeta_perp * (ex - e_par * c))
+    vy = k * (zeta_par * e_par * s + zeta_perp * (ey - e_par * s))
+    return vx, vy
+
+
+def ac_rotation_rate(epsilon, omega_ac, ac_scale):
+    """Electro-rotation by the quadrupole: eps_i * omega_ac * s_ac^2, constant per wire."""
+    return epsilon * omega_ac * ac_scale * ac_scale
+
+
+def alignment_rate(theta, ex, ey, kappa, eps_fluid, mu):
+    """DC alignment rate kappa (eps / 2 mu) |E|^2 sin(2 (psi - theta)), psi the field direction.
+
+    |E|^2 sin(2 (psi - theta)) = 2 (E x p_perp)(E . p) is used so no atan2 is needed.
+    """
+    c, s = ca.cos(theta), ca.sin(theta)
+    e_par = c * ex + s * ey
+    e_perp = c * ey - s * ex
+    return kappa * (eps_fluid / (2.0 * mu)) * 2.0 * e_perp * e_par
+
+
+def rotation_rate(theta, ex, ey, epsilon, kappa, omega_ac, ac_scale, eps_fluid, mu):
+    """d theta / dt = AC rotation + DC alignment (PHYSICS.md section 3)."""
+    return ac_rotation_rate(epsilon, omega_ac, ac_scale) + alignment_rate(
+        theta, ex, ey, kappa, eps_fluid, mu
+    )
+
+
+def brownian_coefficients(length, diameter, mu, temperature):
+    """Translational and rotational diffusion (D_t in m^2/s, D_r in rad^2/s) of a slender rod.
+
+    Tirado and Garcia de la Torre, aspect ratio p = length / diameter (PHYSICS.md section 4).
+    """
+    p = length / diameter
+    lnp = ca.log(p)
+    kt = K_BOLTZMANN * temperature
+    d_t = kt * (lnp + 0.312 + 0.565 / p - 0.100 / (p * p)) / (3.0 * math.pi * mu * length)
+    d_r = 3.0 * kt * (lnp - 0.662 + 0.917 / p - 0.050 / (p * p)) / (math.pi * mu * length**3)
+    return d_t, d_r
+
+
+def as_array(value) -> np.ndarray:
+    """A CasADi numeric result as a flat numpy array."""
+    return np.asarray(ca.DM(value)).ravel()
