@@ -25,9 +25,12 @@ def disk_terms(r2, z, a):
     Written through rho^2 = dx^2 + dy^2 (never rho itself) so that the field and its derivatives are
     finite on the electrode axis: d1*d2 = sqrt((rho^2 + a^2 + z^2)^2 - 4 a^2 rho^2) and
     S^2 = (d1 + d2)^2 = 2 (rho^2 + a^2 + z^2 + d1 d2).
+    The radicand is evaluated as the equal sum of squares w^2 + 4 a^2 z^2, w = rho^2 - a^2 + z^2:
+    the difference form cancels near the disk surface and can round to S < 2a (asin of more than 1).
     """
     q = r2 + a * a + z * z
-    d1d2 = ca.sqrt(q * q - 4.0 * a * a * r2)
+    w = r2 - a * a + z * z
+    d1d2 = ca.sqrt(w * w + 4.0 * a * a * z * z)
     s2 = 2.0 * (q + d1d2)
     return d1d2, s2
 

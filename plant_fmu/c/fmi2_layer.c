@@ -1,0 +1,306 @@
+/* FMI 2.0 Co-Simulation interface of the plant. Arrays become scalar variables u[1], x[1], ...
+ * whose value reference is 1000 * (FMI 3 value reference) + element index (0-based). */
+#include <stdlib.h>
+#include <string.h>
+
+#include "fmi2Functions.h"
+#include "plant.h"
+
+#define VR_STRIDE 1000u
+
+typedef struct {
+    Plant *plant;
+    fmi2CallbackFunctions cb;
+    char name[128];
+} Fmi2Instance;
+
+static void forward_log(void *env, PlantStatus status, const char *category, const char *message) {
+    Fmi2Instance *inst = (Fmi2Instance *)env;
+    if (inst->cb.logger) inst->cb.logger(inst->cb.componentEnvironment, inst->name, (fmi2Status)status, category, "%s", message);
+}
+
+#define PLANT(c) (((Fmi2Instance *)(c))->plant)
+#define CHECK_INSTANCE(c) \
+    do { if (!(c)) return fmi2Error; } while (0)
+
+static fmi2Status unsupported(fmi2Component c, const char *fn) {
+    if (c) plant_log(PLANT(c), PLANT_ERROR, "logStatusError", "%s is not supported by this FMU", fn);
+    return fmi2Error;
+}
+
+const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+const char *fmi2GetVersion(void) { return fmi2Version; }
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories, const fmi2String categories[]) {
+    (void)nCategories; (void)categories;
+    CHECK_INSTANCE(c);
+    PLANT(c)->logging_on = loggingOn;
+    return fmi2OK;
+}
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+                              fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
+                              fmi2Boolean visible, fmi2Boolean loggingOn) {
+    (void)fmuResourceLocation; (void)visible;
+    if (!functions) return NULL;
+    if (fmuType != fmi2CoSimulation) {
+        if (functions->logger)
+            functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError",
+                              "this FMU supports Co-Simulation only");
+        return NULL;
+    }
+    if (!fmuGUID || strcmp(fmuGUID, INSTANTIATION_TOKEN) != 0) {
+        if (functions->logger)
+            functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError",
+                              "GUID does not match this binary: rebuild the FMU");
+        return NULL;
+    }
+    Fmi2Instance *inst = (Fmi2Instance *)calloc(1, sizeof(Fmi2Instance));
+    if (!inst) return NULL;
+    inst->cb = *functions;
+    strncpy(inst->name, instanceName ? instanceName : "plant", sizeof inst->name - 1);
+    inst->plant = plant_new(instanceName, inst, forward_log, loggingOn);
+    if (!inst->plant) {
+        free(inst);
+        return NULL;
+    }
+    return inst;
+}
+
+void fmi2FreeInstance(fmi2Component c) {
+    if (!c) return;
+    plant_free(PLANT(c));
+    free(c);
+}
+
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance, fmi2Real startTime,
+                               fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
+    CHECK_INSTANCE(c);
+    PLANT(c)->time = startTime;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    CHECK_INSTANCE(c);
+    return (fmi2Status)plant_enter_initialization(PLANT(c), PLANT(c)->time);
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    CHECK_INSTANCE(c);
+    return (fmi2Status)plant_exit_initialization(PLANT(c));
+}
+
+fmi2Status fmi2Terminate(fmi2Component c) {
+    CHECK_INSTANCE(c);
+    return (fmi2Status)plant_terminate(PLANT(c));
+}
+
+fmi2Status fmi2Reset(fmi2Component c) {
+    CHECK_INSTANCE(c);
+    return (fmi2Status)plant_reset(PLANT(c));
+}
+
+static int decode(fmi2Component c, fmi2ValueReference vr, unsigned *var, size_t *index) {
+    *var = vr / VR_STRIDE;
+    *index = vr % VR_STRIDE;
+    size_t len = plant_var_length(*var);
+    if (len == 0 || *index >= len) {
+        plant_log(PLANT(c), PLANT_ERROR, "logStatusError", "unknown value reference %u", vr);
+        return 0;
+    }
+    return 1;
+}
+
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    CHECK_INSTANCE(c);
+    for (size_t i = 0; i < nvr; i++) {
+        unsigned var;
+        size_t idx;
+        if (!decode(c, vr[i], &var, &idx)) return fmi2Error;
+        if (plant_get_float64(PLANT(c), var, idx, 1, &value[i]) != PLANT_OK) return fmi2Error;
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    CHECK_INSTANCE(c);
+    /* all or nothing: check every value before storing any */
+    for (size_t i = 0; i < nvr; i++) {
+        unsigned var;
+        size_t idx;
+        if (!decode(c, vr[i], &var, &idx)) return fmi2Error;
+        if (plant_check_float64(PLANT(c), var, idx, 1, &value[i]) != PLANT_OK) return fmi2Error;
+    }
+    fmi2Status status = fmi2OK;
+    for (size_t i = 0; i < nvr; i++) {
+        unsigned var = vr[i] / VR_STRIDE;
+        size_t idx = vr[i] % VR_STRIDE;
+        if (plant_set_float64(PLANT(c), var, idx, 1, &value[i]) == PLANT_WARNING) status = fmi2Warning;
+    }
+    return status;
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    CHECK_INSTANCE(c);
+    for (size_t i = 0; i < nvr; i++) {
+        int64_t v;
+        if (plant_get_integer(PLANT(c), vr[i] / VR_STRIDE, &v) != PLANT_OK) return fmi2Error;
+        value[i] = (fmi2Integer)v;
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    CHECK_INSTANCE(c);
+    for (size_t i = 0; i < nvr; i++) {
+        unsigned var = vr[i] / VR_STRIDE;
+        if (var == VR_SEED && value[i] < 0) {
+            plant_log(PLANT(c), PLANT_ERROR, "logStatusError", "seed must be >= 0, got %d", value[i]);
+            return fmi2Error;
+        }
+        if (plant_set_integer(PLANT(c), var, value[i]) != PLANT_OK) return fmi2Error;
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    CHECK_INSTANCE(c);
+    for (size_t i = 0; i < nvr; i++) {
+        int v;
+        if (plant_get_boolean(PLANT(c), vr[i] / VR_STRIDE, &v) != PLANT_OK) return fmi2Error;
+        value[i] = v ? fmi2True : fmi2False;
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    CHECK_INSTANCE(c);
+    for (size_t i = 0; i < nvr; i++)
+        if (plant_set_boolean(PLANT(c), vr[i] / VR_STRIDE, value[i]) != PLANT_OK) return fmi2Error;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    (void)vr; (void)value;
+    if (nvr == 0) return fmi2OK;
+    return unsupported(c, "fmi2GetString (no String variables)");
+}
+
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    (void)vr; (void)value;
+    if (nvr == 0) return fmi2OK;
+    return unsupported(c, "fmi2SetString (no String variables)");
+}
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    (void)FMUstate;
+    return unsupported(c, "fmi2GetFMUstate");
+}
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
+    (void)FMUstate;
+    return unsupported(c, "fmi2SetFMUstate");
+}
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    (void)FMUstate;
+    return unsupported(c, "fmi2FreeFMUstate");
+}
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    (void)FMUstate; (void)size;
+    return unsupported(c, "fmi2SerializedFMUstateSize");
+}
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
+    (void)FMUstate; (void)serializedState; (void)size;
+    return unsupported(c, "fmi2SerializeFMUstate");
+}
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
+                                   fmi2FMUstate *FMUstate) {
+    (void)serializedState; (void)size; (void)FMUstate;
+    return unsupported(c, "fmi2DeSerializeFMUstate");
+}
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
+                                        const fmi2ValueReference vKnown_ref[], size_t nKnown, const fmi2Real dvKnown[],
+                                        fmi2Real dvUnknown[]) {
+    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
+    return unsupported(c, "fmi2GetDirectionalDerivative");
+}
+
+/* Model Exchange functions: not part of this Co-Simulation FMU. */
+fmi2Status fmi2EnterEventMode(fmi2Component c) { return unsupported(c, "fmi2EnterEventMode"); }
+fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *fmi2eventInfo) {
+    (void)fmi2eventInfo;
+    return unsupported(c, "fmi2NewDiscreteStates");
+}
+fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) { return unsupported(c, "fmi2EnterContinuousTimeMode"); }
+fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
+                                       fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
+    (void)noSetFMUStatePriorToCurrentPoint; (void)enterEventMode; (void)terminateSimulation;
+    return unsupported(c, "fmi2CompletedIntegratorStep");
+}
+fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
+    (void)time;
+    return unsupported(c, "fmi2SetTime");
+}
+fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
+    (void)x; (void)nx;
+    return unsupported(c, "fmi2SetContinuousStates");
+}
+fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
+    (void)derivatives; (void)nx;
+    return unsupported(c, "fmi2GetDerivatives");
+}
+fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
+    (void)eventIndicators; (void)ni;
+    return unsupported(c, "fmi2GetEventIndicators");
+}
+fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
+    (void)x; (void)nx;
+    return unsupported(c, "fmi2GetContinuousStates");
+}
+fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
+    (void)x_nominal; (void)nx;
+    return unsupported(c, "fmi2GetNominalsOfContinuousStates");
+}
+
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], const fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return unsupported(c, "fmi2SetRealInputDerivatives");
+}
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                        const fmi2Integer order[], fmi2Real value[]) {
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return unsupported(c, "fmi2GetRealOutputDerivatives");
+}
+
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    (void)noSetFMUStatePriorToCurrentPoint;
+    CHECK_INSTANCE(c);
+    return (fmi2Status)plant_do_step(PLANT(c), currentCommunicationPoint, communicationStepSize);
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c) { return unsupported(c, "fmi2CancelStep"); }
+
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
+    (void)s; (void)value;
+    return unsupported(c, "fmi2GetStatus");
+}
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
+    (void)s;
+    CHECK_INSTANCE(c);
+    *value = PLANT(c)->time;
+    return fmi2OK;
+}
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
+    (void)s; (void)value;
+    return unsupported(c, "fmi2GetIntegerStatus");
+}
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+    (void)s; (void)value;
+    return unsupported(c, "fmi2GetBooleanStatus");
+}
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
+    (void)s; (void)value;
+    return unsupported(c, "fmi2GetStringStatus");
+}

@@ -1,0 +1,755 @@
+"""Scenarios: one device, one fluid, one run set-up, one controller and the wires to steer.
+
+A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the bus)::
+
+    name = "paper-mpc-4"                 # required; letters, digits, ".", "_", "-"
+    description = "..."                  # optional, default ""
+
+    [device]                             # required
+    rows, cols                           # electrode array, integers 1..20
+    pitch_um                             # centre-to-centre distance, > 0
+    electrode_radius_um                  # 0 < radius < pitch / 2
+    height_um                            # suspension height of the wires, > 0
+    u_bound_V                            # electrode voltage bound, > 0
+
+    [fluid]                              # optional, default mineral oil (PHYSICS.md section 6)
+    viscosity_Pa_s = 0.217, relative_permittivity = 2.17, temperature_K = 298.0
+
+    [ac]                                 # optional
+    omega_rad_s = 1.0                    # nominal AC rotation rate
+
+    [run]                                # optional, every key has a default
+    dt_s = 0.1                           # control step, > 0
+    max_steps = 1000                     # >= 1
+    tolerance_um = 5.0                   # a wire within this of its target has arrived, > 0
+    noise = false                        # Brownian motion in the plant
+    seed = 0                             # integer >= 0
+    mode = "lockstep"                    # "lockstep" | "realtime"
+
+    [controller]                         # required
+    name = "mpc"                         # non-empty string; every other key is that controller's own
+                                         # setting (numbers, strings, booleans, arrays, tables)
+
+    [[wires]]                            # required, one table per wire, at least one
+    x_um, y_um, theta_deg                # start (the plant's truth from here on)
+    target_x_um, target_y_um
+    zeta_par_V, zeta_perp_V, epsilon
+    length_um, diameter_um               # length > diameter > 0
+
+    [nominal]                            # optional: what the controller believes, one value per wire
+    zeta_par_V = [...], epsilon = [...]  # keys: zeta_par_V, zeta_perp_V, epsilon, kappa, length_um,
+                                         # diameter_um; a missing key defaults to the truth
+
+Positions are relative to the centre of electrode (row 0, col 0); x along columns, y along rows.
+Starts and targets must lie inside the array's bounding box extended by one pitch on every side, the
+starts of any two wires at least 10 um apart, and so the targets.
+
+Extensions beyond the design's key list:
+
+- ``[run] substeps`` (integer 1..100000, default 10): RK4 substeps of the plant per ``dt_s``.
+- ``[run] command_timeout_s`` (> 0, default 0.5): in realtime mode a command older than this gives
+  way to the safe state (all electrodes at zero).
+- ``[[wires]] kappa`` (>= 0, default 1.0): the DC alignment factor of the wire (PHYSICS.md section 3).
+
+Loading validates every value and fails with ``ScenarioError`` naming the file, the dotted key
+(``device.rows``, ``wires[2].epsilon`` with wires counted from 0, ``nominal.epsilon[1]``) and the
+problem. Values are kept in the file's units (um, V, degrees); the ``plant_parameters``,
+``initial_state`` and ``targets_m`` helpers give SI for the plant and the controllers.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime
+import difflib
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = [
+    "AC",
+    "DEFAULT_SCENARIO",
+    "Device",
+    "Fluid",
+    "Run",
+    "Scenario",
+    "ScenarioError",
+    "Wire",
+    "bundled_scenarios",
+    "bundled_names",
+    "load_scenario",
+    "SCENARIO_DIR",
+]
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+DEFAULT_SCENARIO = "paper-mpc-4"
+
+MODES = ("lockstep", "realtime")
+MIN_WIRE_DISTANCE_UM = 10.0
+MAX_ARRAY_SIDE = 20
+MAX_SUBSTEPS = 100_000
+UM = 1e-6
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message names the file, the key and the problem."""
+
+    def __init__(self, source: str, key: str | None, problem: str, hint: str | None = None):
+        self.source = source
+        self.key = key
+        self.problem = problem
+        self.hint = hint
+        where = f"{source}: {key}: " if key else f"{source}: "
+        message = where + problem
+        if hint:
+            message += f"; {hint}"
+        super().__init__(message)
+
+
+# --------------------------------------------------------------------------------------------
+# The scenario's parts
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Device:
+    rows: int
+    cols: int
+    pitch_um: float
+    electrode_radius_um: float
+    height_um: float
+    u_bound_V: float
+
+    @property
+    def n_electrodes(self) -> int:
+        return self.rows * self.cols
+
+    def electrode_centres_um(self) -> np.ndarray:
+        """Electrode centres, row-major (index = row * cols + col), shape (rows*cols, 2), um."""
+        return np.array(
+            [(c * self.pitch_um, r * self.pitch_um) for r in range(self.rows) for c in range(self.cols)],
+            dtype=float,
+        )
+
+    def bounds_um(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) allowed for starts and targets: the array plus one pitch."""
+        p = self.pitch_um
+        return (-p, self.cols * p, -p, self.rows * p)
+
+
+@dataclass(frozen=True)
+class Fluid:
+    viscosity_Pa_s: float = 0.217
+    relative_permittivity: float = 2.17
+    temperature_K: float = 298.0
+
+
+@dataclass(frozen=True)
+class AC:
+    omega_rad_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class Run:
+    dt_s: float = 0.1
+    max_steps: int = 1000
+    tolerance_um: float = 5.0
+    noise: bool = False
+    seed: int = 0
+    mode: str = "lockstep"
+    substeps: int = 10
+    command_timeout_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class Wire:
+    x_um: float
+    y_um: float
+    theta_deg: float
+    target_x_um: float
+    target_y_um: float
+    zeta_par_V: float
+    zeta_perp_V: float
+    epsilon: float
+    length_um: float
+    diameter_um: float
+    kappa: float = 1.0
+
+
+# Wire keys a [nominal] table may override, and the plant parameter each one feeds (with its scale).
+NOMINAL_KEYS: dict[str, tuple[str, float]] = {
+    "zeta_par_V": ("zeta_par", 1.0),
+    "zeta_perp_V": ("zeta_perp", 1.0),
+    "epsilon": ("epsilon", 1.0),
+    "kappa": ("kappa", 1.0),
+    "length_um": ("length", UM),
+    "diameter_um": ("diameter", UM),
+}
+
+_TOP_KEYS = ("name", "description", "device", "fluid", "ac", "run", "controller", "wires", "nominal")
+_SECTIONS: dict[str, type] = {"device": Device, "fluid": Fluid, "ac": AC, "run": Run}
+_OPTIONAL_SECTIONS = ("fluid", "ac", "run")
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def _defaults(cls: type) -> dict[str, Any]:
+    return {
+        f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Validation helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _type_name(value: Any) -> str:
+    if isinstance(value, bool):
+        return f"boolean {str(value).lower()}"
+    if isinstance(value, int):
+        return f"integer {value}"
+    if isinstance(value, float):
+        return f"float {value!r}"
+    if isinstance(value, str):
+        return f"string {value!r}"
+    if isinstance(value, (list, tuple)):
+        return "array"
+    if isinstance(value, Mapping):
+        return "table"
+    if isinstance(value, (datetime.datetime, datetime.date, datetime.time)):
+        return f"date/time {value}"
+    return type(value).__name__
+
+
+class _Checker:
+    """Validation with the source named in every error."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str | None, problem: str, hint: str | None = None) -> None:
+        raise ScenarioError(self.source, key, problem, hint)
+
+    def table(self, value: Any, key: str, header: str) -> Mapping:
+        if not isinstance(value, Mapping):
+            self.fail(key, f"expected a table, got {_type_name(value)}", f"write it as {header}")
+        return value
+
+    def keys(self, table: Mapping, key: str, allowed: tuple[str, ...], required: tuple[str, ...]) -> None:
+        prefix = f"{key}." if key else ""
+        for k in table:
+            if not isinstance(k, str):
+                self.fail(f"{prefix}{k!r}", "keys must be strings")
+            if k not in allowed:
+                close = difflib.get_close_matches(k, allowed, n=1, cutoff=0.6)
+                hint = (
+                    f"did you mean {close[0]!r}?"
+                    if close
+                    else "allowed keys: " + ", ".join(allowed)
+                )
+                if not key:
+                    where = "at the top level"
+                elif key.startswith("wires["):
+                    where = f"in {key}"
+                else:
+                    where = f"in [{key}]"
+                self.fail(f"{prefix}{k}", f"unknown key {where}", hint)
+        for k in required:
+            if k not in table:
+                if not key:
+                    where = "at the top of the file"
+                elif key.startswith("wires["):
+                    where = "to this [[wires]] table"
+                else:
+                    where = f"under [{key}]"
+                self.fail(f"{prefix}{k}", "missing", f"add {k} = ... {where}")
+
+    def number(self, value: Any, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(key, f"expected a number, got {_type_name(value)}")
+        x = float(value)
+        if not math.isfinite(x):
+            self.fail(key, f"must be a finite number, got {value!r}")
+        return x
+
+    def integer(self, value: Any, key: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            hint = None
+            if isinstance(value, float) and math.isfinite(value) and value == int(value):
+                hint = f"write {int(value)} without a decimal point"
+            self.fail(key, f"expected an integer, got {_type_name(value)}", hint)
+        return int(value)
+
+    def boolean(self, value: Any, key: str) -> bool:
+        if not isinstance(value, bool):
+            self.fail(key, f"expected a boolean (true or false), got {_type_name(value)}")
+        return value
+
+    def string(self, value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            self.fail(key, f"expected a string, got {_type_name(value)}")
+        return value
+
+    def positive(self, x: float, key: str) -> None:
+        if not x > 0:
+            self.fail(key, f"must be > 0, got {x:g}")
+
+    def nonnegative(self, x: float, key: str) -> None:
+        if not x >= 0:
+            self.fail(key, f"must be >= 0, got {x:g}")
+
+    def in_range(self, x: float, key: str, lo: float, hi: float) -> None:
+        if not lo <= x <= hi:
+            self.fail(key, f"must be in {lo:g}..{hi:g}, got {x:g}")
+
+    def free_value(self, value: Any, key: str) -> Any:
+        """A controller setting: numbers, strings, booleans, arrays and tables of them (JSON-ready)."""
+        if isinstance(value, bool) or isinstance(value, (int, str)):
+            return value
+        if isinstance(value, float):
+            if not math.isfinite(value):
+                self.fail(key, f"must be a finite number, got {value!r}")
+            return value
+        if isinstance(value, (list, tuple)):
+            return [self.free_value(v, f"{key}[{i}]") for i, v in enumerate(value)]
+        if isinstance(value, Mapping):
+            out = {}
+            for k, v in value.items():
+                if not isinstance(k, str):
+                    self.fail(f"{key}.{k!r}", "keys must be strings")
+                out[k] = self.free_value(v, f"{key}.{k}")
+            return out
+        self.fail(
+            key,
+            f"unsupported value {_type_name(value)}",
+            "use a number, string, boolean, array or table",
+        )
+        raise AssertionError  # unreachable
+
+
+# --------------------------------------------------------------------------------------------
+# Section parsers
+# --------------------------------------------------------------------------------------------
+
+
+def _parse_device(c: _Checker, raw: Any) -> Device:
+    t = c.table(raw, "device", "[device]")
+    names = _field_names(Device)
+    c.keys(t, "device", names, names)
+    rows = c.integer(t["rows"], "device.rows")
+    c.in_range(rows, "device.rows", 1, MAX_ARRAY_SIDE)
+    cols = c.integer(t["cols"], "device.cols")
+    c.in_range(cols, "device.cols", 1, MAX_ARRAY_SIDE)
+    vals = {k: c.number(t[k], f"device.{k}") for k in names[2:]}
+    for k in ("pitch_um", "height_um", "u_bound_V"):
+        c.positive(vals[k], f"device.{k}")
+    r, p = vals["electrode_radius_um"], vals["pitch_um"]
+    if not 0 < r < p / 2:
+        c.fail(
+            "device.electrode_radius_um",
+            f"must be > 0 and < pitch_um / 2 = {p / 2:g} (electrodes may not touch), got {r:g}",
+        )
+    return Device(rows=rows, cols=cols, **vals)
+
+
+def _parse_fluid(c: _Checker, raw: Any) -> Fluid:
+    t = c.table(raw, "fluid", "[fluid]")
+    names = _field_names(Fluid)
+    c.keys(t, "fluid", names, ())
+    vals = _defaults(Fluid)
+    for k in names:
+        if k in t:
+            vals[k] = c.number(t[k], f"fluid.{k}")
+        c.positive(vals[k], f"fluid.{k}")
+    return Fluid(**vals)
+
+
+def _parse_ac(c: _Checker, raw: Any) -> AC:
+    t = c.table(raw, "ac", "[ac]")
+    c.keys(t, "ac", _field_names(AC), ())
+    omega = c.number(t["omega_rad_s"], "ac.omega_rad_s") if "omega_rad_s" in t else AC().omega_rad_s
+    return AC(omega_rad_s=omega)
+
+
+def _parse_run(c: _Checker, raw: Any) -> Run:
+    t = c.table(raw, "run", "[run]")
+    c.keys(t, "run", _field_names(Run), ())
+    v = _defaults(Run)
+    if "dt_s" in t:
+        v["dt_s"] = c.number(t["dt_s"], "run.dt_s")
+    c.positive(v["dt_s"], "run.dt_s")
+    if "max_steps" in t:
+        v["max_steps"] = c.integer(t["max_steps"], "run.max_steps")
+    if v["max_steps"] < 1:
+        c.fail("run.max_steps", f"must be >= 1, got {v['max_steps']}")
+    if "tolerance_um" in t:
+        v["tolerance_um"] = c.number(t["tolerance_um"], "run.tolerance_um")
+    c.positive(v["tolerance_um"], "run.tolerance_um")
+    if "noise" in t:
+        v["noise"] = c.boolean(t["noise"], "run.noise")
+    if "seed" in t:
+        v["seed"] = c.integer(t["seed"], "run.seed")
+    if v["seed"] < 0:
+        c.fail("run.seed", f"must be an integer >= 0, got {v['seed']}")
+    if "mode" in t:
+        v["mode"] = c.string(t["mode"], "run.mode")
+    if v["mode"] not in MODES:
+        close = difflib.get_close_matches(v["mode"], MODES, n=1, cutoff=0.5)
+        hint = f"did you mean {close[0]!r}?" if close else None
+        c.fail("run.mode", f"must be \"lockstep\" or \"realtime\", got {v['mode']!r}", hint)
+    if "substeps" in t:
+        v["substeps"] = c.integer(t["substeps"], "run.substeps")
+    c.in_range(v["substeps"], "run.substeps", 1, MAX_SUBSTEPS)
+    if "command_timeout_s" in t:
+        v["command_timeout_s"] = c.number(t["command_timeout_s"], "run.command_timeout_s")
+    c.positive(v["command_timeout_s"], "run.command_timeout_s")
+    return Run(**v)
+
+
+def _parse_controller(c: _Checker, raw: Any) -> dict[str, Any]:
+    t = c.table(raw, "controller", "[controller]")
+    if "name" not in t:
+        c.fail("controller.name", "missing", 'add name = "mpc" (or another controller) under [controller]')
+    name = c.string(t["name"], "controller.name")
+    if not name.strip():
+        c.fail("controller.name", "must be a non-empty string")
+    out: dict[str, Any] = {"name": name}
+    for k, v in t.items():
+        if k == "name":
+            continue
+        if not isinstance(k, str):
+            c.fail(f"controller.{k!r}", "keys must be strings")
+        out[k] = c.free_value(v, f"controller.{k}")
+    return out
+
+
+def _parse_wire(c: _Checker, raw: Any, i: int) -> Wire:
+    key = f"wires[{i}]"
+    t = c.table(raw, key, "[[wires]]")
+    names = _field_names(Wire)
+    required = tuple(n for n in names if n not in _defaults(Wire))
+    c.keys(t, key, names, required)
+    vals = _defaults(Wire)
+    for k in names:
+        if k in t:
+            vals[k] = c.number(t[k], f"{key}.{k}")
+    c.nonnegative(vals["kappa"], f"{key}.kappa")
+    _check_geometry(c, key, vals["length_um"], vals["diameter_um"])
+    return Wire(**vals)
+
+
+def _check_geometry(c: _Checker, key: str, length: float, diameter: float, suffix: str = "") -> None:
+    if not diameter > 0:
+        c.fail(f"{key}.diameter_um{suffix}", f"must be > 0, got {diameter:g}")
+    if not length > diameter:
+        c.fail(
+            f"{key}.length_um{suffix}",
+            f"must be greater than diameter_um ({diameter:g}), got {length:g}",
+            "a nanowire is longer than it is thick",
+        )
+
+
+def _check_positions(c: _Checker, device: Device, wires: tuple[Wire, ...]) -> None:
+    x_lo, x_hi, y_lo, y_hi = device.bounds_um()
+    region = f"x in {x_lo:g}..{x_hi:g} um, y in {y_lo:g}..{y_hi:g} um"
+    for i, w in enumerate(wires):
+        for kx, ky in (("x_um", "y_um"), ("target_x_um", "target_y_um")):
+            x, y = getattr(w, kx), getattr(w, ky)
+            if not x_lo <= x <= x_hi:
+                c.fail(
+                    f"wires[{i}].{kx}",
+                    f"{x:g} is outside the array region ({region}: the array plus one pitch)",
+                )
+            if not y_lo <= y <= y_hi:
+                c.fail(
+                    f"wires[{i}].{ky}",
+                    f"{y:g} is outside the array region ({region}: the array plus one pitch)",
+                )
+    for what, kx, ky in (("start", "x_um", "y_um"), ("target", "target_x_um", "target_y_um")):
+        for i in range(len(wires)):
+            for j in range(i):
+                a, b = wires[j], wires[i]
+                d = math.hypot(getattr(a, kx) - getattr(b, kx), getattr(a, ky) - getattr(b, ky))
+                if d < MIN_WIRE_DISTANCE_UM:
+                    c.fail(
+                        f"wires[{i}]",
+                        f"{what} ({getattr(b, kx):g}, {getattr(b, ky):g}) um is {d:.3g} um from the "
+                        f"{what} of wires[{j}]; wires must be at least {MIN_WIRE_DISTANCE_UM:g} um apart",
+                        f"move {kx}/{ky} of one of them",
+                    )
+
+
+def _parse_nominal(c: _Checker, raw: Any, wires: tuple[Wire, ...]) -> dict[str, tuple[float, ...]]:
+    t = c.table(raw, "nominal", "[nominal]")
+    allowed = tuple(NOMINAL_KEYS)
+    c.keys(t, "nominal", allowed, ())
+    n = len(wires)
+    out: dict[str, tuple[float, ...]] = {}
+    for k in allowed:  # canonical order
+        if k not in t:
+            continue
+        v = t[k]
+        key = f"nominal.{k}"
+        if not isinstance(v, (list, tuple)):
+            c.fail(key, f"expected an array with one value per wire, got {_type_name(v)}",
+                   f"write {k} = [{', '.join(['...'] * n)}]")
+        if len(v) != n:
+            c.fail(key, f"has {len(v)} values but the scenario has {n} wires",
+                   "give one value per [[wires]] entry, in the same order")
+        out[k] = tuple(c.number(x, f"{key}[{i}]") for i, x in enumerate(v))
+        if k == "kappa":
+            for i, x in enumerate(out[k]):
+                c.nonnegative(x, f"{key}[{i}]")
+    lengths = out.get("length_um", tuple(w.length_um for w in wires))
+    diameters = out.get("diameter_um", tuple(w.diameter_um for w in wires))
+    for i, (length, diameter) in enumerate(zip(lengths, diameters)):
+        if not diameter > 0:
+            c.fail(f"nominal.diameter_um[{i}]", f"must be > 0, got {diameter:g}")
+        if not length > diameter:
+            key = "length_um" if "length_um" in out else "diameter_um"
+            c.fail(
+                f"nominal.{key}[{i}]",
+                f"nominal length {length:g} um must be greater than nominal diameter {diameter:g} um",
+            )
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The scenario
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    device: Device
+    fluid: Fluid
+    ac: AC
+    run: Run
+    controller: dict[str, Any]
+    wires: tuple[Wire, ...]
+    nominal: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    source: str = field(default="<dict>", compare=False)
+
+    # ---- construction ------------------------------------------------------------------------
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "<dict>") -> "Scenario":
+        """A validated scenario from the TOML structure (or its JSON form from ``to_dict``)."""
+        c = _Checker(str(source))
+        if not isinstance(d, Mapping):
+            c.fail(None, f"a scenario must be a table, got {_type_name(d)}")
+        c.keys(d, "", _TOP_KEYS, ("name",))
+        for k, header in (("device", "a [device] table"), ("controller", "a [controller] table"),
+                          ("wires", "one [[wires]] table per wire")):
+            if k not in d:
+                c.fail(k, "missing", f"add {header}")
+        name = c.string(d["name"], "name")
+        if not _NAME_RE.match(name):
+            c.fail("name", f"{name!r} is not a valid scenario name",
+                   "use letters, digits, '.', '_' and '-', starting with a letter or digit")
+        description = c.string(d.get("description", ""), "description")
+        device = _parse_device(c, d["device"])
+        fluid = _parse_fluid(c, d.get("fluid", {}))
+        ac = _parse_ac(c, d.get("ac", {}))
+        run = _parse_run(c, d.get("run", {}))
+        controller = _parse_controller(c, d["controller"])
+        raw_wires = d["wires"]
+        if not isinstance(raw_wires, (list, tuple)):
+            c.fail("wires", f"expected an array of tables, got {_type_name(raw_wires)}",
+                   "write each wire as a [[wires]] table")
+        if not raw_wires:
+            c.fail("wires", "at least one wire is needed", "add a [[wires]] table")
+        wires = tuple(_parse_wire(c, w, i) for i, w in enumerate(raw_wires))
+        _check_positions(c, device, wires)
+        nominal = _parse_nominal(c, d.get("nominal", {}), wires)
+        return cls(
+            name=name,
+            description=description,
+            device=device,
+            fluid=fluid,
+            ac=ac,
+            run=run,
+            controller=controller,
+            wires=wires,
+            nominal=nominal,
+            source=str(source),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict with the sections and keys of the TOML file, every default filled in."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "device": dataclasses.asdict(self.device),
+            "fluid": dataclasses.asdict(self.fluid),
+            "ac": dataclasses.asdict(self.ac),
+            "run": dataclasses.asdict(self.run),
+            "controller": copy.deepcopy(self.controller),
+            "wires": [dataclasses.asdict(w) for w in self.wires],
+            "nominal": {k: list(v) for k, v in self.nominal.items()},
+        }
+
+    def with_changes(self, **changes: Any) -> "Scenario":
+        """A validated copy with some values changed.
+
+        Each keyword is a top-level key. For a table (device, fluid, ac, run, controller, nominal) a
+        dict updates the keys it names; anything else (name, description, wires) replaces the value,
+        e.g. ``s.with_changes(run={"max_steps": 50}, controller={"k": 900})``.
+        """
+        d = self.to_dict()
+        for k, v in changes.items():
+            if isinstance(d.get(k), dict) and isinstance(v, Mapping):
+                d[k] = {**d[k], **v}
+            else:
+                d[k] = v
+        return Scenario.from_dict(d, source=self.source)
+
+    # ---- sizes -------------------------------------------------------------------------------
+
+    @property
+    def n_wires(self) -> int:
+        return len(self.wires)
+
+    @property
+    def n_electrodes(self) -> int:
+        return self.device.n_electrodes
+
+    @property
+    def structure(self):
+        """The plant's structure (rows, cols, number of wires): what fixes one FMU."""
+        from plant_fmu.model import Structure
+
+        return Structure(self.device.rows, self.device.cols, self.n_wires)
+
+    # ---- SI for the plant and the controllers ------------------------------------------------
+
+    def wire_values(self, key: str, nominal: bool = False) -> np.ndarray:
+        """One [[wires]] key for every wire, in the file's units; ``nominal`` applies [nominal]."""
+        if nominal and key in self.nominal:
+            return np.array(self.nominal[key], dtype=float)
+        return np.array([getattr(w, key) for w in self.wires], dtype=float)
+
+    def plant_parameters(self, nominal: bool = False) -> dict[str, Any]:
+        """SI parameters in the form ``plant_fmu.model.pack_params`` takes (wire values as arrays).
+
+        With ``nominal=True`` the wire values are what the controller believes ([nominal], falling
+        back to the truth).
+        """
+        out: dict[str, Any] = {}
+        for key, (pname, scale) in NOMINAL_KEYS.items():
+            out[pname] = self.wire_values(key, nominal) * scale
+        out.update(
+            viscosity=self.fluid.viscosity_Pa_s,
+            relative_permittivity=self.fluid.relative_permittivity,
+            temperature=self.fluid.temperature_K,
+            height=self.device.height_um * UM,
+            pitch=self.device.pitch_um * UM,
+            electrode_radius=self.device.electrode_radius_um * UM,
+            omega_ac=self.ac.omega_rad_s,
+        )
+        return out
+
+    def initial_state(self) -> np.ndarray:
+        """[x_1..x_n, y_1..y_n, theta_1..theta_n] in m and rad."""
+        return np.concatenate(
+            [
+                self.wire_values("x_um") * UM,
+                self.wire_values("y_um") * UM,
+                np.deg2rad(self.wire_values("theta_deg")),
+            ]
+        )
+
+    def targets_m(self) -> np.ndarray:
+        """Targets, shape (n, 2), m."""
+        return np.column_stack([self.wire_values("target_x_um"), self.wire_values("target_y_um")]) * UM
+
+    @property
+    def u_bound(self) -> float:
+        return self.device.u_bound_V
+
+    @property
+    def tolerance_m(self) -> float:
+        return self.run.tolerance_um * UM
+
+    # ---- listing -----------------------------------------------------------------------------
+
+    def summary_line(self) -> str:
+        """One line: name, array, wires, voltage bound, controller, description."""
+        d = self.device
+        wires = f"{self.n_wires} wire" + ("" if self.n_wires == 1 else "s")
+        first = self.description.strip().splitlines()[0] if self.description.strip() else ""
+        return (
+            f"{self.name:<26} {d.rows}x{d.cols}  {wires:<8}  {d.u_bound_V:>5g} V  "
+            f"{self.controller['name']:<10}  {first}"
+        ).rstrip()
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+
+_TOML_POS = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
+
+
+def _load_file(path: Path) -> Scenario:
+    source = str(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(source, None, "file not found") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(source, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ScenarioError(source, None, f"cannot read the file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = _TOML_POS.search(msg)
+        if m:
+            where = f"line {m.group(1)}, column {m.group(2)}"
+            msg = msg[: m.start()]
+        else:
+            where = None
+        raise ScenarioError(source, where, f"TOML syntax error: {msg}") from None
+    return Scenario.from_dict(data, source=source)
+
+
+def bundled_names() -> list[str]:
+    """Names of the scenarios shipped with the package, sorted."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(path_or_name: str | Path) -> Scenario:
+    """A scenario from a TOML file, or a bundled one by name (e.g. ``"paper-mpc-4"``)."""
+    if isinstance(path_or_name, Path):
+        return _load_file(path_or_name)
+    text = str(path_or_name)
+    as_path = Path(text)
+    looks_like_path = text.endswith(".toml") or "/" in text or "\\" in text
+    if as_path.is_file() or looks_like_path:
+        return _load_file(as_path)
+    names = bundled_names()
+    if text in names:
+        return _load_file(SCENARIO_DIR / f"{text}.toml")
+    close = difflib.get_close_matches(text, names, n=1, cutoff=0.6)
+    hint = (f"did you mean {close[0]!r}? " if close else "") + "bundled scenarios: " + ", ".join(names)
+    raise ScenarioError(repr(text), None, "no such scenario file or bundled scenario", hint)
+
+
+def bundled_scenarios() -> list[Scenario]:
+    """Every bundled scenario, sorted by name."""
+    return sorted((_load_file(SCENARIO_DIR / f"{n}.toml") for n in bundled_names()), key=lambda s: s.name)
