@@ -27,8 +27,8 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     mode = "lockstep"                    # "lockstep" | "realtime"
 
     [controller]                         # required
-    name = "mpc"                         # non-empty string; every other key is that controller's own
-                                         # setting (numbers, strings, booleans, arrays, tables)
+    name = "mpc"                         # non-empty string; every other key is a setting of that
+                                         # controller (numbers, strings, booleans, arrays, tables)
 
     [[wires]]                            # required, one table per wire, at least one
     x_um, y_um, theta_deg                # start (the plant's truth from here on)
@@ -36,7 +36,7 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     zeta_par_V, zeta_perp_V, epsilon
     length_um, diameter_um               # length > diameter > 0
 
-    [nominal]                            # optional: what the controller believes, one value per wire
+    [nominal]                            # optional: what the controller believes, one per wire
     zeta_par_V = [...], epsilon = [...]  # keys: zeta_par_V, zeta_perp_V, epsilon, kappa, length_um,
                                          # diameter_um; a missing key defaults to the truth
 
@@ -49,7 +49,7 @@ Extensions beyond the design's key list:
 - ``[run] substeps`` (integer 1..100000, default 10): RK4 substeps of the plant per ``dt_s``.
 - ``[run] command_timeout_s`` (> 0, default 0.5): in realtime mode a command older than this gives
   way to the safe state (all electrodes at zero).
-- ``[[wires]] kappa`` (>= 0, default 1.0): the DC alignment factor of the wire (PHYSICS.md section 3).
+- ``[[wires]] kappa`` (>= 0, default 1.0): the wire's DC alignment factor (PHYSICS.md section 3).
 
 Loading validates every value and fails with ``ScenarioError`` naming the file, the dotted key
 (``device.rows``, ``wires[2].epsilon`` with wires counted from 0, ``nominal.epsilon[1]``) and the
@@ -113,6 +113,9 @@ class ScenarioError(ValueError):
             message += f"; {hint}"
         super().__init__(message)
 
+    def __reduce__(self):
+        return (type(self), (self.source, self.key, self.problem, self.hint))
+
 
 # --------------------------------------------------------------------------------------------
 # The scenario's parts
@@ -134,9 +137,9 @@ class Device:
 
     def electrode_centres_um(self) -> np.ndarray:
         """Electrode centres, row-major (index = row * cols + col), shape (rows*cols, 2), um."""
+        p = self.pitch_um
         return np.array(
-            [(c * self.pitch_um, r * self.pitch_um) for r in range(self.rows) for c in range(self.cols)],
-            dtype=float,
+            [(c * p, r * p) for r in range(self.rows) for c in range(self.cols)], dtype=float
         )
 
     def bounds_um(self) -> tuple[float, float, float, float]:
@@ -194,9 +197,9 @@ NOMINAL_KEYS: dict[str, tuple[str, float]] = {
     "diameter_um": ("diameter", UM),
 }
 
-_TOP_KEYS = ("name", "description", "device", "fluid", "ac", "run", "controller", "wires", "nominal")
-_SECTIONS: dict[str, type] = {"device": Device, "fluid": Fluid, "ac": AC, "run": Run}
-_OPTIONAL_SECTIONS = ("fluid", "ac", "run")
+_TOP_KEYS = (
+    "name", "description", "device", "fluid", "ac", "run", "controller", "wires", "nominal",
+)
 
 
 def _field_names(cls: type) -> tuple[str, ...]:
@@ -246,7 +249,9 @@ class _Checker:
             self.fail(key, f"expected a table, got {_type_name(value)}", f"write it as {header}")
         return value
 
-    def keys(self, table: Mapping, key: str, allowed: tuple[str, ...], required: tuple[str, ...]) -> None:
+    def keys(
+        self, table: Mapping, key: str, allowed: tuple[str, ...], required: tuple[str, ...]
+    ) -> None:
         prefix = f"{key}." if key else ""
         for k in table:
             if not isinstance(k, str):
@@ -314,7 +319,7 @@ class _Checker:
             self.fail(key, f"must be in {lo:g}..{hi:g}, got {x:g}")
 
     def free_value(self, value: Any, key: str) -> Any:
-        """A controller setting: numbers, strings, booleans, arrays and tables of them (JSON-ready)."""
+        """A controller setting: numbers, strings, booleans, arrays and tables of them."""
         if isinstance(value, bool) or isinstance(value, (int, str)):
             return value
         if isinstance(value, float):
@@ -420,7 +425,7 @@ def _parse_run(c: _Checker, raw: Any) -> Run:
 def _parse_controller(c: _Checker, raw: Any) -> dict[str, Any]:
     t = c.table(raw, "controller", "[controller]")
     if "name" not in t:
-        c.fail("controller.name", "missing", 'add name = "mpc" (or another controller) under [controller]')
+        c.fail("controller.name", "missing", 'add name = "mpc" (or another) under [controller]')
     name = c.string(t["name"], "controller.name")
     if not name.strip():
         c.fail("controller.name", "must be a non-empty string")
@@ -449,12 +454,12 @@ def _parse_wire(c: _Checker, raw: Any, i: int) -> Wire:
     return Wire(**vals)
 
 
-def _check_geometry(c: _Checker, key: str, length: float, diameter: float, suffix: str = "") -> None:
+def _check_geometry(c: _Checker, key: str, length: float, diameter: float) -> None:
     if not diameter > 0:
-        c.fail(f"{key}.diameter_um{suffix}", f"must be > 0, got {diameter:g}")
+        c.fail(f"{key}.diameter_um", f"must be > 0, got {diameter:g}")
     if not length > diameter:
         c.fail(
-            f"{key}.length_um{suffix}",
+            f"{key}.length_um",
             f"must be greater than diameter_um ({diameter:g}), got {length:g}",
             "a nanowire is longer than it is thick",
         )
@@ -484,8 +489,9 @@ def _check_positions(c: _Checker, device: Device, wires: tuple[Wire, ...]) -> No
                 if d < MIN_WIRE_DISTANCE_UM:
                     c.fail(
                         f"wires[{i}]",
-                        f"{what} ({getattr(b, kx):g}, {getattr(b, ky):g}) um is {d:.3g} um from the "
-                        f"{what} of wires[{j}]; wires must be at least {MIN_WIRE_DISTANCE_UM:g} um apart",
+                        f"{what} ({getattr(b, kx):g}, {getattr(b, ky):g}) um is {d:.3g} um from "
+                        f"the {what} of wires[{j}]; wires must be at least "
+                        f"{MIN_WIRE_DISTANCE_UM:g} um apart",
                         f"move {kx}/{ky} of one of them",
                     )
 
@@ -505,7 +511,7 @@ def _parse_nominal(c: _Checker, raw: Any, wires: tuple[Wire, ...]) -> dict[str, 
             c.fail(key, f"expected an array with one value per wire, got {_type_name(v)}",
                    f"write {k} = [{', '.join(['...'] * n)}]")
         if len(v) != n:
-            c.fail(key, f"has {len(v)} values but the scenario has {n} wires",
+            c.fail(key, f"has {len(v)} value(s) but the scenario has {n} wire(s)",
                    "give one value per [[wires]] entry, in the same order")
         out[k] = tuple(c.number(x, f"{key}[{i}]") for i, x in enumerate(v))
         if k == "kappa":
@@ -520,7 +526,8 @@ def _parse_nominal(c: _Checker, raw: Any, wires: tuple[Wire, ...]) -> dict[str, 
             key = "length_um" if "length_um" in out else "diameter_um"
             c.fail(
                 f"nominal.{key}[{i}]",
-                f"nominal length {length:g} um must be greater than nominal diameter {diameter:g} um",
+                f"nominal length {length:g} um must be greater than "
+                f"nominal diameter {diameter:g} um",
             )
     return out
 
@@ -674,7 +681,8 @@ class Scenario:
 
     def targets_m(self) -> np.ndarray:
         """Targets, shape (n, 2), m."""
-        return np.column_stack([self.wire_values("target_x_um"), self.wire_values("target_y_um")]) * UM
+        tx, ty = self.wire_values("target_x_um"), self.wire_values("target_y_um")
+        return np.column_stack([tx, ty]) * UM
 
     @property
     def u_bound(self) -> float:
@@ -711,7 +719,8 @@ def _load_file(path: Path) -> Scenario:
     except FileNotFoundError:
         raise ScenarioError(source, None, "file not found") from None
     except UnicodeDecodeError as exc:
-        raise ScenarioError(source, None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        problem = f"not UTF-8 text ({exc.reason} at byte {exc.start})"
+        raise ScenarioError(source, None, problem) from None
     except OSError as exc:
         raise ScenarioError(source, None, f"cannot read the file ({exc.strerror})") from None
     try:
@@ -746,10 +755,12 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     if text in names:
         return _load_file(SCENARIO_DIR / f"{text}.toml")
     close = difflib.get_close_matches(text, names, n=1, cutoff=0.6)
-    hint = (f"did you mean {close[0]!r}? " if close else "") + "bundled scenarios: " + ", ".join(names)
+    hint = (f"did you mean {close[0]!r}? " if close else "") + "bundled scenarios: "
+    hint += ", ".join(names)
     raise ScenarioError(repr(text), None, "no such scenario file or bundled scenario", hint)
 
 
 def bundled_scenarios() -> list[Scenario]:
     """Every bundled scenario, sorted by name."""
-    return sorted((_load_file(SCENARIO_DIR / f"{n}.toml") for n in bundled_names()), key=lambda s: s.name)
+    scenarios = [_load_file(SCENARIO_DIR / f"{n}.toml") for n in bundled_names()]
+    return sorted(scenarios, key=lambda s: s.name)
