@@ -1,0 +1,79 @@
+"""Run a scenario with the FMU and a controller in one process, no bus."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from controller_service import registry
+from controller_service.base import Controller, Observation
+from twin.messages import check_voltages
+from twin.plant import open_plant
+from twin.summary import RunSummary, all_within, position_errors_um
+
+
+@dataclass
+class RunResult:
+    summary: RunSummary
+    states: np.ndarray  # (steps + 1, 3n): x, y, theta after each step, row 0 the start
+    voltages: np.ndarray  # (steps, rows*cols) applied
+    rejected: list[tuple[int, str]]  # (step, reason) of commands that were not applied
+
+
+def run_in_process(
+    scenario,
+    controller: str | Controller | None = None,
+    progress: bool = False,
+    fmu_path=None,
+    max_steps: int | None = None,
+) -> RunResult:
+    """Step plant and controller until every wire is within tolerance at one step, or max_steps.
+
+    A command the twin would refuse (wrong length, non-finite, beyond u_bound) is not applied: the
+    step runs with safe voltages (all zero) and the reason is kept, as on the bus.
+    """
+    ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
+    ctrl.reset(scenario)
+    n, m = scenario.n_wires, scenario.n_electrodes
+    limit = scenario.run.max_steps if max_steps is None else max_steps
+    targets = scenario.targets_m()
+    dt, tol = scenario.run.dt_s, scenario.run.tolerance_um
+    states = [scenario.initial_state()]
+    voltages, solve_times, rejected = [], [], []
+    safe = np.zeros(m)
+    success = False
+    t0 = time.perf_counter()
+    with open_plant(scenario, fmu_path) as plant, tqdm(
+        total=limit, disable=not progress, unit="step", desc=scenario.name, leave=False
+    ) as bar:
+        out = plant.outputs
+        k = 0
+        while True:
+            errors = position_errors_um(out[0], out[1], targets)
+            if all_within(errors, tol):
+                success = True
+                break
+            if k >= limit:
+                break
+            obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
+            cmd = ctrl.step(obs)
+            solve_times.append(cmd.diagnostics.solve_time_s)
+            reason = check_voltages(cmd.u_V, m, scenario.device.u_bound_V)
+            u = safe if reason else np.asarray(cmd.u_V, dtype=float)
+            if reason:
+                rejected.append((k, reason))
+            out = plant.step(u, dt, cmd.ac_scale)
+            voltages.append(u.copy())
+            states.append(plant.state())
+            k += 1
+            if progress and k % 20 == 0:
+                bar.update(20)
+                bar.set_postfix(max_err_um=f"{errors.max():.1f}")
+        sim_time = plant.time
+    summary = RunSummary.build(
+        scenario.name, ctrl.name, k, success, errors, sim_time, time.perf_counter() - t0, solve_times
+    )
+    return RunResult(summary, np.array(states), np.array(voltages).reshape(-1, m), rejected)

@@ -1,0 +1,88 @@
+"""What a run reports, the same in process and over the bus: success, errors, timings."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+
+def position_errors_um(x_m: np.ndarray, y_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
+    """Distance of every wire to its target, um."""
+    return np.hypot(np.asarray(x_m) - targets_m[:, 0], np.asarray(y_m) - targets_m[:, 1]) * 1e6
+
+
+def all_within(errors_um: np.ndarray, tolerance_um: float) -> bool:
+    """The success condition: every wire within tolerance at the same step."""
+    return bool(np.all(errors_um <= tolerance_um))
+
+
+@dataclass
+class RunSummary:
+    scenario: str
+    controller: str
+    steps: int
+    success: bool
+    final_error_um: list[float]
+    max_final_error_um: float
+    sim_time_s: float
+    wall_s: float
+    solve_ms: dict = field(default_factory=dict)
+    recording: str | None = None
+
+    @classmethod
+    def build(cls, scenario: str, controller: str, steps: int, success: bool, errors_um: np.ndarray,
+              sim_time_s: float, wall_s: float, solve_times_s: list[float]) -> RunSummary:  # fmt: skip
+        return cls(
+            scenario=scenario,
+            controller=controller,
+            steps=int(steps),
+            success=bool(success),
+            final_error_um=[round(float(e), 4) for e in errors_um],
+            max_final_error_um=round(float(np.max(errors_um)), 4),
+            sim_time_s=round(float(sim_time_s), 6),
+            wall_s=round(float(wall_s), 4),
+            solve_ms=solve_stats_ms(solve_times_s),
+        )
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        if d["recording"] is None:
+            d.pop("recording")
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    def table(self) -> str:
+        """A human-readable summary table."""
+        rows = [
+            ("scenario", self.scenario),
+            ("controller", self.controller),
+            ("steps", str(self.steps)),
+            ("success", "yes" if self.success else "no"),
+            ("final error per wire (um)", ", ".join(f"{e:.2f}" for e in self.final_error_um)),
+            ("max final error (um)", f"{self.max_final_error_um:.2f}"),
+            ("simulated time (s)", f"{self.sim_time_s:.1f}"),
+            ("wall time (s)", f"{self.wall_s:.2f}"),
+            (
+                "solve time median / p95 / max (ms)",
+                " / ".join(f"{self.solve_ms.get(k, float('nan')):.3f}" for k in ("median", "p95", "max")),
+            ),
+        ]
+        if self.recording:
+            rows.append(("recording", self.recording))
+        width = max(len(k) for k, _ in rows)
+        return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
+
+
+def solve_stats_ms(solve_times_s: list[float]) -> dict:
+    if not solve_times_s:
+        return {"median": 0.0, "p95": 0.0, "max": 0.0}
+    a = np.asarray(solve_times_s) * 1e3
+    return {
+        "median": round(float(np.median(a)), 4),
+        "p95": round(float(np.percentile(a, 95)), 4),
+        "max": round(float(np.max(a)), 4),
+    }
