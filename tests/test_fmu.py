@@ -1,0 +1,201 @@
+"""The plant FMU, built from its C sources and loaded by FMPy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+from fmpy.validation import validate_fmu
+
+from plant_fmu.build import build_fmu, cached_fmu
+from plant_fmu.model import PlantModel, Structure, integrate_reference, pack_params
+from plant_fmu.physics import as_array
+from plant_fmu.variables import default_start_values
+from twin.plant import PlantError, PlantRunner
+
+CONFIGS = [Structure(1, 1, 1), Structure(2, 3, 3), Structure(2, 3, 6), Structure(3, 3, 9)]
+
+
+def start_parameters(s: Structure, **changes) -> dict:
+    p = default_start_values(s)
+    p.pop("u")
+    p.pop("ac_scale")
+    p.update(changes)
+    return p
+
+
+@pytest.fixture(scope="module")
+def fmu_2x3() -> str:
+    return str(cached_fmu(Structure(2, 3, 2)))
+
+
+@pytest.mark.parametrize("fmi", [3, 2])
+def test_fmu_validates_and_simulates(tmp_path, fmi):
+    path = build_fmu(Structure(2, 3, 2), tmp_path / f"plant{fmi}.fmu", fmi=fmi)
+    assert validate_fmu(str(path)) == []
+    u1 = "u[1]" if fmi == 2 else "u"
+    start = {u1: 150.0} if fmi == 2 else {"u": [150.0, 0, 0, 0, 0, 0]}
+    result = simulate_fmu(str(path), stop_time=2.0, output_interval=0.1, start_values=start)
+    x = result["x[1]"] if fmi == 2 else result["x"][:, 0]
+    assert len(result) == 21
+    assert np.all(np.isfinite(x))
+    assert abs(x[-1] - x[0]) > 1e-7, "a 150 V electrode should move the wire"
+
+
+def test_fmi2_and_fmi3_give_the_same_trajectory(tmp_path):
+    s = Structure(2, 3, 2)
+    u = [120.0, -80.0, 40.0, 0.0, 60.0, -30.0]
+    r2 = simulate_fmu(
+        str(build_fmu(s, tmp_path / "p2.fmu", fmi=2)),
+        stop_time=3.0,
+        output_interval=0.1,
+        start_values={f"u[{j + 1}]": v for j, v in enumerate(u)},
+    )
+    with PlantRunner(cached_fmu(s)) as plant:
+        plant.initialize(start_parameters(s))
+        for _ in range(30):
+            out = plant.step(np.array(u), 0.1)
+    assert out[0] == pytest.approx([r2["x[1]"][-1], r2["x[2]"][-1]], rel=1e-12)
+    assert out[2] == pytest.approx([r2["theta[1]"][-1], r2["theta[2]"][-1]], rel=1e-12)
+
+
+@pytest.mark.parametrize("s", CONFIGS, ids=lambda s: s.tag)
+def test_trajectory_equals_casadi_rk4(s):
+    rng = np.random.default_rng(s.n_wires * 7 + s.n_electrodes)
+    steps, substeps, dt = 25, 4, 0.1
+    voltages = rng.uniform(-200, 200, size=(steps, s.n_electrodes))
+    params = start_parameters(s, substeps=substeps, theta0=rng.uniform(-np.pi, np.pi, s.n_wires))
+    x0 = np.concatenate([params["x0"], params["y0"], params["theta0"]])
+    reference = integrate_reference(s, x0, voltages, pack_params(s, params), dt, substeps)
+    with PlantRunner(cached_fmu(s)) as plant:
+        plant.initialize(params)
+        got = np.array([plant.step(u, dt)[:3].ravel().copy() for u in voltages])
+    moved = np.abs(reference[-1] - x0)
+    assert moved[: 2 * s.n_wires].max() > 1e-7, "random voltages should move the wires measurably"
+    np.testing.assert_allclose(got, reference, rtol=1e-9, atol=0)
+
+
+def test_field_outputs_equal_physics(fmu_2x3):
+    s = Structure(2, 3, 2)
+    params = start_parameters(s)
+    u = np.array([50.0, -20.0, 10.0, 80.0, -60.0, 5.0])
+    with PlantRunner(fmu_2x3) as plant:
+        plant.initialize(params)
+        out = plant.step(u, 0.1).copy()
+    ex, ey = PlantModel(s).fields(out[:3].ravel(), u, pack_params(s, params))
+    np.testing.assert_allclose(out[3], as_array(ex), rtol=1e-12)
+    np.testing.assert_allclose(out[4], as_array(ey), rtol=1e-12)
+
+
+def test_zero_voltages_leave_only_ac_rotation(fmu_2x3):
+    s = Structure(2, 3, 2)
+    params = start_parameters(s, epsilon=np.array([0.7, 1.3]), omega_ac=0.8, theta0=np.array([0.1, -0.4]))
+    with PlantRunner(fmu_2x3) as plant:
+        plant.initialize(params)
+        for _ in range(40):
+            out = plant.step(np.zeros(6), 0.1, ac_scale=0.5)
+        np.testing.assert_allclose(out[0], params["x0"], rtol=0, atol=0)
+        np.testing.assert_allclose(out[1], params["y0"], rtol=0, atol=0)
+        expected = params["theta0"] + params["epsilon"] * 0.8 * 0.25 * 4.0
+        np.testing.assert_allclose(out[2], expected, rtol=1e-12)
+
+
+def run_twice(path, params, steps=30, seed_b=None):
+    def run(p):
+        with PlantRunner(path) as plant:
+            plant.initialize(p)
+            return np.array([plant.step(np.full(6, 90.0), 0.1)[:3].ravel().copy() for _ in range(steps)])
+
+    a = run(params)
+    b = run({**params, "seed": seed_b} if seed_b is not None else params)
+    return a, b
+
+
+def test_noise_off_runs_are_identical(fmu_2x3):
+    a, b = run_twice(fmu_2x3, start_parameters(Structure(2, 3, 2), noise=False))
+    assert np.array_equal(a, b)
+
+
+def test_same_seed_same_noisy_run_other_seed_differs(fmu_2x3):
+    params = start_parameters(Structure(2, 3, 2), noise=True, seed=42)
+    a, b = run_twice(fmu_2x3, params)
+    assert np.array_equal(a, b), "equal seeds must give bit-identical runs"
+    quiet, _ = run_twice(fmu_2x3, {**params, "noise": False})
+    assert not np.array_equal(a, quiet), "noise on must change the run"
+    _, c = run_twice(fmu_2x3, params, seed_b=43)
+    assert not np.array_equal(a, c), "another seed must give another run"
+    # The spread is Brownian: x moves by about sqrt(2 D_t t) = 0.04 um/sqrt(s) * sqrt(3 s).
+    spread = np.abs(a[-1, :2] - quiet[-1, :2]).max()
+    assert 1e-9 < spread < 1e-6, f"noise displacement {spread:g} m is not of Brownian size"
+
+
+def test_nan_input_is_rejected_and_the_instance_keeps_running(fmu_2x3):
+    with PlantRunner(fmu_2x3) as plant:
+        plant.initialize(start_parameters(Structure(2, 3, 2)))
+        before = plant.step(np.full(6, 50.0), 0.1).copy()
+        for bad in (np.nan, np.inf, -np.inf):
+            u = np.full(6, 50.0)
+            u[3] = bad
+            with pytest.raises(PlantError, match="non-finite"):
+                plant.step(u, 0.1)
+        assert np.array_equal(plant.outputs, before), "a rejected input must not change the state"
+        after = plant.step(np.full(6, 50.0), 0.1)
+        assert np.all(np.isfinite(after)) and plant.time == pytest.approx(0.2)
+
+
+def test_voltage_beyond_bound_saturates_with_warning(fmu_2x3):
+    s = Structure(2, 3, 2)
+    with PlantRunner(fmu_2x3) as plant, PlantRunner(fmu_2x3) as ref:
+        plant.initialize(start_parameters(s, u_bound=100.0))
+        ref.initialize(start_parameters(s, u_bound=100.0))
+        status = plant.set_inputs(np.array([250.0, -300.0, 0, 0, 0, 0]))
+        assert status == 1, "saturation is a warning"
+        warnings = [e.message for e in plant.log if e.status == "WARNING"]
+        assert any("electrode 1" in w and "saturated to 100 V" in w for w in warnings), warnings
+        assert any("electrode 2" in w and "saturated to -100 V" in w for w in warnings), warnings
+        a = plant.step(np.array([250.0, -300.0, 0, 0, 0, 0]), 0.1)
+        b = ref.step(np.array([100.0, -100.0, 0, 0, 0, 0]), 0.1)
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize(
+    "name, value, reason",
+    [
+        ("viscosity", 0.0, "viscosity must be finite and > 0"),
+        ("viscosity", -1.0, "viscosity must be finite and > 0"),
+        ("temperature", np.nan, "non-finite"),
+        ("electrode_radius", 200e-6, "less than half the pitch"),
+        ("diameter", np.full(2, 20e-6), "length > diameter"),
+        ("kappa", np.array([1.0, -1.0]), "kappa must be finite and >= 0"),
+        ("substeps", 0, "substeps must be in 1..100000"),
+    ],
+)
+def test_non_physical_parameters_give_an_error_with_reason(fmu_2x3, name, value, reason):
+    s = Structure(2, 3, 2)
+    plant = PlantRunner(fmu_2x3)
+    try:
+        with pytest.raises(PlantError, match=reason):
+            plant.initialize(start_parameters(s, **{name: value}))
+        assert any(reason in e.message for e in plant.log if e.status == "ERROR")
+    finally:
+        plant.close()
+    # the process is fine: a good instance of the same FMU runs
+    with PlantRunner(fmu_2x3) as good:
+        good.initialize(start_parameters(s))
+        assert np.all(np.isfinite(good.step(np.zeros(6), 0.1)))
+
+
+def test_bad_step_size_and_late_parameter_are_refused(fmu_2x3):
+    import ctypes
+
+    from plant_fmu.variables import BY_NAME
+
+    with PlantRunner(fmu_2x3) as plant:
+        plant.initialize(start_parameters(Structure(2, 3, 2)))
+        with pytest.raises(PlantError, match="step size must be finite and > 0"):
+            plant.step(np.zeros(6), -0.1)
+        vr = (ctypes.c_uint32 * 1)(BY_NAME["viscosity"].vr)
+        value = (ctypes.c_double * 1)(0.5)
+        status = plant._set_f64(plant._inst, vr, 1, value, 1)
+        assert status == 3 and "fixed" in plant.log[-1].message
+        assert np.all(np.isfinite(plant.step(np.zeros(6), 0.1)))
