@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from pathlib import Path
+
+from twin.bus import add_bus_arguments
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2  # bad scenario or arguments
@@ -49,26 +53,154 @@ def cmd_build_fmu(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
-    from controller_service.registry import UnknownControllerError, available
-    from twin.inprocess import run_in_process
+def _check_controllers(names: list[str]) -> None:
+    from controller_service.registry import available
 
-    scenario = _scenario(args.scenario)
-    names = args.controller or [scenario.controller["name"]]
     for name in names:
         if name not in available():
             raise UsageError(f"unknown controller {name!r}; available: {', '.join(available())}")
+
+
+def cmd_run(args) -> int:
+    from twin.inprocess import run_in_process
+    from twin.launcher import run_over_bus, scenario_argument
+
+    scenario = _scenario(args.scenario)
+    names = args.controller or [scenario.controller["name"]]
+    _check_controllers(names)
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be >= 0")
-    if len(names) > 1:
-        raise UsageError("an in-process run takes one controller; give several only for a run over the bus")
-    try:
-        result = run_in_process(scenario, names[0], progress=not args.json and sys.stderr.isatty(),
-                                max_steps=args.max_steps)  # fmt: skip
-    except UnknownControllerError as exc:
-        raise UsageError(str(exc)) from None
-    summary = result.summary
+    progress = not args.json and sys.stderr.isatty()
+    if args.in_process:
+        if len(names) > 1:
+            raise UsageError("an in-process run takes one controller; give several only for a run over the bus")
+        summary = run_in_process(scenario, names[0], progress=progress, max_steps=args.max_steps).summary
+    else:
+        summary, code, err = run_over_bus(
+            scenario, scenario_argument(args.scenario), names, record=args.record, no_record=args.no_record,
+            failover=args.failover, max_steps=args.max_steps, progress=progress,
+        )  # fmt: skip
+        if summary is None:
+            sys.stderr.write(err)
+            print(f"error: the twin ended without a summary (exit code {code})", file=sys.stderr)
+            return EXIT_USAGE if code == EXIT_USAGE else EXIT_ERROR
     print(summary.to_json() if args.json else summary.table())
+    return 0
+
+
+def _install_stop_handlers(stop) -> None:
+    import signal
+
+    def handler(signum, frame):
+        stop()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_serve(args) -> int:
+    import logging
+
+    from plant_fmu.build import cached_fmu
+    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
+    from twin.service import TwinService, TwinStartError
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="twin: %(message)s")
+    scenario = _scenario(args.scenario)
+    changes = {}
+    if args.mode:
+        changes["run"] = {"mode": args.mode}
+    if args.max_steps is not None:
+        changes.setdefault("run", {})["max_steps"] = args.max_steps
+    if changes:
+        scenario = scenario.with_changes(**changes)
+    names = args.controller or [scenario.controller["name"]]
+    _check_controllers(names)
+    fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
+    listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    recorder = None
+    if not args.no_record:
+        from twin.recording import Recorder, default_path
+
+        path = Path(args.record) if args.record else default_path(scenario.name)
+        recorder = Recorder(path, scenario.to_dict(), metadata={"command": "serve", "controllers": ",".join(names),
+                            "twin_id": args.twin_id}, fmu_path=fmu)  # fmt: skip
+    try:
+        with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
+            service = TwinService(scenario, session, Keys(args.twin_id), controllers=names, failover=args.failover,
+                                  recorder=recorder, fmu_path=fmu, command_timeout_s=args.command_timeout,
+                                  start_timeout_s=args.start_timeout)  # fmt: skip
+            _install_stop_handlers(service.stop)
+            try:
+                summary = service.run()
+            except TwinStartError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return EXIT_ERROR
+            time.sleep(0.2)  # let the summary and finish event leave before the session closes
+    finally:
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        summary.recording = str(recorder.path)
+    print(summary.to_json() if args.json else summary.table())
+    return 0
+
+
+def cmd_controller(args) -> int:
+    import logging
+
+    from controller_service.service import ControllerService, ServiceError
+    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="controller: %(message)s")
+    _check_controllers([args.controller])
+    connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    with open_session(connect=connect, config_file=args.zenoh_config) as session:
+        service = ControllerService(args.controller, session, Keys(args.twin_id), twin_timeout_s=args.twin_timeout)
+        _install_stop_handlers(service.stop)
+        try:
+            return service.run()
+        except ServiceError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_ERROR
+
+
+def _control_query(args, payload: str | None):
+    from controller_service.service import query_json
+    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
+
+    connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    with open_session(connect=connect, config_file=args.zenoh_config) as session:
+        reply = query_json(session, Keys(args.twin_id).control, payload, timeout_s=args.timeout)
+    if reply is None:
+        print(f"error: no twin '{args.twin_id}' answered on {Keys(args.twin_id).control} within {args.timeout:g} s",
+              file=sys.stderr)  # fmt: skip
+        raise SystemExit(EXIT_ERROR)
+    return reply
+
+
+def cmd_switch(args) -> int:
+    reply = _control_query(args, json.dumps({"select": args.name}))
+    if args.json:
+        print(json.dumps(reply))
+    if not reply.get("ok"):
+        if not args.json:
+            print(f"error: {reply.get('error')}", file=sys.stderr)
+        return EXIT_ERROR
+    if not args.json:
+        print(f"active controller: {reply['active']} (was {reply.get('previous')}), from step {reply['step']} on")
+    return 0
+
+
+def cmd_status(args) -> int:
+    st = _control_query(args, None)
+    if args.json:
+        print(json.dumps(st))
+        return 0
+    state = "running" if st["running"] else ("finished" if st["finished"] else "starting")
+    print(f"twin {st['twin']}: {state}, scenario {st['scenario']}, {st['mode']}, step {st['step']}")
+    print(f"active controller: {st['active'] or 'none'}; failover {'on' if st['failover'] else 'off'}")
+    print(f"live controllers: {', '.join(st['alive']) or 'none'}")
     return 0
 
 
@@ -92,14 +224,55 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-v", "--verbose", action="store_true", help="show the CMake and compiler output")
     s.set_defaults(func=cmd_build_fmu)
 
-    s = sub.add_parser("run", help="run a scenario: plant and controller(s) to the end, then a summary")
+    s = sub.add_parser("run", help="run a scenario: twin and controller processes over Zenoh, then a summary")
     s.add_argument("scenario", nargs="?", help="scenario file or bundled name (default: paper-mpc-4)")
     s.add_argument("--controller", action="append", metavar="NAME",
-                   help="controller to run (default: the scenario's); repeat for standby controllers")  # fmt: skip
+                   help="controller to run (default: the scenario's); repeat for standbys, the first is active")
     s.add_argument("--in-process", action="store_true", help="step plant and controller in one process, no bus")
+    s.add_argument("--failover", action="store_true", help="fail over to a standby when the active controller dies")
+    s.add_argument("--record", metavar="PATH", help="recording file (default recordings/<scenario>-<UTC>.mcap)")
+    s.add_argument("--no-record", action="store_true", help="do not record")
     s.add_argument("--max-steps", type=int, help="override the scenario's max_steps")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("serve", help="run the twin service: the plant FMU on the bus")
+    s.add_argument("scenario", nargs="?", help="scenario file or bundled name (default: paper-mpc-4)")
+    add_bus_arguments(s, listen_default=True)
+    s.add_argument("--controller", action="append", metavar="NAME",
+                   help="controllers to expect, in order of preference (default: the scenario's)")
+    s.add_argument("--failover", action="store_true", help="fail over to another live controller on loss")
+    s.add_argument("--mode", choices=("lockstep", "realtime"), help="override the scenario's mode")
+    s.add_argument("--command-timeout", type=float, metavar="S", help="watchdog (default: scenario's command_timeout_s)")
+    s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                   help="how long to wait for the first controller (default 60)")
+    s.add_argument("--max-steps", type=int, help="override the scenario's max_steps")
+    s.add_argument("--fmu", metavar="PATH", help="use this plant FMU instead of building one")
+    s.add_argument("--record", metavar="PATH", help="recording file (default recordings/<scenario>-<UTC>.mcap)")
+    s.add_argument("--no-record", action="store_true", help="do not record")
+    s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s.add_argument("-v", "--verbose", action="store_true", help="log events")
+    s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("controller", help="run a controller service on the bus")
+    s.add_argument("--controller", required=True, metavar="NAME", help="registered controller name")
+    add_bus_arguments(s)
+    s.add_argument("--twin-timeout", type=float, default=30.0, metavar="S", help="how long to wait for the twin")
+    s.add_argument("-v", "--verbose", action="store_true", help="log progress")
+    s.set_defaults(func=cmd_controller)
+
+    s = sub.add_parser("switch", help="make another live controller active from the next step on")
+    s.add_argument("name", help="controller name")
+    add_bus_arguments(s)
+    s.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_switch)
+
+    s = sub.add_parser("status", help="the twin's state, the live controllers and which is active")
+    add_bus_arguments(s)
+    s.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_status)
     return p
 
 

@@ -1,0 +1,137 @@
+"""Zenoh sessions and the key space.
+
+Sessions are peers with multicast scouting off and explicit endpoints: by default the twin
+listens on a free loopback port and controllers and tools connect to it. ``--zenoh-config FILE``
+(JSON5) takes a full Zenoh configuration instead, for a router, TLS or authentication.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_TWIN_ID = "twin0"
+DEFAULT_PORT = 7447
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key space of one twin (DESIGN.md)."""
+
+    twin: str = DEFAULT_TWIN_ID
+
+    @property
+    def prefix(self) -> str:
+        return f"nanowire/{self.twin}"
+
+    @property
+    def state(self) -> str:
+        return f"{self.prefix}/state"
+
+    @property
+    def command(self) -> str:
+        return f"{self.prefix}/command"
+
+    @property
+    def rejected(self) -> str:
+        """Recording-only channel of the commands that were not applied, with their reasons."""
+        return f"{self.prefix}/command/rejected"
+
+    @property
+    def events(self) -> str:
+        return f"{self.prefix}/events"
+
+    def diagnostics(self, controller: str) -> str:
+        return f"{self.prefix}/diagnostics/{controller}"
+
+    @property
+    def all_diagnostics(self) -> str:
+        return f"{self.prefix}/diagnostics/*"
+
+    @property
+    def summary(self) -> str:
+        return f"{self.prefix}/summary"
+
+    @property
+    def scenario(self) -> str:
+        return f"{self.prefix}/scenario"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/control"
+
+    @property
+    def alive_twin(self) -> str:
+        return f"{self.prefix}/alive/twin"
+
+    def alive_controller(self, name: str) -> str:
+        return f"{self.prefix}/alive/controller/{name}"
+
+    @property
+    def alive_controllers(self) -> str:
+        return f"{self.prefix}/alive/controller/*"
+
+    def controller_from_alive_key(self, key: str) -> str:
+        return str(key).rsplit("/", 1)[-1]
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free now on host."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def make_config(
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A peer configuration with explicit endpoints and no multicast scouting.
+
+    With config_file, that file (JSON5, Zenoh's own format) is the base; listen/connect given
+    here are added on top of it.
+    """
+    if config_file:
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own error types
+            raise ValueError(f"{config_file}: not a valid Zenoh JSON5 configuration: {exc}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def open_session(
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Session:
+    """Open a session; use it with ``with`` so it is closed on exit."""
+    return zenoh.open(make_config(listen, connect, config_file))
+
+
+def add_bus_arguments(parser, listen_default: bool = False) -> None:
+    """The --twin-id, --listen, --connect and --zenoh-config options every bus command takes."""
+    parser.add_argument("--twin-id", default=DEFAULT_TWIN_ID, help=f"twin id in the key space (default {DEFAULT_TWIN_ID})")
+    if listen_default:
+        parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                            help=f"endpoint to listen on (default tcp/127.0.0.1:{DEFAULT_PORT})")  # fmt: skip
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help=f"endpoint to connect to (default tcp/127.0.0.1:{DEFAULT_PORT})"
+                        if not listen_default else "endpoint to connect to")  # fmt: skip
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (router, TLS, auth)")

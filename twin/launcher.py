@@ -1,0 +1,120 @@
+"""``twin run`` over the bus: the twin and one process per controller, on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from twin.bus import Keys, free_port, loopback_endpoint, open_session
+from twin.summary import RunSummary
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "twin.cli", *args]
+
+
+def run_over_bus(
+    scenario,
+    scenario_arg: str,
+    controllers: list[str],
+    *,
+    record: str | None,
+    no_record: bool,
+    failover: bool,
+    max_steps: int | None = None,
+    progress: bool = True,
+    twin_id: str = "twin0",
+    extra_serve_args: list[str] | None = None,
+) -> tuple[RunSummary | None, int, str]:
+    """Start twin and controllers as separate processes; returns (summary, exit code, stderr of the twin)."""
+    from plant_fmu.build import cached_fmu
+
+    cached_fmu(scenario.structure)  # build once here, not in the twin while controllers wait
+    endpoint = loopback_endpoint(free_port())
+    serve = ["serve", scenario_arg, "--listen", endpoint, "--json", "--twin-id", twin_id]
+    for name in controllers:
+        serve += ["--controller", name]
+    if failover:
+        serve.append("--failover")
+    if no_record:
+        serve.append("--no-record")
+    elif record:
+        serve += ["--record", record]
+    if max_steps is not None:
+        serve += ["--max-steps", str(max_steps)]
+    serve += extra_serve_args or []
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    twin = subprocess.Popen(_cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    procs = [
+        subprocess.Popen(_cli("controller", "--controller", name, "--connect", endpoint, "--twin-id", twin_id),
+                         stdout=subprocess.DEVNULL, env=env)  # fmt: skip
+        for name in controllers
+    ]
+    limit = max_steps if max_steps is not None else scenario.run.max_steps
+    bar = tqdm(total=limit, disable=not progress, unit="step", desc=scenario.name, leave=False)
+    keys = Keys(twin_id)
+    last = [0]
+
+    def on_state(sample) -> None:
+        try:
+            step = json.loads(bytes(sample.payload))["step"]
+        except (ValueError, KeyError):
+            return
+        if step > last[0]:
+            bar.update(step - last[0])
+            last[0] = step
+
+    try:
+        with open_session(connect=[endpoint]) as session:
+            sub = session.declare_subscriber(keys.state, on_state) if progress else None
+            out, err = twin.communicate()
+            if sub is not None:
+                sub.undeclare()
+    except KeyboardInterrupt:
+        twin.send_signal(signal.SIGINT)
+        out, err = twin.communicate()
+    finally:
+        bar.close()
+        for p in procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.terminate()
+                try:
+                    p.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    summary = None
+    for line in reversed(out.strip().splitlines()):
+        try:
+            d = json.loads(line)
+        except ValueError:
+            continue
+        summary = RunSummary(**d)
+        break
+    return summary, twin.returncode, err
+
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return False
+
+
+def scenario_argument(name_or_path: str | None) -> str:
+    """What to pass to child processes: a bundled name as is, a file as an absolute path."""
+    from twin.scenario import DEFAULT_SCENARIO
+
+    arg = name_or_path or DEFAULT_SCENARIO
+    p = Path(arg)
+    return str(p.resolve()) if p.exists() else arg
