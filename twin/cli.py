@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -204,6 +205,87 @@ def cmd_status(args) -> int:
     return 0
 
 
+def _recording_path(arg: str) -> Path:
+    path = Path(arg)
+    if not path.exists():
+        raise UsageError(f"{arg}: no such recording")
+    return path
+
+
+def cmd_info(args) -> int:
+    from twin.recording import format_info, info
+
+    try:
+        d = info(_recording_path(args.recording))
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"{args.recording}: cannot read the recording: {exc}") from None
+    print(json.dumps(d) if args.json else format_info(d))
+    return 0
+
+
+def cmd_recover(args) -> int:
+    from twin.recording import recover
+
+    try:
+        out = recover(_recording_path(args.recording), args.output, overwrite=args.force)
+    except FileExistsError as exc:
+        raise UsageError(f"{exc}; pass --force to replace it") from None
+    except (ValueError, OSError) as exc:
+        raise UsageError(f"{args.recording}: cannot recover: {exc}") from None
+    from twin.recording import read_recording
+
+    rec = read_recording(out)
+    print(f"wrote {out}: {sum(rec.topics().values())} messages, {len(rec.states())} states, "
+          f"{rec.duration_s:.2f} s")  # fmt: skip
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from twin.plot import plot_recording
+
+    try:
+        out = plot_recording(_recording_path(args.recording), args.output, snapshot_step=args.step)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from twin.bus import DEFAULT_PORT, loopback_endpoint, open_session
+    from twin.replay import replay, resimulate
+
+    path = _recording_path(args.recording)
+    if args.resimulate:
+        try:
+            result = resimulate(path)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        d = result.to_dict()
+        if args.json:
+            print(json.dumps(d))
+        else:
+            print(f"re-simulated {d['steps']} steps with the recording's FMU and commands")
+            print(f"largest deviation from the recorded states: position {d['max_position_deviation_um']:.3g} um, "
+                  f"heading {d['max_heading_deviation_rad']:.3g} rad, field {d['max_field_deviation_V_per_m']:.3g} V/m"
+                  f" ({'identical' if d['identical'] else 'different'})")  # fmt: skip
+        return 0
+    if not args.rate > 0:
+        raise UsageError("--rate must be > 0")
+    listen = args.listen or ([] if (args.zenoh_config or args.connect) else [loopback_endpoint(DEFAULT_PORT)])
+    stopping = []
+    _install_stop_handlers(lambda: stopping.append(True))
+    with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
+        time.sleep(args.wait)  # give subscribers time to connect
+        try:
+            sent = replay(path, session, rate=args.rate, loop=args.loop, topics=args.topics, start_s=args.start,
+                          stop=lambda: bool(stopping))  # fmt: skip
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    print(f"replayed {sent} messages")
+    return 0
+
+
 # ---- parser ----
 
 
@@ -273,6 +355,35 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--timeout", type=float, default=5.0, metavar="S")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_status)
+    s = sub.add_parser("info", help="what a recording holds: duration, topics, scenario, events, result")
+    s.add_argument("recording")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("recover", help="write a complete recording from the .part of a crashed run")
+    s.add_argument("recording", help="the .part file")
+    s.add_argument("-o", "--output", help="output file (default: the name without .part)")
+    s.add_argument("--force", action="store_true", help="replace an existing output")
+    s.set_defaults(func=cmd_recover)
+
+    s = sub.add_parser("plot", help="plot a recording: layout and trajectories, errors, voltages, field")
+    s.add_argument("recording")
+    s.add_argument("-o", "--output", required=True, metavar="FILE.png")
+    s.add_argument("--step", type=int, help="step of the field snapshot (default 4)")
+    s.set_defaults(func=cmd_plot)
+
+    s = sub.add_parser("replay", help="publish a recording on the bus with its timing, or re-simulate it")
+    s.add_argument("recording")
+    s.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1: real time)")
+    s.add_argument("--loop", action="store_true", help="start over at the end")
+    s.add_argument("--topics", nargs="+", metavar="T", help="only these topics (full key or suffix, e.g. state)")
+    s.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    s.add_argument("--wait", type=float, default=0.5, metavar="S", help="wait for subscribers before sending")
+    s.add_argument("--resimulate", action="store_true",
+                   help="re-drive the attached FMU with the recorded commands and report the deviation")
+    s.add_argument("--json", action="store_true", help="with --resimulate: print the result as JSON")
+    add_bus_arguments(s, listen_default=True)
+    s.set_defaults(func=cmd_replay)
     return p
 
 
@@ -290,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. head
+        sys.stdout = open(os.devnull, "w")
+        return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,114 @@
+"""Replay a recording on the bus, and re-simulate it with its own FMU."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.recording import read_recording
+
+# Channels that exist only in recordings: they are not published on replay unless asked for.
+RECORDING_ONLY_SUFFIXES = ("/command/rejected",)
+
+
+def select_topics(all_topics: list[str], wanted: list[str] | None) -> list[str]:
+    """Topics to replay: all but recording-only ones, or those matching wanted (full key or suffix)."""
+    if not wanted:
+        return [t for t in all_topics if not t.endswith(RECORDING_ONLY_SUFFIXES)]
+    chosen = [t for t in all_topics if any(t == w or t.endswith("/" + w.strip("/")) for w in wanted)]
+    if not chosen:
+        raise ValueError(f"no topic matches {', '.join(wanted)}; topics: {', '.join(sorted(all_topics))}")
+    return chosen
+
+
+def replay(path, session, rate: float = 1.0, loop: bool = False, topics: list[str] | None = None,
+           start_s: float = 0.0, progress=None, stop=None) -> int:  # fmt: skip
+    """Publish the recorded messages with their original timing divided by rate; returns the count sent."""
+    if not rate > 0:
+        raise ValueError("--rate must be > 0")
+    rec = read_recording(path)
+    chosen = select_topics(list(rec.messages), topics)
+    items = sorted(((t_ns, topic, msg) for topic in chosen for t_ns, msg in rec.messages[topic]), key=lambda x: x[0])
+    if not items:
+        return 0
+    t_first = items[0][0] + int(start_s * 1e9)
+    items = [it for it in items if it[0] >= t_first]
+    pubs = {topic: session.declare_publisher(topic) for topic in chosen}
+    sent = 0
+    while True:
+        wall0 = time.monotonic()
+        for t_ns, topic, msg in items:
+            if stop is not None and stop():
+                return sent
+            due = wall0 + (t_ns - t_first) / 1e9 / rate
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            pubs[topic].put(json.dumps(msg))
+            sent += 1
+            if progress:
+                progress(sent)
+        if not loop:
+            return sent
+
+
+@dataclass
+class Resimulation:
+    steps: int
+    max_position_deviation_m: float
+    max_heading_deviation_rad: float
+    max_field_deviation_V_per_m: float
+
+    @property
+    def identical(self) -> bool:
+        return (self.max_position_deviation_m == 0.0 and self.max_heading_deviation_rad == 0.0
+                and self.max_field_deviation_V_per_m == 0.0)  # fmt: skip
+
+    def to_dict(self) -> dict:
+        return {
+            "steps": self.steps,
+            "max_position_deviation_um": self.max_position_deviation_m * 1e6,
+            "max_heading_deviation_rad": self.max_heading_deviation_rad,
+            "max_field_deviation_V_per_m": self.max_field_deviation_V_per_m,
+            "identical": self.identical,
+        }
+
+
+def resimulate(path) -> Resimulation:
+    """Drive the recording's own FMU with its recorded commands; compare with its recorded states."""
+    from twin.plant import PlantRunner, scenario_parameters
+    from twin.scenario import Scenario
+
+    rec = read_recording(path)
+    if not rec.scenario:
+        raise ValueError(f"{path}: the recording has no scenario metadata")
+    fmus = [name for name in rec.attachments if name.endswith(".fmu")]
+    if not fmus:
+        raise ValueError(f"{path}: the recording has no FMU attachment; it was recorded without one")
+    scenario = Scenario.from_dict(rec.scenario, source=f"{path} (scenario metadata)")
+    states = {s["step"]: s for s in rec.states()}
+    commands = sorted(rec.commands(), key=lambda c: c["step"])
+    dev_p = dev_th = dev_e = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        fmu_path = Path(tmp) / fmus[0]
+        fmu_path.write_bytes(rec.attachments[fmus[0]])
+        with PlantRunner(fmu_path, instance_name=scenario.name) as plant:
+            plant.initialize(scenario_parameters(scenario))
+            steps = 0
+            for cmd in commands:
+                out = plant.step(np.asarray(cmd["u_V"], dtype=float), scenario.run.dt_s, float(cmd["ac_scale"]))
+                steps += 1
+                recorded = states.get(cmd["step"] + 1)
+                if recorded is None:
+                    continue
+                dev_p = max(dev_p, float(np.max(np.abs(out[0] - recorded["x_m"]))),
+                            float(np.max(np.abs(out[1] - recorded["y_m"]))))  # fmt: skip
+                dev_th = max(dev_th, float(np.max(np.abs(out[2] - recorded["theta_rad"]))))
+                field = np.asarray(recorded["field_V_per_m"]).T
+                dev_e = max(dev_e, float(np.max(np.abs(out[3:5] - field))))
+    return Resimulation(steps, dev_p, dev_th, dev_e)
