@@ -14,6 +14,7 @@ BUILTIN = {
     "zero": "controller_service.base:ZeroController",
     "two-stage": "controller_service.two_stage:TwoStageController",
     "mpc": "controller_service.mpc:MPCController",
+    "independent": "controller_service.independent:IndependentController",
 }
 
 

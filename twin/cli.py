@@ -115,8 +115,8 @@ def cmd_serve(args) -> int:
         changes.setdefault("run", {})["max_steps"] = args.max_steps
     if changes:
         scenario = scenario.with_changes(**changes)
+    # expected controllers run elsewhere: they need not be registered in this process
     names = args.controller or [scenario.controller["name"]]
-    _check_controllers(names)
     fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
     listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
     recorder = None

@@ -1,0 +1,54 @@
+"""Independent (non-ensemble) control: the classical baseline the paper compares against.
+
+Each step, bounded least squares for the voltages whose predicted velocities move every wire
+straight to its target (dead-beat, v_i = (target_i - p_i) / dt, as far as the bounds allow), using
+the observed headings. Without the AC rotation as a resource this can steer at most rows*cols/2
+wires independently (3 on a 2 x 3 array); it is cheap, closed loop and a useful yardstick.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from controller_service.base import Command, Controller, Diagnostics, Observation
+from controller_service.nominal import NominalModel
+
+
+class IndependentController(Controller):
+    name = "independent"
+
+    def reset(self, scenario) -> None:
+        self.model = NominalModel(scenario)
+        self.regularisation = float(scenario.controller.get("r_voltage", 1e-6)) if scenario.controller.get(
+            "name") == self.name else 1e-6  # fmt: skip
+
+    def _velocity_matrix(self, positions: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """A with v = A u: mobility (zeta_par p p^T + zeta_perp (I - p p^T)) B_i(p_i), stacked."""
+        m = self.model
+        gains = m.gains(positions)  # (n, 2, m)
+        rows = []
+        for i in range(m.n_wires):
+            p = np.array([np.cos(theta[i]), np.sin(theta[i])])
+            pp = np.outer(p, p)
+            mob = m.mobility * (m.zeta_par[i] * pp + m.zeta_perp[i] * (np.eye(2) - pp))
+            rows.append(mob @ gains[i])
+        return np.vstack(rows)
+
+    def step(self, observation: Observation) -> Command:
+        t0 = time.perf_counter()
+        m = self.model
+        pos = observation.positions
+        a = self._velocity_matrix(pos, observation.theta_rad)
+        v_des = ((m.targets - pos) / m.dt).ravel()
+        # scale rows to um/s and voltages to u_bound so the problem is well conditioned
+        scale = m.u_bound
+        lam = np.sqrt(self.regularisation) * 1e-6 * scale
+        a_aug = np.vstack([a * scale * 1e6, lam * np.eye(m.n_electrodes)])
+        b_aug = np.concatenate([v_des * 1e6, np.zeros(m.n_electrodes)])
+        res = lsq_linear(a_aug, b_aug, bounds=(-1.0, 1.0), method="bvls")
+        u = np.clip(res.x * scale, -m.u_bound, m.u_bound)
+        cost = float(np.sum((a @ u - v_des) ** 2) * 1e12)
+        return Command(u, 1.0, Diagnostics(time.perf_counter() - t0, cost, "ok" if res.success else res.message))
