@@ -1,0 +1,102 @@
+"""Helpers for tests that start real twin and controller processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from twin.bus import free_port, loopback_endpoint
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "twin.cli", *args]
+
+
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+
+
+def start_twin(scenario: str, *args: str, record: Path | None = None) -> tuple[subprocess.Popen, str]:
+    endpoint = loopback_endpoint(free_port())
+    cmd = cli("serve", scenario, "--listen", endpoint, "--json", *args)
+    cmd += ["--record", str(record)] if record else ["--no-record"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    return proc, endpoint
+
+
+def start_controller(name: str, endpoint: str) -> subprocess.Popen:
+    return subprocess.Popen(cli("controller", "--controller", name, "--connect", endpoint),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+
+
+def client_session(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
+class StateWatcher:
+    """Subscribes to a twin's states; remembers (step, arrival time)."""
+
+    def __init__(self, session: zenoh.Session, twin: str = "twin0") -> None:
+        self.seen: list[tuple[int, float]] = []
+        self.events: list[dict] = []
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._subs = [
+            session.declare_subscriber(f"nanowire/{twin}/state", self._on_state),
+            session.declare_subscriber(f"nanowire/{twin}/events", self._on_event),
+        ]
+
+    def _on_state(self, sample) -> None:
+        self.seen.append((json.loads(bytes(sample.payload))["step"], time.monotonic()))
+
+    def _on_event(self, sample) -> None:
+        self.events.append(json.loads(bytes(sample.payload)))
+
+    @property
+    def last_step(self) -> int:
+        return self.seen[-1][0] if self.seen else -1
+
+    def wait_step(self, step: int, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self.last_step < step:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"twin did not reach step {step} (last {self.last_step})")
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[str, str]:
+    try:
+        return proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"process did not end in {timeout_s} s; stderr:\n{err}") from None
+
+
+def summary_of(stdout: str) -> dict:
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def stop_all(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

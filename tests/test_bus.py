@@ -1,0 +1,231 @@
+"""Co-simulation over Zenoh: real twin and controller processes on loopback, real MCAP files."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from busutil import (
+    StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all, summary_of, ENV,
+)  # fmt: skip
+from twin.recording import read_recording
+from twin.scenario import load_scenario
+
+
+def write_scenario(tmp_path: Path, base: str, **changes) -> Path:
+    """A scenario file derived from a bundled one (TOML written from its dict)."""
+    d = load_scenario(base).with_changes(**changes).to_dict()
+    path = tmp_path / f"{d['name']}.toml"
+    path.write_text(_toml(d))
+    return path
+
+
+def _toml(d: dict) -> str:
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = [f"{k} = {value(v)}" for k, v in d.items() if not isinstance(v, (dict, list))]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {value(vv)}" for kk, vv in v.items()]
+    for w in d["wires"]:
+        lines.append("[[wires]]")
+        lines += [f"{kk} = {value(vv)}" for kk, vv in w.items()]
+    return "\n".join(lines) + "\n"
+
+
+def test_run_across_processes_records_one_state_per_step(tmp_path):
+    rec = tmp_path / "run.mcap"
+    proc = subprocess.run(cli("run", "one-wire", "--controller", "independent", "--record", str(rec), "--json"),
+                          capture_output=True, text=True, timeout=120, env=ENV)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    summary = summary_of(proc.stdout)
+    assert summary["success"] is True and summary["max_final_error_um"] <= 5.0
+    r = read_recording(rec)
+    assert r.complete
+    steps = [s["step"] for s in r.states()]
+    assert steps == list(range(summary["steps"] + 1)), "exactly one state per step"
+    cmds = r.commands()
+    assert [c["step"] for c in cmds] == list(range(summary["steps"])), "one accepted command per applied step"
+    assert {c["controller"] for c in cmds} == {"independent"}
+    assert r.summary["success"] is True
+    assert any(name.endswith(".fmu") for name in r.attachments)
+    assert r.scenario["name"] == "one-wire"
+
+
+def test_sigkill_of_active_controller_gives_safe_voltages_and_failover(tmp_path):
+    rec = tmp_path / "failover.mcap"
+    twin, ep = start_twin("one-wire", "--controller", "zero", "--controller", "independent", "--failover",
+                          "--max-steps", "200000", "--command-timeout", "2", record=rec)  # fmt: skip
+    zero = start_controller("zero", ep)
+    standby = start_controller("independent", ep)
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            watcher.wait_step(50)
+            zero.send_signal(signal.SIGKILL)
+            out, err = finish(twin, timeout_s=90)
+            watcher.close()
+        assert twin.returncode == 0, err
+        summary = summary_of(out)
+        assert summary["success"] is True, summary
+    finally:
+        stop_all(twin, zero, standby)
+    r = read_recording(rec)
+    kinds = [e["kind"] for e in r.events()]
+    assert "controller_lost" in kinds and "failover" in kinds, kinds
+    lost = next(e for e in r.events() if e["kind"] == "controller_lost")
+    assert lost["detail"]["controller"] == "zero"
+    failover = next(e for e in r.events() if e["kind"] == "failover")
+    assert failover["detail"]["active"] == "independent"
+    cmds = r.commands()
+    k = lost["step"]
+    by_step = {c["step"]: c for c in cmds}
+    assert by_step[k]["controller"] == "safe" and by_step[k]["u_V"] == [0.0] * 6, "safe voltages at once"
+    assert all(c["controller"] == "zero" for c in cmds if c["step"] < k)
+    assert all(c["controller"] == "independent" for c in cmds if c["step"] > k)
+    assert [s["step"] for s in r.states()] == list(range(summary["steps"] + 1))
+
+
+def test_switch_refused_for_a_controller_that_is_not_alive_and_status_lists_live_ones(tmp_path):
+    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "200000")
+    ctrl = start_controller("zero", ep)
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            watcher.wait_step(5)
+            watcher.close()
+        res = subprocess.run(cli("switch", "mpc", "--connect", ep), capture_output=True, text=True, env=ENV, timeout=30)
+        assert res.returncode == 1 and "'mpc' is not alive" in res.stderr and "alive: zero" in res.stderr
+        res = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True, env=ENV,
+                             timeout=30)  # fmt: skip
+        status = json.loads(res.stdout)
+        assert status["active"] == "zero" and status["alive"] == ["zero"] and status["running"] is True
+    finally:
+        stop_all(twin, ctrl)
+
+
+def test_plain_zenoh_client_reads_states_and_drives_the_twin(tmp_path):
+    """Only zenoh and json: a program outside this project joins through the documented keys."""
+    import zenoh
+
+    rec = tmp_path / "plain.mcap"
+    twin, ep = start_twin("one-wire", "--controller", "plain", "--max-steps", "30", record=rec)
+    try:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps([ep]))
+        with zenoh.open(conf) as session:
+            scenario = None
+            deadline = time.monotonic() + 30
+            while scenario is None and time.monotonic() < deadline:
+                for reply in session.get("nanowire/twin0/scenario", timeout=2):
+                    if reply.ok is not None:
+                        scenario = json.loads(reply.ok.payload.to_string())
+            assert scenario["name"] == "one-wire"
+            n_el = scenario["device"]["rows"] * scenario["device"]["cols"]
+            states = []
+            pub = session.declare_publisher("nanowire/twin0/command")
+
+            def on_state(sample):
+                st = json.loads(sample.payload.to_string())
+                states.append(st)
+                pub.put(json.dumps({"controller": "plain", "step": st["step"], "u_V": [150.0] + [0.0] * (n_el - 1),
+                                    "ac_scale": 1.0}))  # fmt: skip
+
+            sub = session.declare_subscriber("nanowire/twin0/state", on_state)
+            token = session.liveliness().declare_token("nanowire/twin0/alive/controller/plain")
+            out, err = finish(twin, timeout_s=60)
+            token.undeclare()
+            sub.undeclare()
+        assert twin.returncode == 0, err
+        assert summary_of(out)["steps"] == 30
+        assert [s["step"] for s in states][:31] == list(range(31))
+        assert states[-1]["x_m"] != states[0]["x_m"], "150 V on electrode 1 moves the wire"
+        assert len(states[0]["field_V_per_m"]) == len(states[0]["x_m"]) == 1
+    finally:
+        stop_all(twin)
+    assert {c["controller"] for c in read_recording(rec).commands()} == {"plain"}
+
+
+def test_sigkill_of_twin_then_recover_keeps_every_flushed_step(tmp_path):
+    rec = tmp_path / "crash.mcap"
+    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "10000000", record=rec)
+    ctrl = start_controller("zero", ep)
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            watcher.wait_step(100)
+            time.sleep(2.5)
+            t_kill = time.monotonic()
+            twin.send_signal(signal.SIGKILL)
+            twin.wait()
+            watcher.close()
+    finally:
+        stop_all(twin, ctrl)
+    part = rec.with_name(rec.name + ".part")
+    assert part.exists() and not rec.exists()
+    flushed_before = max(step for step, t in watcher.seen if t <= t_kill - 1.1)
+    info = subprocess.run(cli("info", str(part), "--json"), capture_output=True, text=True, env=ENV, timeout=60)
+    assert info.returncode == 0, info.stderr
+    assert json.loads(info.stdout)["complete"] is False
+    res = subprocess.run(cli("recover", str(part)), capture_output=True, text=True, env=ENV, timeout=120)
+    assert res.returncode == 0, res.stderr
+    r = read_recording(rec)
+    assert r.complete
+    steps = [s["step"] for s in r.states()]
+    assert steps == list(range(len(steps))), "recovered states are consecutive from step 0"
+    assert steps[-1] >= flushed_before, f"lost more than the last second: {steps[-1]} < {flushed_before}"
+
+
+def test_resimulate_noise_on_run_reports_zero_deviation(tmp_path):
+    scenario = write_scenario(tmp_path, "one-wire", run={"noise": True, "seed": 7}, name="one-wire-noisy")
+    rec = tmp_path / "noisy.mcap"
+    proc = subprocess.run(cli("run", str(scenario), "--controller", "independent", "--record", str(rec), "--json"),
+                          capture_output=True, text=True, timeout=120, env=ENV)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    res = subprocess.run(cli("replay", str(rec), "--resimulate", "--json"), capture_output=True, text=True,
+                         env=ENV, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    d = json.loads(res.stdout)
+    assert d["steps"] == summary_of(proc.stdout)["steps"] > 0
+    assert d["identical"] is True and d["max_position_deviation_um"] == 0.0, d
+    assert read_recording(rec).scenario["run"]["noise"] is True
+
+
+def test_replay_publishes_recorded_states_with_their_timing(tmp_path):
+    rec = tmp_path / "short.mcap"
+    proc = subprocess.run(cli("run", "one-wire", "--controller", "zero", "--max-steps", "40", "--record", str(rec),
+                              "--json"), capture_output=True, text=True, timeout=120, env=ENV)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    from twin.bus import free_port, loopback_endpoint
+
+    ep = loopback_endpoint(free_port())
+    player = subprocess.Popen(cli("replay", str(rec), "--listen", ep, "--topics", "state", "--rate", "0.5",
+                                  "--wait", "1.5"), stdout=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            out, _ = finish(player, timeout_s=60)
+            watcher.close()
+    finally:
+        stop_all(player)
+    assert "replayed 41 messages" in out
+    assert [s for s, _ in watcher.seen] == list(range(41))
+    recorded = read_recording(rec).messages["nanowire/twin0/state"]
+    span_rec = (recorded[-1][0] - recorded[0][0]) / 1e9
+    span_replay = watcher.seen[-1][1] - watcher.seen[0][1]
+    assert span_replay == pytest.approx(span_rec / 0.5, abs=0.05 + 0.2 * span_rec / 0.5)
