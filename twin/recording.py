@@ -432,7 +432,17 @@ class Recorder:
                 data = _dumps(message)
             except ValueError as e:
                 raise ValueError(f"message on {topic} is not valid JSON: {e}") from None
-        payload = data.encode("utf-8")
+        self.write_raw(topic, data.encode("utf-8"), log_time_ns, publish_time_ns)
+
+    def write_raw(
+        self,
+        topic: str,
+        payload: bytes,
+        log_time_ns: int | None = None,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Record an already encoded JSON message as it is (the caller vouches that it is JSON):
+        the twin records what it published or received without encoding it twice."""
         if log_time_ns is None:
             log_time_ns = time.time_ns()
         if publish_time_ns is None:

@@ -28,6 +28,7 @@ log = logging.getLogger("twin.service")
 
 SAFE = "safe"  # controller name recorded for the twin's own safe-voltage commands
 COLLISION_DISTANCE_M = 10e-6
+LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
 
 
 class TwinStartError(RuntimeError):
@@ -66,7 +67,12 @@ class TwinService:
         self.failover = failover
         self.recorder = recorder
         self.fmu_path = fmu_path
-        self.timeout_s = command_timeout_s if command_timeout_s is not None else scenario.run.command_timeout_s
+        if command_timeout_s is None:
+            # Lockstep waits for its controller (a slow solve is no fault); realtime holds a deadline.
+            command_timeout_s = (
+                scenario.run.command_timeout_s if scenario.run.mode == "realtime" else LOCKSTEP_TIMEOUT_S
+            )
+        self.timeout_s = command_timeout_s
         self.start_timeout_s = start_timeout_s
         self.on_state = on_state
         self.mode = scenario.run.mode
@@ -84,20 +90,20 @@ class TwinService:
 
     # ---- bus plumbing ----
 
-    def _put(self, key: str, message: dict, record: bool = True, topic: str | None = None) -> None:
+    def _put(self, key: str, message: dict, record: bool = True) -> None:
         payload = json.dumps(message, allow_nan=False).encode()
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(key)
         pub.put(payload)
         if record and self.recorder is not None:
-            self.recorder.write(topic or key, message)
+            self.recorder.write_raw(key, payload)
         if key == self.keys.state:
             self._last_state = payload
 
-    def _record(self, topic: str, message: dict) -> None:
+    def _record(self, topic: str, message: dict, t_ns: int | None = None) -> None:
         if self.recorder is not None:
-            self.recorder.write(topic, message)
+            self.recorder.write(topic, message, t_ns)
 
     def event(self, kind: str, **detail) -> None:
         self._put(self.keys.events, {"kind": kind, "step": self.step, "t_s": self._t_s, "detail": detail})
@@ -112,14 +118,25 @@ class TwinService:
         self.inbox.put(("command", bytes(sample.payload), time.monotonic()))
 
     def _on_diagnostics(self, sample) -> None:
+        # Only queue it: the run thread records it between steps, so this Zenoh thread does not
+        # compete for the interpreter while a command is being applied.
+        self.inbox.put(("diagnostics", (str(sample.key_expr), bytes(sample.payload)), time.time_ns()))
+
+    def _handle_diagnostics(self, key: str, raw: bytes, t_ns: int) -> None:
         try:
-            d = json.loads(bytes(sample.payload))
-            if isinstance(d, dict):
-                self._record(str(sample.key_expr), d)
-                if d.get("controller") == self.arb.active and isinstance(d.get("solve_time_s"), (int, float)):
-                    self._solve_times.append(float(d["solve_time_s"]))
+            d = json.loads(raw)
         except (ValueError, UnicodeDecodeError):
-            self._record(str(sample.key_expr), {"malformed": bytes(sample.payload).decode("utf-8", "replace")})
+            d = None
+        if not isinstance(d, dict):
+            self._record(key, {"malformed": raw.decode("utf-8", "replace")}, t_ns)
+            return
+        if self.recorder is not None:
+            try:
+                self.recorder.write_raw(key, json.dumps(d, allow_nan=False).encode(), t_ns)
+            except ValueError:
+                self._record(key, {"malformed": raw.decode("utf-8", "replace")}, t_ns)
+        if d.get("controller") == self.arb.active and isinstance(d.get("solve_time_s"), (int, float)):
+            self._solve_times.append(float(d["solve_time_s"]))
 
     def _on_liveliness(self, sample) -> None:
         import zenoh
@@ -274,6 +291,20 @@ class TwinService:
         self._check_collisions(outputs)
         return outputs
 
+    def _on_lockstep_timeout(self, plant):
+        """No command within the timeout: one step of safe voltages at once. A controller that is
+        still alive stays active (it may only be slow) unless failover can hand over to another."""
+        name = self.arb.active
+        self.event("timeout", controller=name, timeout_s=self.timeout_s)
+        with self.arb.lock:
+            alive = name in self.arb.alive
+            others = bool(self.arb.alive - {name})
+        if not alive or (self.failover and others):
+            return self._lose_active(plant, f"no command within {self.timeout_s:g} s")
+        outputs = self._apply(plant, np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
+        self.event("safe", controller=name, voltages="zero")
+        return outputs
+
     def _lose_active(self, plant, why: str):
         """Safe voltages at once; then fail over or wait for a selection."""
         with self.arb.lock:
@@ -326,6 +357,9 @@ class TwinService:
                 kind, item, t_recv = "tick", None, time.monotonic()
             if kind == "stop":
                 break
+            if kind == "diagnostics":
+                self._handle_diagnostics(item[0], item[1], t_recv)
+                continue
             if kind == "tick":
                 if realtime:
                     fresh = latest is not None and time.monotonic() - latest[2] <= self.timeout_s
@@ -340,8 +374,7 @@ class TwinService:
                         outputs = self._apply(plant, np.zeros(m), 1.0, SAFE)
                     next_tick += sc.run.dt_s
                 elif self.arb.active is not None:
-                    self.event("timeout", controller=self.arb.active, timeout_s=self.timeout_s)
-                    outputs = self._lose_active(plant, f"no command within {self.timeout_s:g} s")
+                    outputs = self._on_lockstep_timeout(plant)
                     waited_since = time.monotonic()
                 else:
                     waited_since = time.monotonic()
