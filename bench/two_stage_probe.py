@@ -1,0 +1,158 @@
+"""Run the two-stage controller against the plant FMU in process and print how it did.
+
+    python bench/two_stage_probe.py paper-two-stage-3-k2500 [more scenarios] [--set key=value ...]
+        [--full]
+
+For each scenario: steps run, whether all wires arrived, the final error of every wire (um), the
+largest deviation of the plant from the stage-1 trajectory, and the stage-2 time per step
+(median / p95 / max, ms). The run stops at the first step at which every wire is within the
+scenario's tolerance, or at max_steps. ``--full`` runs on to max_steps regardless and also prints
+the error at the end of the plan (step k). ``--set`` overrides [controller] settings (value parsed
+as TOML: numbers, true/false, "strings").
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controller_service.base import Observation  # noqa: E402
+from controller_service.two_stage import TwoStageController  # noqa: E402
+from twin.plant import open_plant  # noqa: E402
+from twin.scenario import load_scenario  # noqa: E402
+
+UM = 1e-6
+
+
+@dataclass
+class ProbeResult:
+    name: str
+    steps: int
+    first_arrival: int | None  # first step with every wire within tolerance
+    final_error_um: np.ndarray
+    plan_end_error_um: np.ndarray | None
+    max_deviation_um: float
+    solve_times_s: np.ndarray
+    plan_time_s: float
+    statuses: dict
+
+    def lines(self) -> list[str]:
+        t = self.solve_times_s * 1e3
+        err = ", ".join(f"{e:.2f}" for e in self.final_error_um)
+        arrived = "no" if self.first_arrival is None else f"at step {self.first_arrival}"
+        out = [
+            f"{self.name}: steps {self.steps}, all within tolerance {arrived}, "
+            f"max final error {self.final_error_um.max():.2f} um",
+            f"  final error per wire (um): {err}",
+        ]
+        if self.plan_end_error_um is not None:
+            e = ", ".join(f"{x:.2f}" for x in self.plan_end_error_um)
+            worst = self.plan_end_error_um.max()
+            out.append(f"  error at the end of the plan (um): {e}  (max {worst:.2f})")
+        out.append(f"  max deviation from the stage-1 trajectory: {self.max_deviation_um:.2f} um")
+        out.append(f"  stage-1 plan: {self.plan_time_s * 1e3:.0f} ms")
+        if t.size:
+            out.append(
+                f"  stage-2 time per step: median {np.median(t):.3f} ms, "
+                f"p95 {np.percentile(t, 95):.3f} ms, max {t.max():.3f} ms ({t.size} steps)"
+            )
+        out.append("  statuses: " + ", ".join(f"{k} {v}" for k, v in sorted(self.statuses.items())))
+        return out
+
+
+def observation(step: int, t: float, out: np.ndarray) -> Observation:
+    return Observation(step, t, out[0].copy(), out[1].copy(), out[2].copy())
+
+
+def run(scenario, full: bool = False, controller: TwoStageController | None = None) -> ProbeResult:
+    """Co-simulate scenario with the two-stage controller; see the module docstring."""
+    ctrl = controller or TwoStageController()
+    ctrl.reset(scenario)
+    plan_time = ctrl.plan.solve_time_s
+    dt = scenario.run.dt_s
+    targets = scenario.targets_m()
+    tol = scenario.tolerance_m
+    times, statuses = [], {}
+    plan_end = None
+    max_dev = 0.0
+    first_arrival = None
+    with open_plant(scenario) as plant:
+        out = plant.outputs.copy()
+        steps = 0
+        for step in range(scenario.run.max_steps):
+            err = np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1])
+            if np.all(err <= tol):
+                if first_arrival is None:
+                    first_arrival = step
+                if not full:
+                    break
+            cmd = ctrl.step(observation(step, step * dt, out))
+            d = cmd.diagnostics
+            statuses[d.status] = statuses.get(d.status, 0) + 1
+            if d.extra.get("stage") == "track":
+                times.append(d.solve_time_s)
+            plan = ctrl.plan
+            j = step - plan.start
+            if 0 <= j <= plan.steps:
+                dev = np.hypot(out[0] - plan.trajectory[j][:, 0], out[1] - plan.trajectory[j][:, 1])
+                max_dev = max(max_dev, float(dev.max()))
+            if step == plan.start + plan.steps:
+                plan_end = err.copy()
+            out = plant.step(cmd.u_V, dt, cmd.ac_scale).copy()
+            steps = step + 1
+        err = np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1])
+        if first_arrival is None and np.all(err <= tol):
+            first_arrival = steps
+        if plan_end is None and steps == ctrl.plan.start + ctrl.plan.steps:
+            plan_end = err.copy()
+    return ProbeResult(
+        scenario.name,
+        steps,
+        first_arrival,
+        err / UM,
+        None if plan_end is None else plan_end / UM,
+        max_dev / UM,
+        np.asarray(times),
+        plan_time,
+        statuses,
+    )
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenarios", nargs="+", help="bundled scenario names or TOML files")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a [controller] setting")  # fmt: skip
+    ap.add_argument("--full", action="store_true", help="run to max_steps even after arrival")
+    args = ap.parse_args(argv)
+    changes = _parse_set(args.set)
+    for name in args.scenarios:
+        s = load_scenario(name)
+        if changes:
+            s = s.with_changes(controller=changes)
+        t0 = time.perf_counter()
+        result = run(s, full=args.full)
+        for line in result.lines():
+            print(line)
+        print(f"  wall time {time.perf_counter() - t0:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

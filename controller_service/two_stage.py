@@ -1,0 +1,499 @@
+"""Two-stage open-loop ensemble control (paper Section III-B, Eqs. 6-9; PHYSICS.md section 5).
+
+Stage 1 (planning, once per run). With the field held along every wire and the headings turning
+by the AC rotation alone, th_i(j) = th_i(0) + eps_i omega_ac (j + phase) dt, the wires move by
+p_i(j+1) = p_i(j) + B^_i(j) E0(j), B^_i(j) = (eps/mu) zeta_par,i [cos th_i(j), sin th_i(j)] dt, and
+one scalar field magnitude E0(j) per step drives all of them. Stacking k steps gives the k-step
+controllability matrix C_k = [B^(0) ... B^(k-1)] (2n x k); the plan is the Moore-Penrose solution
+E0 = C_k^+ (p_target - p_0), and the desired trajectory p_f(j) is the accumulated B^(j) E0(j). The
+eps/mu mobility factor is part of B^, so E0 is a field in V/m. B^ comes from ``physics.velocity``
+with a unit field along the heading, the heading rates from ``physics.ac_rotation_rate``.
+
+Stage 2 (tracking, every step j < k). Electrode voltages u, |u| <= u_bound, whose field at each
+wire points exactly along its predicted heading h_i(j) and has the wanted magnitude e_i(j) along
+it. One small QP per step (CasADi ``conic``, qpOASES by default), its structure built once::
+
+    min_u   sum_i w_i (h_i . B_i u - e_i)^2 + r |u|^2
+    s.t.    h_i^perp . B_i u = 0           i = 1..n   (direction conditions, linear in u)
+            -u_bound <= u <= u_bound
+
+B_i is ``physics.field_gain`` at the wire's position (a CasADi Function built once, evaluated
+numerically). The direction conditions are equality constraints rather than penalties: a field
+along the wire gives no DC alignment torque and no sideways motion, which is what stage 1 assumes.
+The magnitudes are a least-squares fit: after the n directions rows*cols - n voltage directions
+are left (3 for 3 wires on the 2 x 3 array, enough to meet three magnitudes while the bounds allow;
+2 for 4 wires, a compromise every step). w_i = zeta_par,i^2 (normalised) makes the objective the
+squared displacement error of the step, as Eq. 9 measures the distance to p_f. r is a tiny
+regulariser, relative to the data, for strict convexity when fewer conditions than voltages are
+given. The QP is scaled (u / u_bound, field / 1e5 V/m). u = 0 satisfies directions and bounds, so
+the QP is always feasible; if the solver still fails the command is all zeros and says so.
+
+Wanted magnitude. As in Eq. 9, stage 2 follows p_f with the model's own positions: the controller
+integrates its nominal model p(j+1) = p(j) + v(th(j), B(p(j)) u(j)) dt (``physics.velocity``) with
+the voltages it applies and asks for the field that puts the model's wire on p_f(j+1):
+e_i = E0(j) + g B^_i(j).(p_f,i(j) - p_i(j)) / |B^_i(j)|^2, the planned field plus the model's lag
+along the heading (g = ``tracking_gain``; while the model is on p_f this is E0(j) for any g).
+What stage 2 could not deliver in one step (a bound, or too few voltages) is asked for again in
+the following steps, along the heading the wire then has.
+
+Positions for B_i (setting ``positions``):
+
+- ``"predicted"`` (default, the paper's law): the model's predicted positions. Measurements are
+  not used once the plan is made: the law is open loop, and model errors (zeta, field model,
+  time discretisation) end up in the final error.
+- ``"observed"``: B_i and the lag use the measured positions (position feedback around the same
+  plan). Headings are always the predicted ones: a field along the predicted heading makes the DC
+  alignment torque pull a lagging or leading wire back towards it.
+
+Voltage-weighted plan (setting ``voltage_weighting`` a, default 0 = the paper). The least-norm E0
+ignores that the same field costs very different voltages at different steps (three directions and
+magnitudes at three points are cheap for some heading combinations and nearly singular for others).
+With a > 0 stage 1 instead minimises sum_j (s_j E0(j))^2 subject to the same C_k E0 = dp, with
+s_j = (volts per unit common field at step j)^a, the voltages being those the stage-2 QP (bounds
+left out) would use at the previous plan's positions and headings: E0 = S^-1 (C_k S^-1)^+ dp, still
+a pseudoinverse solution of the same equations. One pass from the paper's plan is the default;
+further passes (``plan_iterations``) chase a trajectory that moves with the weights and did worse
+on the paper scenarios, and so did a = 1 (least squared voltage) against a = 0.6 to 0.9.
+
+Limits. With n wires the direction conditions leave rows*cols - n voltage directions. Up to
+rows*cols / 2 wires every wanted magnitude can be met while the bounds allow; beyond that stage 2
+makes only part of the common field at some wires (on the 2 x 3 array with four wires the median
+share is well below one for most of them), the model leaves p_f for good, and the open-loop law
+does not reach the targets however large the voltage bound.
+
+Swapped in mid-run: when the first observation after ``reset`` is not step 0 or its poses differ
+from the scenario's start, stage 1 is planned again from the observed poses for the steps left of k
+(k - step); the same happens when observations skip steps. A repeated step gets the same command
+again. After the plan's last step the controller holds all electrodes at zero.
+
+Settings ([controller] of the scenario, all optional; a scenario for another controller gives
+the defaults):
+
+==================  =========  =================================================================
+key                 default    meaning
+==================  =========  =================================================================
+k                   max_steps  steps of the plan (the paper asks k >= 4 n)
+positions           predicted  "predicted" or "observed", see above
+tracking_gain       1.0        0..1: share of the model's lag corrected per step (0: the plan's
+                               E0(j) as it is)
+heading_phase       0.0        0..1: where in the step the planned heading is taken (0: at its
+                               start, the paper's Eq. 7; 0.5: mid-step)
+voltage_weighting   0.0        0..1: exponent a of the voltage-weighted plan (0: the paper's)
+plan_iterations     1          1..20: re-evaluations of the voltage weights (a > 0 only)
+regularization      1e-12      r relative to the mean diagonal of the QP's Hessian
+qp_solver           qpoases    CasADi conic plugin: qpoases, or osqp (run at 1e-12 tolerances);
+                               a plugin that cannot solve it makes every step "qp-failed"
+==================  =========  =================================================================
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from controller_service.base import Command, Controller, Diagnostics, Observation
+from plant_fmu import physics
+
+__all__ = [
+    "Plan", "Settings", "StageModel", "TwoStageController", "plan_stage1", "stage2_rows",
+    "unit_field_voltages",
+]  # fmt: skip
+
+FIELD_SCALE = 1e5  # V/m: the field unit of the stage-2 QP
+POSE_TOLERANCE_M = 1e-9  # a first observation this close to the start is the start
+ANGLE_TOLERANCE_RAD = 1e-9
+SATURATION_MARGIN = 1e-9  # relative: a voltage this close to the bound counts as saturated
+POSITION_MODES = ("predicted", "observed")
+
+# QP solvers by (wires, electrodes, plugin). The numbers are passed per call, so one solver serves
+# every run of the same structure (and qpOASES prints its banner once per process, not per run).
+_QP_CACHE: dict[tuple[int, int, str], ca.Function] = {}
+
+
+def _qp_solver(n: int, m: int, plugin: str) -> ca.Function:
+    key = (n, m, plugin)
+    if key not in _QP_CACHE:
+        opts: dict = {"error_on_fail": False}
+        if plugin == "qpoases":
+            opts.update(printLevel="none", sparse=False)
+        elif plugin == "osqp":
+            opts["osqp"] = {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12, "polish": True}
+        _QP_CACHE[key] = ca.conic(
+            "two_stage_qp",
+            plugin,
+            {"h": ca.Sparsity.dense(m, m), "a": ca.Sparsity.dense(n, m)},
+            opts,
+        )
+    return _QP_CACHE[key]
+
+
+# --------------------------------------------------------------------------------------------
+# Settings
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Settings:
+    k: int
+    positions: str = "predicted"
+    tracking_gain: float = 1.0
+    heading_phase: float = 0.0
+    voltage_weighting: float = 0.0
+    plan_iterations: int = 1
+    regularization: float = 1e-12
+    qp_solver: str = "qpoases"
+
+    @classmethod
+    def from_scenario(cls, scenario) -> "Settings":
+        """The settings of scenario.controller; a bad value raises ValueError naming its key.
+
+        A scenario written for another controller (swapped to this one) gives the defaults: its
+        [controller] keys are that controller's.
+        """
+        c = dict(scenario.controller)
+        if c.get("name") != TwoStageController.name:
+            c = {}
+        known = ("k", "positions", "tracking_gain", "heading_phase", "voltage_weighting",
+                 "plan_iterations", "regularization", "qp_solver")  # fmt: skip
+        for key in c:
+            if key != "name" and key not in known:
+                raise ValueError(
+                    f"controller.{key}: not a setting of the two-stage controller; "
+                    f"known: {', '.join(known)}"
+                )
+
+        def number(key: str, default: float, lo: float, hi: float) -> float:
+            v = c.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+                raise ValueError(f"controller.{key}: must be a number in {lo:g}..{hi:g}, got {v!r}")
+            return float(v)
+
+        def integer(key: str, default: int, lo: int, hi: float) -> int:
+            v = c.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"controller.{key}: must be an integer in {lo}..{hi:g}, got {v!r}")
+            return v
+
+        positions = c.get("positions", "predicted")
+        if positions not in POSITION_MODES:
+            raise ValueError(
+                f"controller.positions: must be one of {', '.join(POSITION_MODES)}, "
+                f"got {positions!r}"
+            )
+        solver = c.get("qp_solver", "qpoases")
+        if not isinstance(solver, str) or not ca.has_conic(solver):
+            raise ValueError(
+                f"controller.qp_solver: {solver!r} is not an available CasADi conic plugin"
+            )
+        return cls(
+            k=integer("k", scenario.run.max_steps, 1, float("inf")),
+            positions=positions,
+            tracking_gain=number("tracking_gain", 1.0, 0.0, 1.0),
+            heading_phase=number("heading_phase", 0.0, 0.0, 1.0),
+            voltage_weighting=number("voltage_weighting", 0.0, 0.0, 1.0),
+            plan_iterations=integer("plan_iterations", 1, 1, 20),
+            regularization=number("regularization", 1e-12, 0.0, 1.0),
+            qp_solver=solver,
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# The controller's model, from plant_fmu.physics with the nominal parameters
+# --------------------------------------------------------------------------------------------
+
+
+class StageModel:
+    """What both stages predict with: the physics and the scenario's nominal parameters.
+
+    ``gain`` / ``gains_at`` give B_i = ``physics.field_gain`` at the wires, ``velocity`` the
+    electrophoretic velocity (``physics.velocity``), ``rates`` the AC rotation rate of every wire
+    (``physics.ac_rotation_rate``, s_ac = 1), ``step_columns`` the stage-1 columns B^_i(j).
+    """
+
+    def __init__(self, scenario) -> None:
+        p = scenario.plant_parameters(nominal=True)
+        d = scenario.device
+        self.n = scenario.n_wires
+        self.m = d.rows * d.cols
+        self.dt = float(scenario.run.dt_s)
+        self.u_bound = float(d.u_bound_V)
+        self.zeta_par = np.asarray(p["zeta_par"], dtype=float)
+
+        x, y = ca.SX.sym("x"), ca.SX.sym("y")
+        gain = physics.field_gain(
+            x, y, d.rows, d.cols, p["pitch"], p["electrode_radius"], p["height"]
+        )
+        self._gain_point = ca.Function("field_gain", [x, y], [gain])
+        self._gain = self._gain_point.map(self.n)
+
+        th, ex, ey = (ca.SX.sym(name, self.n) for name in ("theta", "ex", "ey"))
+        eps_fluid = physics.permittivity(p["relative_permittivity"])
+        vx, vy = physics.velocity(
+            th, ex, ey, ca.DM(p["zeta_par"]), ca.DM(p["zeta_perp"]), eps_fluid, p["viscosity"]
+        )
+        self._velocity = ca.Function("velocity", [th, ex, ey], [ca.horzcat(vx, vy)])
+        self.rates = physics.as_array(
+            physics.ac_rotation_rate(ca.DM(p["epsilon"]), p["omega_ac"], 1.0)
+        )
+
+    def gain(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """B_i(x_i, y_i) of every wire: (n, 2, m), V/m per V."""
+        g = np.asarray(self._gain(x, y))  # 2 x (n m), one block per wire
+        return g.reshape(2, self.n, self.m).transpose(1, 0, 2)
+
+    def gains_at(self, positions: np.ndarray) -> np.ndarray:
+        """B at many positions (..., 2) at once: (..., 2, m)."""
+        pos = np.asarray(positions, dtype=float)
+        flat = pos.reshape(-1, 2)
+        g = np.asarray(self._gain_point.map(flat.shape[0])(flat[:, 0], flat[:, 1]))
+        g = g.reshape(2, flat.shape[0], self.m).transpose(1, 0, 2)
+        return g.reshape(*pos.shape[:-1], 2, self.m)
+
+    def velocity(self, theta: np.ndarray, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+        """Velocities (n, 2), m/s, of wires with headings theta in fields (ex, ey)."""
+        return np.asarray(self._velocity(theta, ex, ey))
+
+    def headings(self, theta0: np.ndarray, steps: int, phase: float = 0.0) -> np.ndarray:
+        """Predicted headings (steps, n): th_i(j) = th_i(0) + rate_i (j + phase) dt."""
+        j = np.arange(steps, dtype=float)[:, None] + phase
+        return np.asarray(theta0, dtype=float)[None, :] + self.rates[None, :] * j * self.dt
+
+    def step_columns(self, headings: np.ndarray) -> np.ndarray:
+        """B^_i(j): displacement per V/m of field along the heading in one step, (K, n, 2), m."""
+        steps = headings.shape[0]
+        th = headings.T  # (n, K)
+        v = np.asarray(self._velocity.map(steps)(th, np.cos(th), np.sin(th)))  # (n, 2K)
+        return v.reshape(self.n, steps, 2).transpose(1, 0, 2) * self.dt
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 1
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Plan:
+    """The stage-1 plan: from step ``start``, ``steps`` steps (K)."""
+
+    start: int
+    steps: int
+    headings: np.ndarray  # (K, n) rad: th_i(j)
+    columns: np.ndarray  # (K, n, 2) m per V/m: B^_i(j)
+    e0: np.ndarray  # (K,) V/m: E0(j)
+    trajectory: np.ndarray  # (K + 1, n, 2) m: p_f(0..K)
+    solve_time_s: float = 0.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """C_k (2n x K), rows x_1, y_1, x_2, y_2, ..."""
+        return self.columns.reshape(self.steps, -1).T
+
+
+def plan_stage1(model: StageModel, p0: np.ndarray, theta0: np.ndarray, targets: np.ndarray,
+                steps: int, start: int = 0, phase: float = 0.0,
+                step_cost: np.ndarray | None = None) -> Plan:  # fmt: skip
+    """Solve C_k E0 = p_target - p_0 with the Moore-Penrose pseudoinverse (paper Eqs. 7-8).
+
+    Without ``step_cost`` this is the paper's E0 = C_k^+ dp, least sum_j E0(j)^2. With step_cost
+    s (K,) > 0 it is the solution of least sum_j (s_j E0(j))^2: E0 = S^-1 (C_k S^-1)^+ dp.
+    """
+    p0 = np.asarray(p0, dtype=float)
+    headings = model.headings(theta0, steps, phase)
+    cols = model.step_columns(headings)
+    c_k = cols.reshape(steps, -1).T
+    dp = (np.asarray(targets, dtype=float) - p0).ravel()
+    if step_cost is None:
+        e0 = np.linalg.pinv(c_k) @ dp
+    else:
+        e0 = (np.linalg.pinv(c_k / step_cost[None, :]) @ dp) / step_cost
+    traj = np.empty((steps + 1, model.n, 2))
+    traj[0] = p0
+    traj[1:] = p0 + np.cumsum(cols * e0[:, None, None], axis=0)
+    return Plan(start, steps, headings, cols, e0, traj)
+
+
+def stage2_rows(gain: np.ndarray, headings: np.ndarray, u_bound: float):
+    """Field along and across each heading per scaled voltage (u / u_bound), in FIELD_SCALE.
+
+    gain (..., n, 2, m) V/m per V and headings (..., n) give a_par, a_perp (..., n, m).
+    """
+    c, s = np.cos(headings)[..., None], np.sin(headings)[..., None]
+    scale = u_bound / FIELD_SCALE
+    a_par = (c * gain[..., 0, :] + s * gain[..., 1, :]) * scale
+    a_perp = (-s * gain[..., 0, :] + c * gain[..., 1, :]) * scale
+    return a_par, a_perp
+
+
+def unit_field_voltages(a_par: np.ndarray, a_perp: np.ndarray, weights: np.ndarray,
+                        reg_rel: float) -> np.ndarray:  # fmt: skip
+    """Scaled voltages (K, m) the stage-2 QP, bounds left out, uses for a wanted field of one
+    FIELD_SCALE at every wire, step by step (a_par, a_perp (K, n, m) from ``stage2_rows``).
+
+    The direction conditions keep u in the null space N of a_perp; the QP's least squares there is
+    u = N y, y = (N' A' W A N + r I)^-1 N' A' W 1. With n >= m only u = 0 is left.
+    """
+    k, n, m = a_par.shape
+    if n >= m:
+        return np.zeros((k, m))
+    _, _, vh = np.linalg.svd(a_perp)
+    null = vh[:, n:, :].transpose(0, 2, 1)  # (K, m, m - n), orthonormal columns
+    an = a_par @ null
+    hess_full = np.einsum("kni,knj->kij", a_par, weights[None, :, None] * a_par)
+    reg = reg_rel * np.maximum(np.trace(hess_full, axis1=1, axis2=2) / m, 1e-30)
+    q = np.einsum("kni,knj->kij", an, weights[None, :, None] * an)
+    q += reg[:, None, None] * np.eye(m - n)[None]
+    y = np.linalg.solve(q, np.einsum("kni,n->ki", an, weights)[..., None])[..., 0]
+    return np.einsum("kmi,ki->km", null, y)
+
+
+# --------------------------------------------------------------------------------------------
+# The controller
+# --------------------------------------------------------------------------------------------
+
+
+class TwoStageController(Controller):
+    """Stage 1 plans the field magnitudes, stage 2 turns them into voltages step by step."""
+
+    name = "two-stage"
+
+    def reset(self, scenario) -> None:
+        self.settings = Settings.from_scenario(scenario)
+        self.model = StageModel(scenario)
+        n, m = self.model.n, self.model.m
+        self._targets = scenario.targets_m()
+        x0 = scenario.initial_state()
+        self._start_pos = np.column_stack([x0[:n], x0[n : 2 * n]])
+        self._start_theta = x0[2 * n :]
+        self._qp = _qp_solver(n, m, self.settings.qp_solver)
+        self._weights = (self.model.zeta_par / np.max(np.abs(self.model.zeta_par))) ** 2
+        self._zeros = np.zeros(m)
+        self.plan = self._plan(self._start_pos, self._start_theta, start=0)
+        self._new_plan = True
+        self._model_pos = self._start_pos.copy()
+        self._expected_step: int | None = None  # None: the first observation is still to come
+        self._last: tuple[int, Command] | None = None
+
+    # ---- stage 1 ----
+
+    def _plan(self, p0: np.ndarray, theta0: np.ndarray, start: int) -> Plan:
+        t0 = time.perf_counter()
+        st, model = self.settings, self.model
+        steps = st.k - start
+        if steps <= 0:
+            n = model.n
+            return Plan(start, 0, np.zeros((0, n)), np.zeros((0, n, 2)), np.zeros(0),
+                        np.asarray(p0, dtype=float)[None].copy())  # fmt: skip
+        plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
+        if st.voltage_weighting > 0.0:
+            for _ in range(st.plan_iterations):
+                gain = model.gains_at(plan.trajectory[:-1])  # (K, n, 2, m)
+                a_par, a_perp = stage2_rows(gain, plan.headings, model.u_bound)
+                z = unit_field_voltages(a_par, a_perp, self._weights, st.regularization)
+                volts = np.max(np.abs(z), axis=1)
+                floor = 1e-3 * max(float(np.median(volts)), 1e-12)
+                cost = np.maximum(volts, floor) ** st.voltage_weighting
+                plan = plan_stage1(model, p0, theta0, self._targets, steps, start,
+                                   st.heading_phase, step_cost=cost)  # fmt: skip
+        plan.solve_time_s = time.perf_counter() - t0
+        return plan
+
+    def _replan_if_needed(self, obs: Observation) -> None:
+        if self._expected_step is None:
+            moved = obs.step != 0 or not (
+                np.allclose(obs.positions, self._start_pos, rtol=0.0, atol=POSE_TOLERANCE_M)
+                and np.all(np.abs(_wrap(obs.theta_rad - self._start_theta)) <= ANGLE_TOLERANCE_RAD)
+            )
+        else:
+            moved = obs.step != self._expected_step
+        if moved:
+            self.plan = self._plan(obs.positions, np.asarray(obs.theta_rad, dtype=float), obs.step)
+            self._new_plan = True
+            self._model_pos = np.array(obs.positions, dtype=float)
+
+    # ---- stage 2 ----
+
+    def _wanted_fields(self, j: int, pos: np.ndarray) -> np.ndarray:
+        """Field along each heading (V/m) that takes each wire from pos onto p_f(j+1)."""
+        plan = self.plan
+        if self.settings.tracking_gain == 0.0:
+            return np.full(self.model.n, plan.e0[j])
+        cols = plan.columns[j]  # (n, 2)
+        lag = plan.trajectory[j] - pos
+        along = np.einsum("ij,ij->i", lag, cols) / np.einsum("ij,ij->i", cols, cols)
+        return plan.e0[j] + self.settings.tracking_gain * along
+
+    def solve_stage2(self, headings: np.ndarray, pos: np.ndarray, wanted: np.ndarray):
+        """Voltages for one step (the QP of the module docstring): (u, gain, status, cost)."""
+        model = self.model
+        gain = model.gain(pos[:, 0], pos[:, 1])  # (n, 2, m)
+        a_par, a_perp = stage2_rows(gain, headings, model.u_bound)
+        t = wanted / FIELD_SCALE
+        w = self._weights
+        hess = a_par.T @ (w[:, None] * a_par)
+        reg = self.settings.regularization * max(np.trace(hess) / model.m, 1e-30)
+        hess = 2.0 * (hess + reg * np.eye(model.m))
+        grad = -2.0 * a_par.T @ (w * t)
+        res = self._qp(h=hess, g=grad, a=a_perp, lba=0.0, uba=0.0, lbx=-1.0, ubx=1.0)
+        z = np.asarray(res["x"]).ravel()
+        if not self._qp.stats().get("success", False) or not np.all(np.isfinite(z)):
+            return self._zeros.copy(), gain, "qp-failed", None
+        z = np.clip(z, -1.0, 1.0)
+        cost = float(np.sum(w * (a_par @ z - t) ** 2))
+        status = "saturated" if np.max(np.abs(z)) >= 1.0 - SATURATION_MARGIN else "ok"
+        return z * model.u_bound, gain, status, cost
+
+    # ---- the interface ----
+
+    def step(self, observation: Observation) -> Command:
+        if self._last is not None and observation.step == self._last[0]:
+            return self._last[1]  # the same state again (e.g. republished after a switch)
+        self._replan_if_needed(observation)
+        self._expected_step = observation.step + 1
+        plan = self.plan
+        j = observation.step - plan.start
+        extra: dict = {"plan_start": plan.start}
+        if self._new_plan:
+            extra["plan_time_s"] = plan.solve_time_s
+            self._new_plan = False
+        if not 0 <= j < plan.steps:
+            extra["stage"] = "hold"
+            cmd = Command(self._zeros.copy(), 1.0, Diagnostics(status="hold", extra=extra))
+            self._last = (observation.step, cmd)
+            return cmd
+
+        t0 = time.perf_counter()
+        if self.settings.positions == "observed":
+            pos = np.array(observation.positions, dtype=float)
+        else:
+            pos = self._model_pos
+        th = plan.headings[j]
+        wanted = self._wanted_fields(j, pos)
+        u, gain, status, cost = self.solve_stage2(th, pos, wanted)
+        field = np.einsum("inm,m->in", gain, u)  # (n, 2) V/m, in the model
+        self._model_pos = pos + self.model.velocity(th, field[:, 0], field[:, 1]) * self.model.dt
+        elapsed = time.perf_counter() - t0
+
+        c, s = np.cos(th), np.sin(th)
+        extra.update(
+            stage="track",
+            plan_step=j,
+            e0_V_per_m=float(plan.e0[j]),
+            wanted_V_per_m=wanted.tolist(),
+            along_V_per_m=(c * field[:, 0] + s * field[:, 1]).tolist(),
+            across_V_per_m=(-s * field[:, 0] + c * field[:, 1]).tolist(),
+            heading_rad=th.tolist(),
+            at_x_m=pos[:, 0].tolist(),
+            at_y_m=pos[:, 1].tolist(),
+        )
+        diag = Diagnostics(solve_time_s=elapsed, cost=cost, status=status, extra=extra)
+        cmd = Command(u, 1.0, diag)
+        self._last = (observation.step, cmd)
+        return cmd
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Angles to (-pi, pi]."""
+    return np.angle(np.exp(1j * np.asarray(a, dtype=float)))

@@ -1,0 +1,274 @@
+"""The two-stage open-loop ensemble controller (paper Section III-B) against its own model and the
+real plant FMU.
+
+Stage 1 is checked against an integration of the paper's discrete model (Eq. 7) written here from
+``plant_fmu.physics``; stage 2 against the field ``physics.field_gain`` gives for the voltages it
+commands; the closed co-simulation loop against the FMU built from the same physics.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from controller_service.base import Observation
+from controller_service.registry import create
+from controller_service.two_stage import TwoStageController
+from plant_fmu import physics
+from twin.plant import open_plant
+from twin.scenario import load_scenario
+
+UM = 1e-6
+TWO_STAGE = [
+    "paper-two-stage-3-k2500",
+    "paper-two-stage-3-k800",
+    "paper-two-stage-4-k800",
+    "paper-two-stage-5-k3000",
+]
+PAPER_3_K2500_UM = 2.81  # the paper's max final error, three wires, k = 2500 (Fig. 4d)
+ZETA_OFF = 1.15  # plant zeta 15 % above what the controller believes
+
+
+def start_positions(scenario) -> np.ndarray:
+    x0 = scenario.initial_state()
+    n = scenario.n_wires
+    return np.column_stack([x0[:n], x0[n : 2 * n]])
+
+
+def stage1_model(scenario, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's discrete model (Eq. 7) from the physics: C_k (2n x K, rows x_1, y_1, x_2, ...)
+    and the end point p_0 + C_k E0, (n, 2)."""
+    p = scenario.plant_parameters(nominal=True)
+    n, dt = scenario.n_wires, scenario.run.dt_s
+    theta0 = scenario.initial_state()[2 * n :]
+    j = np.arange(len(e0), dtype=float)
+    eps_fluid = physics.permittivity(p["relative_permittivity"])
+    rows = []
+    for i in range(n):
+        rate = float(physics.ac_rotation_rate(p["epsilon"][i], p["omega_ac"], 1.0))
+        th = theta0[i] + rate * j * dt
+        vx, vy = physics.velocity(th, np.cos(th), np.sin(th), p["zeta_par"][i], p["zeta_perp"][i],
+                                  eps_fluid, p["viscosity"])  # fmt: skip
+        rows += [physics.as_array(vx) * dt, physics.as_array(vy) * dt]
+    c_k = np.array(rows)
+    return c_k, start_positions(scenario) + (c_k @ e0).reshape(n, 2)
+
+
+def gain_function(scenario) -> ca.Function:
+    p = scenario.plant_parameters(nominal=True)
+    d = scenario.device
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    g = physics.field_gain(x, y, d.rows, d.cols, p["pitch"], p["electrode_radius"], p["height"])
+    return ca.Function("B", [x, y], [g])
+
+
+def mismatched(scenario, factor: float):
+    """The plant's zeta_par and zeta_perp scaled by factor; the controller keeps the originals."""
+    d = scenario.to_dict()
+    nominal = {key: [w[key] for w in d["wires"]] for key in ("zeta_par_V", "zeta_perp_V")}
+    wires = [
+        dict(w, zeta_par_V=w["zeta_par_V"] * factor, zeta_perp_V=w["zeta_perp_V"] * factor)
+        for w in d["wires"]
+    ]
+    return scenario.with_changes(wires=wires, nominal=nominal)
+
+
+def cosimulate(scenario) -> dict:
+    """Run the two-stage controller against the FMU for all max_steps (no stop on arrival).
+
+    Returns the error history (steps + 1, n) in m, the commands, and the diagnostics.
+    """
+    ctrl = create("two-stage")
+    ctrl.reset(scenario)
+    targets = scenario.targets_m()
+    dt = scenario.run.dt_s
+    errors, commands, extras, statuses = [], [], [], []
+    with open_plant(scenario) as plant:
+        out = plant.outputs.copy()
+        for step in range(scenario.run.max_steps):
+            errors.append(np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1]))
+            obs = Observation(step, step * dt, out[0].copy(), out[1].copy(), out[2].copy())
+            cmd = ctrl.step(obs)
+            commands.append(np.array(cmd.u_V, dtype=float))
+            extras.append(cmd.diagnostics.extra)
+            statuses.append(cmd.diagnostics.status)
+            out = plant.step(cmd.u_V, dt, cmd.ac_scale).copy()
+        errors.append(np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1]))
+    return {
+        "k": ctrl.settings.k,
+        "errors": np.array(errors),
+        "commands": np.array(commands),
+        "extras": extras,
+        "statuses": statuses,
+    }
+
+
+@pytest.fixture(scope="module")
+def run_of():
+    """Co-simulations shared by the tests below, each run once, by name."""
+    done: dict[str, dict] = {}
+
+    def get(key: str) -> dict:
+        if key not in done:
+            base = load_scenario("paper-two-stage-3-k2500")
+            scenario = {
+                "matched": base,
+                "zeta-off": mismatched(base, ZETA_OFF),
+                "zeta-off-observed": mismatched(base, ZETA_OFF).with_changes(
+                    controller={"positions": "observed"}
+                ),
+                "five": load_scenario("paper-two-stage-5-k3000"),
+            }[key]
+            done[key] = cosimulate(scenario) | {"scenario": scenario}
+        return done[key]
+
+    return get
+
+
+# --------------------------------------------------------------------------------------------
+# (1) Stage 1 in its own model
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", TWO_STAGE)
+@pytest.mark.parametrize("weighting", [0.0, 0.75])
+def test_stage1_reaches_the_target_exactly_in_its_model(name, weighting):
+    s = load_scenario(name).with_changes(controller={"voltage_weighting": weighting})
+    ctrl = TwoStageController()
+    ctrl.reset(s)
+    plan = ctrl.plan
+    assert plan.start == 0 and plan.steps == s.controller["k"] == len(plan.e0)
+    assert plan.steps >= 4 * s.n_wires
+    c_k, end = stage1_model(s, plan.e0)
+    targets = s.targets_m()
+    dp = targets - start_positions(s)
+    move = np.linalg.norm(dp, axis=1)
+    miss = np.linalg.norm(end - targets, axis=1)
+    assert np.all(miss <= 1e-9 * move), f"the stage-1 model misses the targets by {miss / UM} um"
+    # the controller's own desired trajectory ends there too, and its C_k is this one
+    np.testing.assert_allclose(plan.trajectory[-1], targets, rtol=0, atol=1e-9 * move.max())
+    np.testing.assert_allclose(plan.matrix, c_k, rtol=0, atol=1e-12 * np.abs(c_k).max())
+    if weighting == 0.0:
+        # the paper's plan: the Moore-Penrose (least-norm) solution of C_k E0 = dp
+        least_norm = np.linalg.lstsq(c_k, dp.ravel(), rcond=None)[0]
+        scale = np.abs(least_norm).max()
+        np.testing.assert_allclose(plan.e0, least_norm, rtol=0, atol=1e-9 * scale)
+    else:
+        # the voltage-weighted plan solves the same equations with more field norm
+        assert np.linalg.norm(plan.e0) > np.linalg.norm(np.linalg.pinv(c_k) @ dp.ravel())
+
+
+def test_swapped_in_mid_run_plans_from_the_observed_state():
+    s = load_scenario("paper-two-stage-3-k800")
+    ctrl = TwoStageController()
+    ctrl.reset(s)
+    k = ctrl.settings.k
+    n = s.n_wires
+    pos = start_positions(s) + np.array([[5e-6, -3e-6]] * n)
+    theta = np.array([0.3, -1.0, 2.0])
+    cmd = ctrl.step(Observation(300, 30.0, pos[:, 0], pos[:, 1], theta))
+    plan = ctrl.plan
+    assert (plan.start, plan.steps) == (300, k - 300)
+    np.testing.assert_allclose(plan.trajectory[0], pos, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(plan.headings[0], theta, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(plan.trajectory[-1], s.targets_m(), rtol=0, atol=1e-12)
+    assert cmd.diagnostics.extra["plan_step"] == 0
+    # the same step again gets the same command; after the plan, all electrodes are at zero
+    assert ctrl.step(Observation(300, 30.0, pos[:, 0], pos[:, 1], theta)) is cmd
+    late = ctrl.step(Observation(k + 5, (k + 5) * 0.1, pos[:, 0], pos[:, 1], theta))
+    assert late.diagnostics.status == "hold" and not np.any(late.u_V)
+
+
+# --------------------------------------------------------------------------------------------
+# (2) Stage 2: direction conditions and bounds
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key", ["matched", "five"])
+def test_stage2_fields_point_along_the_headings_within_the_bounds(run_of, key):
+    run = run_of(key)
+    s = run["scenario"]
+    n, m = s.n_wires, s.n_electrodes
+    assert n < m
+    gain = gain_function(s)
+    bound = s.device.u_bound_V
+    assert np.max(np.abs(run["commands"])) <= bound
+    worst_dir, worst_mag, checked, exact = 0.0, 0.0, 0, 0
+    for u, extra, status in zip(run["commands"], run["extras"], run["statuses"]):
+        if extra.get("stage") != "track":
+            continue
+        at = zip(extra["at_x_m"], extra["at_y_m"])
+        fields = np.array([np.asarray(gain(x, y)) @ u for x, y in at])
+        th = np.asarray(extra["heading_rad"])
+        along = np.cos(th) * fields[:, 0] + np.sin(th) * fields[:, 1]
+        across = -np.sin(th) * fields[:, 0] + np.cos(th) * fields[:, 1]
+        magnitude = np.hypot(fields[:, 0], fields[:, 1])
+        worst_dir = max(worst_dir, float(np.max(np.abs(across) / magnitude)))
+        checked += 1
+        if n * 2 <= m and status == "ok":  # voltages to spare: the wanted magnitudes are met
+            wanted = np.asarray(extra["wanted_V_per_m"])
+            miss = np.max(np.abs(along - wanted)) / np.max(np.abs(wanted))
+            worst_mag = max(worst_mag, float(miss))
+            exact += 1
+    assert checked == run["k"]
+    assert worst_dir <= 1e-6, f"field across a wire up to {worst_dir:.2e} of its magnitude"
+    if n * 2 <= m:
+        assert exact > 0
+        assert worst_mag <= 1e-6, f"unsaturated steps miss the wanted field by {worst_mag:.2e}"
+
+
+# --------------------------------------------------------------------------------------------
+# (3) Three wires reach their targets with the real plant
+# --------------------------------------------------------------------------------------------
+
+
+def test_three_wires_reach_tolerance_in_cosimulation(run_of):
+    """paper-two-stage-3-k2500 as bundled: all three within tolerance at one step during the plan,
+    and after the k steps (the paper's measure) within its 2.81 um."""
+    run = run_of("matched")
+    s = run["scenario"]
+    k, tol = run["k"], s.tolerance_m
+    within = np.all(run["errors"] <= tol, axis=1)
+    assert within.any(), (
+        f"never all within {s.run.tolerance_um} um; final {run['errors'][-1] / UM} um"
+    )
+    first = int(np.argmax(within))
+    assert first <= k
+    at_plan_end = run["errors"][k]
+    assert np.max(at_plan_end) <= PAPER_3_K2500_UM * UM, (
+        f"error at the end of the plan {at_plan_end / UM} um (paper: {PAPER_3_K2500_UM} um)"
+    )
+    # after the plan the electrodes are held at zero, and the wires stay where they are
+    assert not np.any(run["commands"][k:])
+    np.testing.assert_allclose(run["errors"][-1], at_plan_end, rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# (4) Model mismatch: the open-loop law pays for a wrong zeta
+# --------------------------------------------------------------------------------------------
+
+
+def test_zeta_mismatch_grows_the_open_loop_error(run_of):
+    """The plant's zeta 15 % above the nominal one; errors after the k steps of the plan."""
+    matched, off = run_of("matched"), run_of("zeta-off")
+    s_off = off["scenario"]
+    assert s_off.nominal["zeta_par_V"] == tuple(w.zeta_par_V for w in matched["scenario"].wires)
+    assert all(
+        w.zeta_par_V == pytest.approx(ZETA_OFF * v.zeta_par_V)
+        for w, v in zip(s_off.wires, matched["scenario"].wires)
+    )
+    k = matched["k"]
+    e_matched = float(np.max(matched["errors"][k]))
+    e_off = float(np.max(off["errors"][k]))
+    assert np.max(np.abs(off["commands"])) <= s_off.device.u_bound_V
+    assert e_off > 2.0 * e_matched and e_off > s_off.tolerance_m, (
+        f"max final error with zeta {ZETA_OFF - 1:+.0%} off: {e_off / UM:.2f} um, "
+        f"matched: {e_matched / UM:.2f} um"
+    )
+    # position feedback around the same plan removes most of it
+    observed = run_of("zeta-off-observed")
+    e_obs = float(np.max(observed["errors"][k]))
+    assert e_obs < s_off.tolerance_m < e_off, (
+        f"observed positions: {e_obs / UM:.2f} um, open loop: {e_off / UM:.2f} um"
+    )
