@@ -229,3 +229,36 @@ def test_replay_publishes_recorded_states_with_their_timing(tmp_path):
     span_rec = (recorded[-1][0] - recorded[0][0]) / 1e9
     span_replay = watcher.seen[-1][1] - watcher.seen[0][1]
     assert span_replay == pytest.approx(span_rec / 0.5, abs=0.05 + 0.2 * span_rec / 0.5)
+
+
+def test_realtime_holds_the_last_command_then_goes_safe_when_it_is_stale(tmp_path):
+    rec = tmp_path / "realtime.mcap"
+    twin, ep = start_twin("one-wire", "--mode", "realtime", "--controller", "independent", "--max-steps", "40",
+                          "--command-timeout", "0.35", record=rec)  # fmt: skip
+    ctrl = start_controller("independent", ep)
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            watcher.wait_step(12)
+            ctrl.send_signal(signal.SIGSTOP)  # alive for Zenoh, but silent: its last command goes stale
+            frozen_at = watcher.last_step
+            watcher.wait_step(frozen_at + 10)
+            ctrl.send_signal(signal.SIGKILL)  # then gone: liveliness lost
+            out, err = finish(twin, timeout_s=60)
+            watcher.close()
+        assert twin.returncode == 0, err
+    finally:
+        ctrl.send_signal(signal.SIGCONT)
+        stop_all(twin, ctrl)
+    r = read_recording(rec)
+    cmds = sorted(r.commands(), key=lambda c: c["step"])
+    assert [c["step"] for c in cmds] == list(range(40)), "realtime steps on the clock, one command per step"
+    t = [t for t, _ in r.messages["nanowire/twin0/state"]]
+    assert 3.5 < (t[-1] - t[0]) / 1e9 < 6.0, "40 steps of 0.1 s take about 4 s of wall time"
+    after = cmds[frozen_at:]
+    first_safe = next(i for i, c in enumerate(after) if c["controller"] == "safe")
+    assert first_safe >= 1, "the last valid command is held while it is fresh"
+    assert all(c["controller"] == "independent" for c in after[:first_safe])
+    assert all(c["controller"] == "safe" and c["u_V"] == [0.0] * 6 for c in after[first_safe:])
+    kinds = [e["kind"] for e in r.events()]
+    assert "timeout" in kinds and "controller_lost" in kinds

@@ -313,7 +313,10 @@ class TwinService:
             if lost:
                 self.arb.lost.add(lost)
         self.event("controller_lost", controller=lost, reason=why)
-        outputs = self._apply(plant, np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
+        if self.mode == "realtime":  # the clock takes the next step, with safe voltages
+            outputs = plant.outputs
+        else:
+            outputs = self._apply(plant, np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
         self.event("safe", controller=lost, voltages="zero")
         if self.failover:
             with self.arb.lock:
