@@ -29,11 +29,13 @@ def run_in_process(
     progress: bool = False,
     fmu_path=None,
     max_steps: int | None = None,
+    stop_on_success: bool = True,
 ) -> RunResult:
     """Step plant and controller until every wire is within tolerance at one step, or max_steps.
 
     A command the twin would refuse (wrong length, non-finite, beyond u_bound) is not applied: the
-    step runs with safe voltages (all zero) and the reason is kept, as on the bus.
+    step runs with safe voltages (all zero) and the reason is kept, as on the bus. With
+    stop_on_success False the run goes on to max_steps (an open-loop plan's error at its end).
     """
     ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
     ctrl.reset(scenario)
@@ -44,7 +46,6 @@ def run_in_process(
     states = [scenario.initial_state()]
     voltages, solve_times, rejected = [], [], []
     safe = np.zeros(m)
-    success = False
     t0 = time.perf_counter()
     with open_plant(scenario, fmu_path) as plant, tqdm(
         total=limit, disable=not progress, unit="step", desc=scenario.name, leave=False
@@ -53,10 +54,8 @@ def run_in_process(
         k = 0
         while True:
             errors = position_errors_um(out[0], out[1], targets)
-            if all_within(errors, tol):
-                success = True
-                break
-            if k >= limit:
+            success = all_within(errors, tol)
+            if (success and stop_on_success) or k >= limit:
                 break
             obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
             cmd = ctrl.step(obs)

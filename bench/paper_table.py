@@ -1,0 +1,119 @@
+"""The paper's results beside ours: every bundled paper scenario, in process, with the real FMU.
+
+For each scenario: the paper's result, our steps, our max final error, success, the controller's
+solve time (median / p95), and the physical floor - the fewest steps any controller could need:
+max over wires of distance / (largest speed the bounded voltages can give that wire at its start,
+times dt) - with our steps divided by it.
+
+The two-stage law is open loop and its paper figure is the error after its k steps, so it is run
+for exactly k steps (and the step at which every wire was first within tolerance is given too).
+Usage: python bench/paper_table.py [--only NAME ...] [--baseline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from controller_service.nominal import NominalModel  # noqa: E402
+from twin.inprocess import run_in_process  # noqa: E402
+from twin.scenario import bundled_scenarios  # noqa: E402
+
+PAPER = {
+    "paper-two-stage-3-k800": "max error 16.7 um",
+    "paper-two-stage-3-k2500": "max error 2.81 um",
+    "paper-two-stage-4-k800": "max error 4.27 um",
+    "paper-two-stage-5-k3000": "failed",
+    "paper-mpc-4": "236 steps",
+    "paper-mpc-5": "1052 steps",
+    "paper-mpc-6": "13700 steps",
+}
+
+
+def physical_floor(scenario) -> float:
+    """max_i distance_i / (v_max,i dt), v_max,i the largest speed over the voltage box at the start.
+
+    The speed is linear in u, so its norm is largest at a vertex of the box: all 2^m are tried.
+    The scenario's truth is used (no [nominal] in the paper scenarios, so it is the same model).
+    """
+    model = NominalModel(scenario)
+    n, m = scenario.n_wires, scenario.n_electrodes
+    x0 = scenario.initial_state()
+    P, th = x0[: 2 * n], x0[2 * n :]
+    U = ca.SX.sym("U", m)
+    vx, vy = model.velocities(ca.DM(P), ca.DM(th), U)
+    speed = ca.Function("speed", [U], [ca.sqrt(vx**2 + vy**2)])
+    vertices = np.array(list(itertools.product([-1.0, 1.0], repeat=m))) * scenario.device.u_bound_V
+    speeds = np.array(speed.map(len(vertices))(vertices.T)).T  # (vertices, n)
+    v_max = speeds.max(axis=0)
+    dist = np.hypot(*(scenario.targets_m() - np.column_stack([P[:n], P[n:]])).T)
+    return float(np.max(dist / (v_max * scenario.run.dt_s)))
+
+
+def row(scenario, controller: str) -> dict:
+    floor = physical_floor(scenario)
+    t0 = time.perf_counter()
+    if controller == "two-stage":
+        k = int(scenario.controller["k"])
+        first = run_in_process(scenario, controller, max_steps=k)
+        after_k = run_in_process(scenario, controller, max_steps=k, stop_on_success=False)
+        s = after_k.summary
+        steps, success, err = (first.summary.steps if first.summary.success else None), s.success, s.max_final_error_um
+        solve = s.solve_ms
+    else:
+        s = run_in_process(scenario, controller).summary
+        steps, success, err, solve = s.steps, s.success, s.max_final_error_um, s.solve_ms
+    return {
+        "scenario": scenario.name,
+        "method": controller,
+        "wires": scenario.n_wires,
+        "paper": PAPER.get(scenario.name, "-") if controller == scenario.controller["name"] else "-",
+        "steps": steps,
+        "max_err": err,
+        "success": success,
+        "solve": solve,
+        "floor": floor,
+        "wall": time.perf_counter() - t0,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", metavar="NAME", help="only these scenarios")
+    ap.add_argument("--baseline", action="store_true", help="also run the independent-control baseline")
+    args = ap.parse_args()
+    scenarios = [s for s in bundled_scenarios() if s.name in PAPER and (not args.only or s.name in args.only)]
+    rows = []
+    for sc in scenarios:
+        names = [sc.controller["name"]] + (["independent"] if args.baseline else [])
+        for name in names:
+            r = row(sc, name)
+            rows.append(r)
+            print(f"{r['scenario']} {r['method']}: steps {r['steps']}, max error {r['max_err']:.2f} um, "
+                  f"{r['wall']:.0f} s", file=sys.stderr)  # fmt: skip
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}\n")
+    print("| scenario | method | wires | paper | our steps | our max final error (um) | success | "
+          "solve median / p95 (ms) | floor (steps) | steps / floor |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        steps = "-" if r["steps"] is None else str(r["steps"])
+        ratio = "-" if r["steps"] is None else f"{r['steps'] / r['floor']:.1f}"
+        print(f"| {r['scenario']} | {r['method']} | {r['wires']} | {r['paper']} | {steps} | {r['max_err']:.2f} | "
+              f"{'yes' if r['success'] else 'no'} | {r['solve']['median']:.2f} / {r['solve']['p95']:.2f} | "
+              f"{r['floor']:.0f} | {ratio} |")  # fmt: skip
+    print("\ntwo-stage rows: error after the k planned steps; 'our steps' is the first step with every wire "
+          "within tolerance ('-' if never).")
+
+
+if __name__ == "__main__":
+    main()
