@@ -221,17 +221,19 @@ class TwinService:
                 token.undeclare()
         return summary
 
-    def _pick_initial(self) -> str | None:
+    def _pick_initial(self, timed_out: bool) -> str | None:
+        """The first preferred controller; another preferred one only with failover after the wait."""
         with self.arb.lock:
-            for name in self.preferred:
-                if name in self.arb.alive:
-                    return name
+            if self.preferred[0] in self.arb.alive:
+                return self.preferred[0]
+            if timed_out and self.failover:
+                return next((n for n in self.preferred if n in self.arb.alive), None)
         return None
 
     def _wait_for_start(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s
         while not self._stop.is_set():
-            name = self._pick_initial()
+            name = self._pick_initial(time.monotonic() > deadline)
             if name:
                 with self.arb.lock:
                     self.arb.active = name
@@ -241,7 +243,7 @@ class TwinService:
                 self.inbox.get(timeout=max(0.0, min(0.2, deadline - time.monotonic())))
             except queue.Empty:
                 pass
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline and self._pick_initial(True) is None:
                 raise TwinStartError(
                     f"no controller of {', '.join(self.preferred)} came alive within {self.start_timeout_s:g} s; "
                     f"start one with 'twin controller --controller NAME'"
@@ -326,6 +328,7 @@ class TwinService:
                 self.arb.active = new
             if new:
                 self.event("failover", active=new, previous=lost)
+                self._republish()  # the standby learns it is active only now
                 return outputs
         self.event("waiting", reason="no active controller; select one with 'twin switch NAME'")
         return outputs
