@@ -262,3 +262,26 @@ def test_realtime_holds_the_last_command_then_goes_safe_when_it_is_stale(tmp_pat
     assert all(c["controller"] == "safe" and c["u_V"] == [0.0] * 6 for c in after[first_safe:])
     kinds = [e["kind"] for e in r.events()]
     assert "timeout" in kinds and "controller_lost" in kinds
+
+
+def test_zenoh_config_file_sets_the_endpoints(tmp_path):
+    from twin.bus import free_port
+
+    port = free_port()
+    conf = tmp_path / "twin.json5"
+    conf.write_text(f'// a Zenoh configuration as users write it\n{{ mode: "peer", listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }} }}\n')
+    twin = subprocess.Popen(cli("serve", "one-wire", "--zenoh-config", str(conf), "--controller", "independent",
+                                "--no-record", "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ENV)  # fmt: skip
+    ctrl = start_controller("independent", f"tcp/127.0.0.1:{port}")
+    try:
+        out, err = finish(twin, timeout_s=90)
+        assert twin.returncode == 0, err
+        assert summary_of(out)["success"] is True
+    finally:
+        stop_all(twin, ctrl)
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    res = subprocess.run(cli("serve", "one-wire", "--zenoh-config", str(bad)), capture_output=True, text=True,
+                         env=ENV, timeout=60)  # fmt: skip
+    assert res.returncode == 2 and "not a valid Zenoh JSON5 configuration" in res.stderr

@@ -15,6 +15,10 @@ from pathlib import Path
 import zenoh
 
 DEFAULT_TWIN_ID = "twin0"
+
+
+class ConfigError(ValueError):
+    """A Zenoh configuration file that cannot be used; the message says why."""
 DEFAULT_PORT = 7447
 
 
@@ -104,11 +108,14 @@ def make_config(
         try:
             conf = zenoh.Config.from_file(str(config_file))
         except Exception as exc:  # zenoh raises its own error types
-            raise ValueError(f"{config_file}: not a valid Zenoh JSON5 configuration: {exc}") from None
+            raise ConfigError(f"{config_file}: not a valid Zenoh JSON5 configuration: {exc}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if not config_file:
+        # Controllers often start before the twin listens: retry soon rather than back off to seconds.
+        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:

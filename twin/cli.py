@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from twin.bus import add_bus_arguments
+from twin.bus import ConfigError, add_bus_arguments
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2  # bad scenario or arguments
@@ -395,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return args.func(args)
-    except UsageError as exc:
+    except (UsageError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
