@@ -86,12 +86,14 @@ def bus_rate(steps: int, record: Path | None) -> float:
     twin = subprocess.Popen(CLI + ["serve", "one-wire", "--listen", ep, "--controller", "zero", "--max-steps",
                                    str(steps), "--json"] + (["--record", str(record)] if record else ["--no-record"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)  # fmt: skip
-    ctrl = subprocess.Popen(CLI + ["controller", "--controller", "zero", "--connect", ep], env=ENV)
     seen: dict[int, float] = {}
     with open_session(connect=[ep]) as s:
         sub = s.declare_subscriber("nanowire/twin0/state",
                                    lambda sample: seen.setdefault(json.loads(bytes(sample.payload))["step"],
                                                                   time.perf_counter()))  # fmt: skip
+        while not any(r.ok for r in s.liveliness().get("nanowire/twin0/alive/twin", timeout=1.0)):
+            time.sleep(0.05)  # subscribed and the twin is up: now the controller may start
+        ctrl = subprocess.Popen(CLI + ["controller", "--controller", "zero", "--connect", ep], env=ENV)
         twin.communicate(timeout=600)
         sub.undeclare()
     ctrl.wait(timeout=30)
