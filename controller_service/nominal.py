@@ -1,33 +1,52 @@
-"""The controllers' model of the device: ``plant_fmu.physics`` with the scenario's nominal parameters.
+"""The controllers' model of the device: ``plant_fmu.physics`` with the nominal parameters.
 
 A controller never sees the plant's truth: it predicts with what the scenario's ``[nominal]`` table
 says (falling back to the wires' own values where the table is silent). This module assembles that
 prediction model once, from the physics functions, so every model-based controller uses the same
-equations (PHYSICS.md sections 1-3 and 5).
+equations (PHYSICS.md sections 1-3 and 5) and none re-writes them.
 
-Public API (all SI: m, rad, s, V)::
+Public API (SI throughout: m, rad, s, V)::
 
     model = NominalModel(scenario, ac_scale=1.0)
-    model.n_wires, model.n_electrodes, model.dt, model.u_bound
-    model.targets                       # (n, 2) target positions
-    model.zeta_par, model.zeta_perp, model.epsilon, model.kappa   # (n,) nominal wire values
-    model.mobility                      # eps_fluid / mu, m^2 / (V s)
-    model.heading_rate                  # (n,) AC rotation rate eps_i omega_ac s_ac^2, rad/s
-    model.gain(x, y)                    # 2 x m field per volt at one point (CasADi expression)
-    model.gains(positions)              # (n, 2, m) numpy: the B_i(p_i) of every wire
-    model.predicted_headings(theta0, k) # (k + 1, n): theta0 + heading_rate * j * dt, j = 0..k
-    model.fields(P, U)                  # (E_x, E_y) at every wire, n-vectors (CasADi)
-    model.velocities(P, theta, U)       # (v_x, v_y) of every wire (CasADi)
-    model.alignment_rates(P, theta, U)  # DC alignment rate of every wire, rad/s (CasADi)
-    model.step_fn                       # ca.Function F(P, theta, U) -> P_next, one Euler step
-    model.step(positions, theta, u)     # numpy wrapper of step_fn, (n, 2) -> (n, 2)
 
-``P`` is the stacked position vector ``[x_1..x_n, y_1..y_n]`` (the plant's state order), ``theta``
-the n headings and ``U`` the m electrode voltages (row-major). The discrete step is the paper's
-Eq. 9, ``p(j+1) = p(j) + Z B(p(j)) u(j) dt``, with the full electrophoretic velocity of
-``physics.velocity`` (along and across the wire), the heading held over the step. Explicit Euler
-is accurate here: a wire moves at most about 1 um per 0.1 s step while the field varies over tens
-of micrometres.
+    model.n_wires, model.n_electrodes, model.dt, model.u_bound
+    model.targets                        # (n, 2) target positions
+    model.bounds                         # (x_min, x_max, y_min, y_max): the array plus one pitch
+    model.zeta_par, model.zeta_perp      # (n,) nominal effective zeta potentials
+    model.epsilon, model.kappa           # (n,) nominal rotation factors
+    model.mobility                       # eps_fluid / mu, m^2 / (V s)
+    model.heading_rate                   # (n,) AC rotation rate eps_i omega_ac s_ac^2, rad/s
+
+    model.gain(x, y)                     # 2 x m field per volt at one point (CasADi expression)
+    model.gains(positions)               # (n, 2, m) numpy: B_i(p_i) of every wire
+    model.predicted_headings(theta0, k)  # (k + 1, n) numpy: theta0 + heading_rate * j * dt
+    model.fields(P, U)                   # (E_x, E_y) at every wire (CasADi n-vectors)
+    model.velocities(P, theta, U)        # (v_x, v_y) of every wire (CasADi n-vectors)
+    model.alignment_rates(P, theta, U)   # DC alignment rate of every wire, rad/s (CasADi)
+    model.step_fn                        # ca.Function F(P, theta, U) -> P_next (paper's Eq. 9)
+    model.step(positions, theta, u)      # numpy wrapper of step_fn, (n, 2) -> (n, 2)
+    model.pose_rate(X, ex, ey)           # dX/dt of the poses in a given field (CasADi)
+    model.pose_step(X, ex, ey, substeps, dt)  # X_next in a given field, AC + DC rotation
+    model.full_step(X, U, substeps, dt)  # the same with the field B(p) U (CasADi)
+    model.max_field()                    # largest |E| the bounded voltages make in the region, V/m
+    model.heading_stiffness()            # largest DC relaxation rate of a heading, 1/s
+
+``P`` is the stacked position vector ``[x_1..x_n, y_1..y_n]``, ``X = [P, theta_1..theta_n]`` the
+poses (the plant's state order), ``theta`` the n headings and ``U`` the m electrode voltages
+(row-major). The CasADi methods take SX, MX or DM arguments.
+
+Two discrete models, both with the field B(p(j)) u(j) evaluated at the step's start positions and
+held over the step:
+
+- ``step_fn``: the paper's Eq. 9, p(j+1) = p(j) + Z B(p(j)) u(j) dt, with the full electrophoretic
+  velocity of ``physics.velocity`` (along and across the wire) and the heading given: the
+  heading comes from the AC rotation alone (``predicted_headings``, the paper's Eq. 7), which is
+  exact while the field is kept along every wire. Explicit Euler is accurate here: a wire moves
+  at most about 1 um per 0.1 s step while the field varies over tens of micrometres.
+- ``full_step`` (``pose_step`` in a given field): positions and headings together under the full
+  rotation model, AC rotation plus the DC alignment torque (``physics.rotation_rate``),
+  integrated with RK4 substeps because the alignment makes the headings stiff; choose the
+  substeps with ``heading_stiffness`` (RK4 is stable for stiffness * dt / substeps < 2.78).
 """
 
 from __future__ import annotations
@@ -47,12 +66,13 @@ class NominalModel:
         d = scenario.device
         p = scenario.plant_parameters(nominal=True)
         self.n_wires = scenario.n_wires
-        self.n_electrodes = d.rows * d.cols
         self.rows, self.cols = d.rows, d.cols
+        self.n_electrodes = d.rows * d.cols
         self.dt = float(scenario.run.dt_s)
         self.u_bound = float(d.u_bound_V)
         self.ac_scale = float(ac_scale)
         self.targets = np.asarray(scenario.targets_m(), dtype=float)
+        self.bounds = tuple(b * 1e-6 for b in d.bounds_um())  # x_min, x_max, y_min, y_max
         self.pitch = float(p["pitch"])
         self.radius = float(p["electrode_radius"])
         self.height = float(p["height"])
@@ -67,9 +87,9 @@ class NominalModel:
         self.heading_rate = np.array(
             [float(physics.ac_rotation_rate(e, self.omega_ac, self.ac_scale)) for e in self.epsilon]
         )
+        n, m = self.n_wires, self.n_electrodes
         x, y = ca.SX.sym("x"), ca.SX.sym("y")
         self.gain_fn = ca.Function("B", [x, y], [self.gain(x, y)], ["x", "y"], ["B"])
-        n, m = self.n_wires, self.n_electrodes
         P, th, U = ca.SX.sym("P", 2 * n), ca.SX.sym("theta", n), ca.SX.sym("U", m)
         vx, vy = self.velocities(P, th, U)
         self.step_fn = ca.Function(
@@ -117,9 +137,78 @@ class NominalModel:
         return physics.alignment_rate(theta, ex, ey, self.kappa, self.eps_fluid, self.viscosity)
 
     def step(self, positions, theta, u) -> np.ndarray:
-        """One Euler step of the positions (n, 2) -> (n, 2) with headings held."""
+        """One step of ``step_fn`` on numpy arrays: positions (n, 2) -> (n, 2), headings held."""
         pos = np.asarray(positions, dtype=float).reshape(-1, 2)
         P = np.concatenate([pos[:, 0], pos[:, 1]])
         out = physics.as_array(self.step_fn(P, theta, u))
         n = self.n_wires
         return np.column_stack([out[:n], out[n:]])
+
+    def pose_rate(self, X, ex, ey):
+        """dX/dt of the poses X = [P, theta] in the field (E_x, E_y) at every wire.
+
+        Velocity (physics.velocity) and rotation, AC plus DC alignment (physics.rotation_rate).
+        """
+        th = X[2 * self.n_wires :]
+        vx, vy = physics.velocity(
+            th, ex, ey, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity
+        )
+        om = physics.rotation_rate(
+            th, ex, ey, self.epsilon, self.kappa, self.omega_ac, self.ac_scale,
+            self.eps_fluid, self.viscosity,
+        )
+        return ca.vertcat(vx, vy, om)
+
+    def pose_step(self, X, ex, ey, substeps: int = 2, dt: float | None = None):
+        """The poses X = [P, theta] after dt (default: the scenario's step) in a given field.
+
+        The field (E_x, E_y) at each wire is held over the step, and the poses are integrated
+        with classic RK4, ``substeps`` per dt: the DC alignment relaxes a heading at up to
+        kappa (eps/mu) |E|^2 (``heading_stiffness``), a few tens per second at 200 V, so the
+        headings are stiff while the positions are not.
+        """
+        h = (self.dt if dt is None else dt) / substeps
+        f = lambda x: self.pose_rate(x, ex, ey)  # noqa: E731
+        for _ in range(substeps):
+            k1 = f(X)
+            k2 = f(X + 0.5 * h * k1)
+            k3 = f(X + 0.5 * h * k2)
+            k4 = f(X + h * k3)
+            X = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return X
+
+    def full_step(self, X, U, substeps: int = 2, dt: float | None = None):
+        """The poses one step later under the full rotation model (AC rotation + DC torque).
+
+        The field is evaluated once, at the step's start positions (B(p(j)) over the step, as in
+        the paper's Eq. 9), then ``pose_step``.
+        """
+        ex, ey = self.fields(X[: 2 * self.n_wires], U)
+        return self.pose_step(X, ex, ey, substeps, dt)
+
+    # ---- magnitudes ----------------------------------------------------------------------------
+
+    def max_field(self, spacing: float = 20e-6) -> float:
+        """Largest |E| (V/m) that voltages within +-u_bound can make in the scenario's region.
+
+        The region is the array plus one pitch (where starts and targets may lie), sampled at
+        ``spacing``; |B u| is convex in u, so its maximum over the voltage box is at a vertex.
+        """
+        x0, x1, y0, y1 = self.bounds
+        xs = np.arange(x0, x1 + spacing / 2, spacing)
+        ys = np.arange(y0, y1 + spacing / 2, spacing)
+        X, Y = np.meshgrid(xs, ys)
+        G = np.asarray(self.gain_fn.map(X.size)(X.ravel(), Y.ravel()))  # (2, m * points)
+        G = G.reshape(2, X.size, self.n_electrodes)  # [component, point, electrode]
+        m = self.n_electrodes
+        vertices = np.array([[1.0 if (k >> b) & 1 else -1.0 for b in range(m)]
+                             for k in range(2**m)]) * self.u_bound
+        E = np.einsum("kpm,vm->kpv", G, vertices)
+        return float(np.sqrt((E**2).sum(axis=0)).max())
+
+    def heading_stiffness(self) -> float:
+        """Largest relaxation rate of a heading under the DC alignment, kappa (eps/mu) |E|^2, 1/s.
+
+        An explicit integrator of the headings needs its step below about 2.5 / this (RK4).
+        """
+        return float(self.mobility * np.max(self.kappa) * self.max_field() ** 2)

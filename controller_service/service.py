@@ -62,6 +62,8 @@ class ControllerService:
         self.active = False
         self._states: queue.SimpleQueue = queue.SimpleQueue()
         self._done = threading.Event()
+        self._last_state: bytes | None = None
+        self._answered_step = -1
         self.commands_sent = 0
 
     def stop(self) -> None:
@@ -69,7 +71,8 @@ class ControllerService:
         self._states.put(None)
 
     def _on_state(self, sample) -> None:
-        self._states.put(bytes(sample.payload))
+        self._last_state = bytes(sample.payload)
+        self._states.put(self._last_state)
 
     def _on_event(self, sample) -> None:
         try:
@@ -78,7 +81,11 @@ class ControllerService:
             return
         kind, detail = ev.get("kind"), ev.get("detail") or {}
         if kind in ("switch", "failover"):
-            self.active = detail.get("active") == self.name
+            was, self.active = self.active, detail.get("active") == self.name
+            if self.active and not was and self._last_state is not None:
+                # States and events arrive on different subscribers, in either order: answer the
+                # newest state once we know we are active (a state already answered is skipped).
+                self._states.put(self._last_state)
         elif kind == "controller_lost" and detail.get("controller") == self.name:
             self.active = False
         elif kind == "finish":
@@ -141,6 +148,9 @@ class ControllerService:
 
     def _answer(self, payload: bytes, pub_cmd, pub_diag) -> None:
         st = json.loads(payload)
+        if st["step"] <= self._answered_step:
+            return  # the twin sent it again (after a switch): answered already
+        self._answered_step = st["step"]
         obs = Observation(
             step=int(st["step"]),
             t_s=float(st["t_s"]),

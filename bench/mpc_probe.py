@@ -1,0 +1,130 @@
+"""Run one scenario in process with the MPC controller and the plant FMU, and print the figures.
+
+The loop stops at the first step at which every wire is within the scenario's tolerance of its
+target (all at the same step) or after max_steps. Printed: steps, final error per wire (um),
+solve time median / p95 / max, solver statuses.
+
+    python bench/mpc_probe.py paper-mpc-4
+    python bench/mpc_probe.py paper-mpc-6 --max-steps 3000 --set horizon=8 --set solver=ipopt
+    python bench/mpc_probe.py one-wire --json
+
+``--set KEY=VALUE`` overrides a [controller] setting for the run (VALUE is read as JSON, else as
+a string); the settings themselves are documented in controller_service/mpc.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controller_service.base import Observation  # noqa: E402
+from controller_service.mpc import MPCController  # noqa: E402
+from twin.plant import open_plant  # noqa: E402
+from twin.scenario import load_scenario  # noqa: E402
+
+UM = 1e-6
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def run(scenario, max_steps: int | None = None, progress: bool = True, controller=None) -> dict:
+    """Closed loop of scenario: steps, arrival, final errors (um), solve times (ms), statuses."""
+    ctrl = controller or MPCController()
+    ctrl.reset(scenario)
+    n = scenario.n_wires
+    targets = scenario.targets_m()
+    tol = scenario.run.tolerance_um * UM
+    dt = scenario.run.dt_s
+    max_steps = max_steps or scenario.run.max_steps
+    x0 = scenario.initial_state()
+    x, y, th = x0[:n].copy(), x0[n : 2 * n].copy(), x0[2 * n :].copy()
+    times, statuses, u_max = [], Counter(), 0.0
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=max_steps, unit="step", leave=False)
+        except ImportError:
+            bar = None
+    err = np.hypot(x - targets[:, 0], y - targets[:, 1])
+    steps = 0
+    t_wall = time.perf_counter()
+    with open_plant(scenario) as plant:
+        for k in range(max_steps):
+            if np.all(err <= tol):
+                break
+            cmd = ctrl.step(Observation(k, k * dt, x.copy(), y.copy(), th.copy()))
+            times.append(cmd.diagnostics.solve_time_s)
+            statuses[cmd.diagnostics.status] += 1
+            u_max = max(u_max, float(np.max(np.abs(cmd.u_V))))
+            out = plant.step(cmd.u_V, dt, cmd.ac_scale)
+            x, y, th = out[0].copy(), out[1].copy(), out[2].copy()
+            err = np.hypot(x - targets[:, 0], y - targets[:, 1])
+            steps = k + 1
+            if bar is not None:
+                bar.update(1)
+                if k % 20 == 0:
+                    bar.set_postfix(max_err_um=f"{err.max() / UM:.1f}")
+    if bar is not None:
+        bar.close()
+    t = np.asarray(times) if times else np.zeros(1)
+    return {
+        "scenario": scenario.name,
+        "steps": steps,
+        "arrived": bool(np.all(err <= tol)),
+        "final_error_um": (err / UM).tolist(),
+        "solve_ms_median": float(np.median(t) * 1e3),
+        "solve_ms_p95": float(np.percentile(t, 95) * 1e3),
+        "solve_ms_max": float(np.max(t) * 1e3),
+        "u_max_V": u_max,
+        "statuses": dict(statuses),
+        "wall_s": time.perf_counter() - t_wall,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenario", help="bundled scenario name or TOML file")
+    ap.add_argument("--max-steps", type=int, default=None, help="default: the scenario's max_steps")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a [controller] setting (JSON value), repeatable")
+    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    args = ap.parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    if args.set:
+        changes = {}
+        for item in args.set:
+            key, _, val = item.partition("=")
+            changes[key.strip()] = _value(val.strip())
+        scenario = scenario.with_changes(controller=changes)
+    r = run(scenario, args.max_steps, progress=not (args.no_progress or args.json))
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    errs = ", ".join(f"{e:.2f}" for e in r["final_error_um"])
+    verdict = "arrived" if r["arrived"] else "NOT arrived"
+    print(f"{r['scenario']}: {verdict} after {r['steps']} steps")
+    print(f"  final error per wire (um): {errs}")
+    print(f"  solve time ms: median {r['solve_ms_median']:.2f}  p95 {r['solve_ms_p95']:.2f}  "
+          f"max {r['solve_ms_max']:.2f}")
+    print(f"  max |u| {r['u_max_V']:.1f} V, statuses {r['statuses']}, wall {r['wall_s']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

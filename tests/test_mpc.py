@@ -1,0 +1,259 @@
+"""The MPC controller in closed loop with the real plant FMU, its voltage bounds, model mismatch,
+solver failures, the paper's hard-aligned formulation and its settings."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from controller_service.base import Observation
+from controller_service.mpc import MPCController, MPCSettings
+from controller_service.nominal import NominalModel
+from controller_service.registry import create
+from twin.plant import open_plant
+from twin.scenario import load_scenario
+
+UM = 1e-6
+
+
+def closed_loop(scenario, max_steps: int | None = None) -> dict:
+    """Plant FMU and MPC until every wire is within tolerance at one step (or max_steps).
+
+    Every command of every step is checked here: finite, one voltage per electrode, within
+    +-u_bound; a violation fails the calling test at that step.
+    """
+    ctrl = MPCController()
+    ctrl.reset(scenario)
+    n, m = scenario.n_wires, scenario.n_electrodes
+    ub = scenario.device.u_bound_V
+    tol = scenario.run.tolerance_um
+    targets = scenario.targets_m()
+    limit = max_steps or scenario.run.max_steps
+    statuses: dict[str, int] = {}
+    u_max = 0.0
+    with open_plant(scenario) as plant:
+        out = plant.outputs.copy()
+        k = 0
+        while True:
+            err = np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1]) / UM
+            if np.all(err <= tol) or k >= limit:
+                break
+            cmd = ctrl.step(Observation(k, k * scenario.run.dt_s, out[0], out[1], out[2]))
+            u = np.asarray(cmd.u_V, dtype=float)
+            assert u.shape == (m,), f"step {k}: {u.shape} voltages for {m} electrodes"
+            assert np.all(np.isfinite(u)), f"step {k}: non-finite command {u}"
+            assert np.max(np.abs(u)) <= ub, f"step {k}: |u| = {np.max(np.abs(u))} V > {ub} V"
+            u_max = max(u_max, float(np.max(np.abs(u))))
+            statuses[cmd.diagnostics.status] = statuses.get(cmd.diagnostics.status, 0) + 1
+            out = plant.step(u, scenario.run.dt_s, cmd.ac_scale).copy()
+            k += 1
+    return {
+        "steps": k,
+        "arrived": bool(np.all(err <= tol)),
+        "errors_um": np.round(err, 2).tolist(),
+        "u_max": u_max,
+        "statuses": statuses,
+    }
+
+
+def figures(r: dict) -> str:
+    return (f"{'arrived' if r['arrived'] else 'NOT arrived'} after {r['steps']} steps, final "
+            f"errors {r['errors_um']} um, statuses {r['statuses']}")
+
+
+def with_zeta_factor(scenario, factor: float):
+    """The scenario with the plant's zeta_par and zeta_perp scaled; [nominal] keeps the old ones."""
+    wires = [dataclasses.asdict(w) for w in scenario.wires]
+    nominal = {
+        "zeta_par_V": [w["zeta_par_V"] for w in wires],
+        "zeta_perp_V": [w["zeta_perp_V"] for w in wires],
+    }
+    for w in wires:
+        w["zeta_par_V"] *= factor
+        w["zeta_perp_V"] *= factor
+    return scenario.with_changes(wires=wires, nominal=nominal)
+
+
+# ---- closed loop with the real FMU ----------------------------------------------------------
+
+
+def test_registry_creates_the_mpc():
+    assert isinstance(create("mpc"), MPCController)
+
+
+def test_one_wire_reaches_tolerance():
+    s = load_scenario("one-wire")
+    r = closed_loop(s)
+    # the wire moves about 58 um at up to ~8 um/s: some 70 steps; 150 would be a regression
+    assert r["arrived"] and r["steps"] <= 150, figures(r)
+    assert max(r["errors_um"]) <= s.run.tolerance_um, figures(r)
+    assert r["u_max"] > 0.5 * s.device.u_bound_V, f"the MPC hardly used its voltage range: {r}"
+
+
+def test_four_wires_reach_tolerance():
+    s = load_scenario("paper-mpc-4")
+    r = closed_loop(s)
+    # measured about 600 steps (the paper: 236 with its own, unknown, positions)
+    assert r["arrived"] and r["steps"] <= 900, figures(r)
+    assert max(r["errors_um"]) <= s.run.tolerance_um, figures(r)
+
+
+@pytest.mark.parametrize("factor", [0.85, 1.15])
+def test_model_mismatch_zeta_off_by_15_percent(factor):
+    """The plant's zetas are 0.85x / 1.15x what the controller believes: it still converges."""
+    s = with_zeta_factor(load_scenario("paper-mpc-4"), factor)
+    truth = s.plant_parameters(nominal=False)["zeta_par"]
+    believed = s.plant_parameters(nominal=True)["zeta_par"]
+    assert np.allclose(truth, factor * believed)
+    r = closed_loop(s)
+    assert r["arrived"], f"zeta x {factor}: {figures(r)}"
+    assert max(r["errors_um"]) <= s.run.tolerance_um, f"zeta x {factor}: {figures(r)}"
+
+
+# ---- the command is always safe ---------------------------------------------------------------
+
+
+def first_observation(s) -> Observation:
+    x0 = s.initial_state()
+    n = s.n_wires
+    return Observation(0, 0.0, x0[:n], x0[n : 2 * n], x0[2 * n :])
+
+
+def test_solver_exceptions_never_leave_step():
+    s = load_scenario("paper-mpc-4")
+    ctrl = MPCController()
+    ctrl.reset(s)
+    obs = first_observation(s)
+    good = ctrl.step(obs)
+    assert good.diagnostics.status == "ok" or "not converged" in good.diagnostics.status
+    assert np.any(good.u_V != 0)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("solver exploded")
+
+    real = ctrl.problem.solve
+    ctrl.problem.solve = broken
+    bad = ctrl.step(obs)  # must not raise
+    ub = s.device.u_bound_V
+    assert "failed" in bad.diagnostics.status and "solver exploded" in bad.diagnostics.status
+    assert "previous plan" in bad.diagnostics.status  # the last plan's next voltages
+    assert np.all(np.abs(bad.u_V) <= ub) and np.all(np.isfinite(bad.u_V))
+    ctrl.reset(s)  # no plan yet: zero volts
+    ctrl.problem.solve = broken
+    zero = ctrl.step(obs)
+    assert "zero volts" in zero.diagnostics.status and np.all(zero.u_V == 0)
+    ctrl.problem.solve = real
+    again = ctrl.step(obs)
+    assert "failed" not in again.diagnostics.status and np.any(again.u_V != 0)
+
+
+def test_non_finite_solution_and_observation_give_safe_commands():
+    s = load_scenario("paper-mpc-4")
+    ctrl = MPCController()
+    ctrl.reset(s)
+    obs = first_observation(s)
+    real = ctrl.problem.solve
+
+    def nan_solution(*args, **kwargs):
+        r = real(*args, **kwargs)
+        r["w"] = np.full_like(r["w"], np.nan)
+        return r
+
+    ctrl.problem.solve = nan_solution
+    cmd = ctrl.step(obs)
+    assert "non-finite" in cmd.diagnostics.status
+    assert np.all(cmd.u_V == 0) and cmd.diagnostics.cost is None
+    ctrl.problem.solve = real
+    bad_obs = dataclasses.replace(obs, x_m=np.full(s.n_wires, np.nan))
+    cmd = ctrl.step(bad_obs)
+    assert "failed" in cmd.diagnostics.status and np.all(np.isfinite(cmd.u_V))
+    assert np.all(np.abs(cmd.u_V) <= s.device.u_bound_V)
+
+
+def test_voltages_beyond_the_bound_are_clipped():
+    """The last line of defence: a solution outside the box is clipped to +-u_bound."""
+    s = load_scenario("paper-mpc-4")
+    ctrl = MPCController()
+    ctrl.reset(s)
+    real = ctrl.problem.solve
+    m = s.n_electrodes
+
+    def overshoot(*args, **kwargs):
+        r = real(*args, **kwargs)
+        r["w"][:m] = np.linspace(-3.0, 3.0, m)  # U_0 in units of u_bound
+        return r
+
+    ctrl.problem.solve = overshoot
+    cmd = ctrl.step(first_observation(s))
+    ub = s.device.u_bound_V
+    assert np.max(np.abs(cmd.u_V)) == ub
+    assert cmd.u_V[0] == -ub and cmd.u_V[-1] == ub
+
+
+# ---- formulations and settings ----------------------------------------------------------------
+
+
+def test_paper_formulation_keeps_the_field_along_every_wire():
+    """heading_model "ac", four wires on six electrodes: hard alignment, E_perp = 0 at each wire."""
+    s = load_scenario("paper-mpc-4").with_changes(controller={"heading_model": "ac"})
+    ctrl = MPCController()
+    ctrl.reset(s)
+    assert ctrl.problem.hard
+    model = NominalModel(s)
+    obs = first_observation(s)
+    cmd = ctrl.step(obs)
+    G = model.gains(obs.positions)  # (n, 2, m)
+    E = G @ cmd.u_V
+    along = np.cos(obs.theta_rad) * E[:, 0] + np.sin(obs.theta_rad) * E[:, 1]
+    across = np.cos(obs.theta_rad) * E[:, 1] - np.sin(obs.theta_rad) * E[:, 0]
+    assert np.max(np.abs(along)) > 1e4, f"no field along the wires: {along}"
+    assert np.all(np.abs(across) <= 1e-3 * np.max(np.abs(along))), (along, across)
+
+
+def test_six_wires_relax_the_alignment():
+    """As many wires as electrodes: hard alignment would leave u = 0, so it is soft."""
+    s = load_scenario("paper-mpc-6")
+    with pytest.raises(ValueError, match="only zero voltages"):
+        MPCController().reset(s.with_changes(controller={"heading_model": "ac",
+                                                         "alignment": "hard"}))
+    ctrl = MPCController()
+    ctrl.reset(s.with_changes(controller={"heading_model": "ac"}))  # auto: soft here
+    assert not ctrl.problem.hard
+    cmd = ctrl.step(first_observation(s))
+    assert np.max(np.abs(cmd.u_V)) > 10.0, cmd.u_V
+
+
+def test_settings_are_validated():
+    base = {"name": "mpc"}
+    assert MPCSettings.from_controller(base) == MPCSettings()
+    for bad, match in [
+        ({"horizn": 5}, "unknown MPC setting"),
+        ({"horizon": 0}, ">= 1"),
+        ({"horizon": 2.5}, "integer"),
+        ({"r_voltage": -1.0}, ">= 0"),
+        ({"solver": "magic"}, "one of"),
+        ({"heading_model": "full", "alignment": "hard"}, None),
+    ]:
+        settings = {**base, **bad}
+        if match is None:  # valid settings, impossible problem
+            s = load_scenario("paper-mpc-4").with_changes(controller=bad)
+            with pytest.raises(ValueError, match="needs heading_model"):
+                MPCController().reset(s)
+        else:
+            with pytest.raises(ValueError, match=match):
+                MPCSettings.from_controller(settings)
+
+
+def test_automatic_substeps_follow_the_voltage_bound():
+    """RK4 on the stiff headings: more substeps when the voltage bound, hence |E|^2, grows."""
+    s = load_scenario("one-wire")
+    low = MPCController()
+    low.reset(s)
+    high = MPCController()
+    high.reset(s.with_changes(device={"u_bound_V": 500.0}))
+    assert low.problem.substeps == 2
+    assert high.problem.substeps > 2 * low.problem.substeps
+    stiffness = NominalModel(s).heading_stiffness()
+    assert stiffness * s.run.dt_s / low.problem.substeps <= 2.785  # RK4's stability bound
