@@ -285,3 +285,46 @@ def test_zenoh_config_file_sets_the_endpoints(tmp_path):
     res = subprocess.run(cli("serve", "one-wire", "--zenoh-config", str(bad)), capture_output=True, text=True,
                          env=ENV, timeout=60)  # fmt: skip
     assert res.returncode == 2 and "not a valid Zenoh JSON5 configuration" in res.stderr
+
+
+def test_swap_from_two_stage_to_mpc_mid_run(tmp_path):
+    rec = tmp_path / "swap.mcap"
+    # one wire: two-stage plans over max_steps (its default k), so it is far from done at step 30
+    twin, ep = start_twin("one-wire", "--controller", "two-stage", "--controller", "mpc", record=rec)
+    mpc = start_controller("mpc", ep)
+    two_stage = None
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            # the standby first: the run starts when the active one (two-stage) comes alive
+            deadline = time.monotonic() + 300
+            while time.monotonic() < deadline:
+                st = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True,
+                                    env=ENV, timeout=30)  # fmt: skip
+                if st.returncode == 0 and "mpc" in json.loads(st.stdout)["alive"]:
+                    break
+                time.sleep(0.5)
+            assert watcher.last_step == -1, "the run must wait for its first controller"
+            two_stage = start_controller("two-stage", ep)
+            watcher.wait_step(30, timeout_s=120)
+            res = subprocess.run(cli("switch", "mpc", "--connect", ep, "--json"), capture_output=True, text=True,
+                                 env=ENV, timeout=30)  # fmt: skip
+            assert res.returncode == 0, res.stderr
+            ack = json.loads(res.stdout)
+            assert ack["ok"] is True and ack["active"] == "mpc" and ack["previous"] == "two-stage"
+            out, err = finish(twin, timeout_s=180)
+            watcher.close()
+        assert twin.returncode == 0, err
+        summary = summary_of(out)
+    finally:
+        stop_all(*(p for p in (twin, two_stage, mpc) if p is not None))
+    assert summary["success"] is True, summary
+    assert summary["controller"] == "mpc"
+    r = read_recording(rec)
+    switch = [e for e in r.events() if e["kind"] == "switch" and e["detail"].get("reason") == "request"]
+    assert len(switch) == 1 and switch[0]["detail"]["active"] == "mpc"
+    k = switch[0]["step"]
+    cmds = sorted(r.commands(), key=lambda c: c["step"])
+    assert {c["controller"] for c in cmds if c["step"] < k} == {"two-stage"}
+    assert {c["controller"] for c in cmds if c["step"] >= k} == {"mpc"}, "mpc from the next step on"
+    assert [s["step"] for s in r.states()] == list(range(summary["steps"] + 1)), "one state per step after a swap"
