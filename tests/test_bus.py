@@ -282,9 +282,12 @@ def test_zenoh_config_file_sets_the_endpoints(tmp_path):
         stop_all(twin, ctrl)
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: ")
+    work = tmp_path / "work"
+    work.mkdir()
     res = subprocess.run(cli("serve", "one-wire", "--zenoh-config", str(bad)), capture_output=True, text=True,
-                         env=ENV, timeout=60)  # fmt: skip
+                         env=ENV, timeout=60, cwd=work)  # fmt: skip
     assert res.returncode == 2 and "not a valid Zenoh JSON5 configuration" in res.stderr
+    assert list(work.rglob("*.mcap*")) == [], "a refused configuration leaves no recording behind"
 
 
 def test_swap_from_two_stage_to_mpc_mid_run(tmp_path):

@@ -103,7 +103,7 @@ def cmd_serve(args) -> int:
     import logging
 
     from plant_fmu.build import cached_fmu
-    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
+    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, make_config, open_session
     from twin.service import TwinService, TwinStartError
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="twin: %(message)s")
@@ -119,6 +119,7 @@ def cmd_serve(args) -> int:
     names = args.controller or [scenario.controller["name"]]
     fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
     listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    make_config(listen, args.connect, args.zenoh_config)  # a bad configuration fails before any file is made
     recorder = None
     if not args.no_record:
         from twin.recording import Recorder, default_path
