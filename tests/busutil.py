@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import socket
 import subprocess
 import sys
 import time
@@ -22,11 +23,27 @@ def cli(*args: str) -> list[str]:
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 
 
+def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Until the twin accepts TCP connections on port, so clients need not retry."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the twin exited with {proc.returncode}: {proc.stderr.read()}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"the twin did not listen on port {port} within {timeout_s} s")
+
+
 def start_twin(scenario: str, *args: str, record: Path | None = None) -> tuple[subprocess.Popen, str]:
-    endpoint = loopback_endpoint(free_port())
+    port = free_port()
+    endpoint = loopback_endpoint(port)
     cmd = cli("serve", scenario, "--listen", endpoint, "--json", *args)
     cmd += ["--record", str(record)] if record else ["--no-record"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    wait_listening(port, proc)
     return proc, endpoint
 
 
@@ -36,11 +53,9 @@ def start_controller(name: str, endpoint: str) -> subprocess.Popen:
 
 
 def client_session(endpoint: str) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    from twin.bus import open_session
+
+    return open_session(connect=[endpoint])
 
 
 class StateWatcher:
