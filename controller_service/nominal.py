@@ -55,6 +55,7 @@ import casadi as ca
 import numpy as np
 
 from plant_fmu import physics
+from plant_fmu.model import rk4_step
 
 __all__ = ["NominalModel"]
 
@@ -168,13 +169,8 @@ class NominalModel:
         headings are stiff while the positions are not.
         """
         h = (self.dt if dt is None else dt) / substeps
-        f = lambda x: self.pose_rate(x, ex, ey)  # noqa: E731
         for _ in range(substeps):
-            k1 = f(X)
-            k2 = f(X + 0.5 * h * k1)
-            k3 = f(X + 0.5 * h * k2)
-            k4 = f(X + h * k3)
-            X = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            X = rk4_step(lambda x: self.pose_rate(x, ex, ey), X, h)
         return X
 
     def full_step(self, X, U, substeps: int = 2, dt: float | None = None):

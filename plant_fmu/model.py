@@ -83,6 +83,15 @@ def pack_params(structure: Structure, values: dict) -> np.ndarray:
     return p
 
 
+def rk4_step(f, x, h):
+    """One classic RK4 step of dx/dt = f(x): the one integrator of the plant and the controllers."""
+    k1 = f(x)
+    k2 = f(x + 0.5 * h * k1)
+    k3 = f(x + 0.5 * h * k2)
+    k4 = f(x + h * k3)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 class PlantModel:
     """Symbolic plant of one structure: right-hand side, RK4 substep, outputs, noise scales."""
 
@@ -95,16 +104,18 @@ class PlantModel:
         self.P = ca.SX.sym("P", s.n_params)
         self.h = ca.SX.sym("h")
 
-    def _param(self, name: str):
+    def _param(self, name: str, P=None):
+        """Parameter name out of P (default: the symbolic P): an n-vector for wire parameters."""
+        P = self.P if P is None else P
         off = self.structure.param_offset(name)
         if name in WIRE_PARAMS:
-            return self.P[off : off + self.structure.n_wires]
-        return self.P[off]
+            return P[off : off + self.structure.n_wires]
+        return P[off]
 
     def _wire_fields(self, X, U, P):
         """(E_x, E_y) at every wire, each an n-vector."""
         s = self.structure
-        g = lambda name: P[s.param_offset(name)]  # noqa: E731
+        g = lambda name: self._param(name, P)  # noqa: E731
         n = s.n_wires
         ex, ey = [], []
         for i in range(n):
@@ -119,15 +130,14 @@ class PlantModel:
     def _rhs_expr(self, X, U, s_ac, P):
         s = self.structure
         n = s.n_wires
-        w = lambda name: P[s.param_offset(name) : s.param_offset(name) + n]  # noqa: E731
-        g = lambda name: P[s.param_offset(name)]  # noqa: E731
+        p = lambda name: self._param(name, P)  # noqa: E731
         ex, ey = self._wire_fields(X, U, P)
         theta = X[2 * n : 3 * n]
-        eps_f = physics.permittivity(g("relative_permittivity"))
-        mu = g("viscosity")
-        vx, vy = physics.velocity(theta, ex, ey, w("zeta_par"), w("zeta_perp"), eps_f, mu)
+        eps_f = physics.permittivity(p("relative_permittivity"))
+        mu = p("viscosity")
+        vx, vy = physics.velocity(theta, ex, ey, p("zeta_par"), p("zeta_perp"), eps_f, mu)
         om = physics.rotation_rate(
-            theta, ex, ey, w("epsilon"), w("kappa"), g("omega_ac"), s_ac, eps_f, mu
+            theta, ex, ey, p("epsilon"), p("kappa"), p("omega_ac"), s_ac, eps_f, mu
         )
         return ca.vertcat(vx, vy, om)
 
@@ -144,13 +154,8 @@ class PlantModel:
     @cached_property
     def rk4(self) -> ca.Function:
         """One classic RK4 substep of length h with U and s_ac held."""
-        f = lambda x: self._rhs_expr(x, self.U, self.s_ac, self.P)  # noqa: E731
-        X, h = self.X, self.h
-        k1 = f(X)
-        k2 = f(X + 0.5 * h * k1)
-        k3 = f(X + 0.5 * h * k2)
-        k4 = f(X + h * k3)
-        x_next = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x_next = rk4_step(lambda x: self._rhs_expr(x, self.U, self.s_ac, self.P), self.X, self.h)
+        h = self.h
         return ca.Function(
             "plant_rk4",
             [self.X, self.U, self.s_ac, self.P, h],
