@@ -45,12 +45,18 @@ class Command:
     u_V: np.ndarray
     ac_scale: float = 1.0
     diagnostics: Diagnostics = field(default_factory=Diagnostics)
+    # What the controller expects to apply next (row i for step k + 1 + i), if it plans ahead:
+    # the service falls back on it when a later step overruns its time budget.
+    plan_u_V: np.ndarray | None = None
 
 
 class Controller(ABC):
     """Base class: subclasses set ``name`` and implement reset and step."""
 
     name: ClassVar[str] = ""
+    # A controller runs in a supervised worker process, so that a solver stuck in native code can
+    # be ended; only one whose step cannot block (no solver, no I/O) may run inline.
+    isolate: ClassVar[bool] = True
 
     @abstractmethod
     def reset(self, scenario) -> None:
@@ -65,6 +71,7 @@ class ZeroController(Controller):
     """All electrodes at 0 V: the safe command, and a trivial controller for benchmarks."""
 
     name = "zero"
+    isolate = False
 
     def reset(self, scenario) -> None:
         self._m = scenario.device.rows * scenario.device.cols

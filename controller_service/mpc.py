@@ -372,4 +372,5 @@ class MPCController(Controller):
         diag = Diagnostics(
             solve_time_s=time.perf_counter() - t0, cost=cost, status=status, extra=extra
         )
-        return Command(u, 1.0, diag)
+        ahead = None if self._plan is None else np.clip(np.nan_to_num(self._plan[1:] * ub), -ub, ub)
+        return Command(u, 1.0, diag, plan_u_V=ahead)

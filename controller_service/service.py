@@ -1,14 +1,17 @@
-"""Run any registered controller on the bus.
+"""Run any registered controller on the bus, one run after another.
 
-The service takes the scenario from the twin's ``scenario`` queryable, resets its controller,
-declares its liveliness token and, while it is the active controller, answers each State with a
-Command and publishes its diagnostics. It learns who is active from the twin's events (and, on
-joining, from the ``control`` queryable), so standby controllers stay quiet.
+For each run the service waits for the twin, takes the scenario from its ``scenario`` queryable,
+resets its controller, declares its liveliness token and, while it is the active controller,
+answers each State with a Command on ``command/<name>`` and publishes its diagnostics.
+
+Nothing it receives is obeyed unchecked. States and events are decoded strictly (garbage is
+logged and ignored); an event only makes the service ask the twin's ``status`` queryable who is
+active or whether the run is over, so a forged event changes nothing. Each step has a time
+budget (``controller_service.worker``): the twin always hears an answer in time.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import threading
@@ -16,161 +19,255 @@ import time
 
 import numpy as np
 
-from controller_service import registry
 from controller_service.base import Observation
+from controller_service.worker import SupervisedController, WorkerError
 from twin.bus import Keys
-from twin.messages import encode_command
+from twin.messages import (
+    DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, decode_event, decode_json, decode_state, encode_command,
+    encode_json,
+)  # fmt: skip
 
 log = logging.getLogger("controller_service")
+
+LOCKSTEP_BUDGET_S = 2.0  # default step budget in lockstep; realtime takes REALTIME_BUDGET_FRACTION of dt
+REALTIME_BUDGET_FRACTION = 0.5
+QUERY_TIMEOUT_S = 2.0
 
 
 class ServiceError(RuntimeError):
     pass
 
 
-def query_json(session, key: str, payload: str | None = None, timeout_s: float = 5.0):
-    """The first JSON reply of a query on key, or None when nobody answered."""
+def query_json(session, key: str, payload: str | bytes | None = None, timeout_s: float = 5.0,
+               limit: int = DEFAULT_LIMITS.scenario_bytes):  # fmt: skip
+    """The first well-formed JSON reply of a query on key, or None when nobody answered."""
     kwargs = {"timeout": timeout_s}
     if payload is not None:
         kwargs["payload"] = payload
     for reply in session.get(key, **kwargs):
         if reply.ok is not None:
-            return json.loads(bytes(reply.ok.payload))
+            try:
+                return decode_json(reply.ok.payload.to_bytes(), limit, f"reply on {key}")
+            except MessageRejected as exc:
+                log.warning("ignored a reply: %s", exc)
     return None
 
 
-def wait_for_twin(session, keys: Keys, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        for reply in session.liveliness().get(keys.alive_twin, timeout=1.0):
-            if reply.ok is not None:
-                return
-        time.sleep(0.1)
-    raise ServiceError(
-        f"no twin '{keys.twin}' answered within {timeout_s:g} s; start one with 'twin serve' "
-        f"and check --connect / --twin-id"
-    )
+class _RateLimitedLog:
+    """One warning per kind per second at most: a flood of garbage must not become a flood of logs."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def warn(self, kind: str, text: str) -> None:
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._last.get(kind, -1e9) >= 1.0:
+            self._last[kind] = now
+            log.warning("%s (%d so far)", text, self.counts[kind])
 
 
 class ControllerService:
-    def __init__(self, name: str, session, keys: Keys, twin_timeout_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        name: str,
+        session,
+        keys: Keys,
+        *,
+        twin_timeout_s: float | None = None,
+        once: bool = False,
+        step_budget_s: float | None = None,
+        limits: Limits = DEFAULT_LIMITS,
+    ) -> None:
         self.name = name
         self.session = session
         self.keys = keys
         self.twin_timeout_s = twin_timeout_s
-        self.controller = registry.create(name)
-        self.active = False
-        self._states: queue.SimpleQueue = queue.SimpleQueue()
+        self.once = once
+        self.step_budget_s = step_budget_s
+        self.limits = limits
         self._done = threading.Event()
-        self._last_state: bytes | None = None
-        self._answered_step = -1
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.controller = SupervisedController(name, stop=self._done.is_set)
+        self._garbage = _RateLimitedLog()
         self.commands_sent = 0
+        self.runs = 0
 
     def stop(self) -> None:
         self._done.set()
-        self._states.put(None)
+        self._inbox.put(("stop", None))
+
+    # ---- Zenoh callbacks: hand over, never raise ----
 
     def _on_state(self, sample) -> None:
-        self._last_state = bytes(sample.payload)
-        self._states.put(self._last_state)
+        self._inbox.put(("state", sample.payload.to_bytes()))
 
     def _on_event(self, sample) -> None:
         try:
-            ev = json.loads(bytes(sample.payload))
-        except ValueError:
+            ev = decode_event(sample.payload.to_bytes(), self.limits)
+        except MessageRejected as exc:
+            self._garbage.warn("event", f"ignored an event: {exc}")
             return
-        kind, detail = ev.get("kind"), ev.get("detail") or {}
-        if kind in ("switch", "failover"):
-            was, self.active = self.active, detail.get("active") == self.name
-            if self.active and not was and self._last_state is not None:
-                # States and events arrive on different subscribers, in either order: answer the
-                # newest state once we know we are active (a state already answered is skipped).
-                self._states.put(self._last_state)
-        elif kind == "controller_lost" and detail.get("controller") == self.name:
-            self.active = False
-        elif kind == "finish":
-            self.stop()
+        if ev.kind in ("switch", "failover", "controller_lost", "finish"):
+            self._inbox.put(("check", ev.kind))
 
     def _on_twin_liveliness(self, sample) -> None:
         import zenoh
 
         if sample.kind == zenoh.SampleKind.DELETE:
-            log.info("twin gone")
-            self.stop()
+            self._inbox.put(("twin_gone", None))
+
+    # ---- runs ----
 
     def run(self) -> int:
-        keys, s = self.keys, self.session
-        wait_for_twin(s, keys, self.twin_timeout_s)
-        scenario_dict = query_json(s, keys.scenario)
-        if scenario_dict is None:
-            raise ServiceError(f"the twin did not answer the query on {keys.scenario}")
+        """Serve runs until stopped (or one run with ``once``)."""
+        try:
+            while not self._done.is_set():
+                try:
+                    self._serve_one_run()
+                except ServiceError:
+                    if self.once:
+                        raise
+                    log.exception("run failed; waiting for the next")
+                    self._done.wait(1.0)
+                if self.once:
+                    break
+        finally:
+            self.controller.close()
+        return 0
+
+    def _wait_for_twin(self) -> bool:
+        deadline = None if self.twin_timeout_s is None else time.monotonic() + self.twin_timeout_s
+        said = False
+        while not self._done.is_set():
+            for reply in self.session.liveliness().get(self.keys.alive_twin, timeout=1.0):
+                if reply.ok is not None:
+                    return True
+            if deadline is not None and time.monotonic() > deadline:
+                raise ServiceError(
+                    f"no twin '{self.keys.twin}' answered within {self.twin_timeout_s:g} s; start one with "
+                    f"'twin serve' and check --connect / --twin-id"
+                )
+            if not said:
+                log.info("waiting for twin %s", self.keys.twin)
+                said = True
+            self._done.wait(0.2)
+        return False
+
+    def _scenario(self):
         from twin.scenario import Scenario
 
-        scenario = Scenario.from_dict(scenario_dict, source=keys.scenario)
-        self.controller.reset(scenario)
-        pub_cmd = s.declare_publisher(keys.command)
+        d = query_json(self.session, self.keys.scenario, timeout_s=5.0, limit=self.limits.scenario_bytes)
+        if d is None:
+            raise ServiceError(f"the twin did not answer the query on {self.keys.scenario}")
+        try:
+            return Scenario.from_dict(d, source=self.keys.scenario)
+        except Exception as exc:  # a scenario from the bus is input like any other
+            raise ServiceError(f"the twin's scenario is not usable: {exc}") from None
+
+    def _status(self) -> dict | None:
+        st = query_json(self.session, self.keys.status, timeout_s=QUERY_TIMEOUT_S, limit=self.limits.query_bytes * 16)
+        return st if isinstance(st, dict) else None
+
+    def _serve_one_run(self) -> None:
+        keys, s = self.keys, self.session
+        if not self._wait_for_twin():
+            return
+        scenario = self._scenario()
+        try:
+            self.controller.reset(scenario)
+        except WorkerError as exc:
+            if self._done.is_set():
+                return
+            raise ServiceError(str(exc)) from None
+        budget = self.step_budget_s
+        if budget is None:
+            budget = (REALTIME_BUDGET_FRACTION * scenario.run.dt_s if scenario.run.mode == "realtime"
+                      else LOCKSTEP_BUDGET_S)  # fmt: skip
+        self._drain_inbox()
+        pub_cmd = s.declare_publisher(keys.command_for(self.name))
         pub_diag = s.declare_publisher(keys.diagnostics(self.name))
         subs = [
             s.declare_subscriber(keys.state, self._on_state),
             s.declare_subscriber(keys.events, self._on_event),
             s.liveliness().declare_subscriber(keys.alive_twin, self._on_twin_liveliness),
         ]
-        status = query_json(s, keys.control) or {}
-        self.active = status.get("active") == self.name
         token = s.liveliness().declare_token(keys.alive_controller(self.name))
-        log.info("controller %s ready for scenario %s", self.name, scenario.name)
+        log.info("controller %s ready for scenario %s (step budget %g s)", self.name, scenario.name, budget)
+        self.runs += 1
         try:
-            while not self._done.is_set():
-                try:
-                    payload = self._states.get(timeout=0.5)
-                except queue.Empty:
-                    continue
-                if payload is None:
-                    break
-                # answer only the newest state: older ones are already past
-                while True:
-                    try:
-                        newer = self._states.get_nowait()
-                    except queue.Empty:
-                        break
-                    if newer is None:
-                        self._done.set()
-                        break
-                    payload = newer
-                if self._done.is_set() or not self.active:
-                    continue
-                self._answer(payload, pub_cmd, pub_diag)
+            self._loop(scenario, budget, pub_cmd, pub_diag)
         finally:
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
-        return 0
+            pub_cmd.undeclare()
+            pub_diag.undeclare()
 
-    def _answer(self, payload: bytes, pub_cmd, pub_diag) -> None:
-        st = json.loads(payload)
-        if st["step"] <= self._answered_step:
-            return  # the twin sent it again (after a switch): answered already
-        self._answered_step = st["step"]
-        obs = Observation(
-            step=int(st["step"]),
-            t_s=float(st["t_s"]),
-            x_m=np.asarray(st["x_m"], dtype=float),
-            y_m=np.asarray(st["y_m"], dtype=float),
-            theta_rad=np.asarray(st["theta_rad"], dtype=float),
-        )
-        cmd = self.controller.step(obs)
+    def _drain_inbox(self) -> None:
+        while True:
+            try:
+                kind, _ = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            if kind == "stop":
+                self._done.set()
+
+    def _loop(self, scenario, budget: float, pub_cmd, pub_diag) -> None:
+        st = self._status() or {}
+        active = st.get("active") == self.name
+        newest: StateMessage | None = None
+        answered = -1
+        while not self._done.is_set():
+            try:
+                kind, payload = self._inbox.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if kind == "stop":
+                return
+            if kind == "twin_gone":
+                log.info("twin gone")
+                return
+            if kind == "check":
+                st = self._status()
+                if st is None or st.get("phase") == "finished":
+                    if payload == "finish":
+                        return  # confirmed, or the twin is gone with its queryables
+                elif payload == "finish":
+                    self._garbage.warn("unconfirmed", "ignored a finish event the twin does not confirm")
+                if st is not None:
+                    # States and events arrive on different subscribers, in either order: once
+                    # active, answer the newest state (below), unless it was answered already.
+                    active = st.get("active") == self.name
+            elif kind == "state":
+                try:
+                    newest = decode_state(payload, scenario.n_wires, self.limits)
+                except MessageRejected as exc:
+                    self._garbage.warn("state", f"ignored a state: {exc}")
+                    continue
+            if newest is None or not active or not self._inbox.empty():
+                continue  # answer only the newest state: older ones are already past
+            if newest.step == answered:
+                continue  # the twin sent it again (after a switch): answered already
+            answered = newest.step
+            self._answer(newest, budget, pub_cmd, pub_diag)
+
+    def _answer(self, state, budget: float, pub_cmd, pub_diag) -> None:
+        obs = Observation(step=state.step, t_s=state.t_s, x_m=state.x_m, y_m=state.y_m, theta_rad=state.theta_rad)
+        result = self.controller.step(obs, budget)
+        cmd = result.command
         pub_cmd.put(encode_command(self.name, obs.step, cmd.u_V, cmd.ac_scale))
         self.commands_sent += 1
         d = cmd.diagnostics
-        cost = d.cost if d.cost is None or np.isfinite(d.cost) else None
-        pub_diag.put(
-            json.dumps(
-                {
-                    "controller": self.name,
-                    "step": obs.step,
-                    "solve_time_s": float(d.solve_time_s),
-                    "cost": None if cost is None else float(cost),
-                    "status": str(d.status),
-                }
-            )
-        )
+        cost = d.cost if d.cost is not None and np.isfinite(d.cost) else None
+        pub_diag.put(encode_json({
+            "controller": self.name,
+            "step": obs.step,
+            "solve_time_s": float(d.solve_time_s) if np.isfinite(d.solve_time_s) else 0.0,
+            "cost": None if cost is None else float(cost),
+            "status": str(d.status)[:1000],
+            "fallback": result.fallback,
+            "worker_restarts": self.controller.restarts,
+        }))  # fmt: skip
+

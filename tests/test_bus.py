@@ -138,7 +138,7 @@ def test_plain_zenoh_client_reads_states_and_drives_the_twin(tmp_path):
             assert scenario["name"] == "one-wire"
             n_el = scenario["device"]["rows"] * scenario["device"]["cols"]
             states = []
-            pub = session.declare_publisher("nanowire/twin0/command")
+            pub = session.declare_publisher("nanowire/twin0/command/plain")
 
             def on_state(sample):
                 st = json.loads(sample.payload.to_string())
@@ -330,4 +330,5 @@ def test_swap_from_two_stage_to_mpc_mid_run(tmp_path):
     cmds = sorted(r.commands(), key=lambda c: c["step"])
     assert {c["controller"] for c in cmds if c["step"] < k} == {"two-stage"}
     assert {c["controller"] for c in cmds if c["step"] >= k} == {"mpc"}, "mpc from the next step on"
+    assert ack["step"] == k == min(c["step"] for c in cmds if c["controller"] == "mpc"), "the reply names mpc's first step"
     assert [s["step"] for s in r.states()] == list(range(summary["steps"] + 1)), "one state per step after a swap"

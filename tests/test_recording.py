@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import math
 import os
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 import jsonschema
+from twin.messages import bounded_payload
 import pytest
 from mcap.reader import make_reader
 
@@ -55,8 +57,8 @@ def one_of_each() -> list[tuple[str, dict]]:
         (f"{T}/command", command(0)),
         (f"{T}/diagnostics/mpc", {"controller": "mpc", "step": 0, "solve_time_s": 0.012,
                                   "cost": 3.5, "status": "Solve_Succeeded"}),
-        (f"{T}/command/rejected", {"reason": "wrong length", "received": {"u_V": [1, 2]},
-                                   "controller": "zero", "step": 0}),
+        (f"{T}/command/rejected", {"reason": "wrong length", "received": bounded_payload(b'{"u_V": [1, 2]}'),
+                                   "key": f"{T}/command/zero", "controller": "zero", "step": 0}),
         (f"{T}/state", state(1)),
         (f"{T}/events", {"kind": "switch", "step": 1, "t_s": 0.1,
                          "detail": {"from": "mpc", "to": "zero"}}),
@@ -197,24 +199,24 @@ def test_numpy_values_are_written_as_lists(tmp_path):
     assert read_recording(tmp_path / "np.mcap").states()[0]["x_m"] == [1.0, 2.0]
 
 
-def test_nan_in_rejected_payload_is_kept_as_text(tmp_path):
-    path = tmp_path / "nan.mcap"
-    received = {"controller": "bad", "step": 4, "u_V": [1.0, math.nan, math.inf, -math.inf],
-                "nested": {"ac_scale": math.nan}}
+def test_rejected_payloads_are_recorded_bounded(tmp_path):
+    path = tmp_path / "bounded.mcap"
+    huge = b'{"controller": "bad", "u_V": [' + b"1e400, " * 1_500_000 + b"NaN]}"  # about 10 MB
+    odd = b"\xff{oops"
     with Recorder(path, SCENARIO) as rec:
-        rec.write(f"{T}/command/rejected", {"reason": "non-finite voltage", "received": received,
-                                           "controller": "bad", "step": 4})
-        rec.write(f"{T}/command/rejected", {"reason": "not JSON", "received": b"\xff{oops",
-                                           "controller": None, "step": None})
+        for raw in (huge, odd):
+            rec.write(f"{T}/command/rejected", {"reason": "r", "key": f"{T}/command/bad", "controller": "bad",
+                                               "step": None, "received": bounded_payload(raw)})
         with pytest.raises(ValueError, match="state"):
             rec.write(f"{T}/state", {**state(0), "x_m": [math.nan, 0.0]})
         rec.write(f"{T}/state", state(0))  # still usable after a refused message
+    assert path.stat().st_size < 64 * 1024, "a 10 MB payload must not be recorded whole"
     rec = read_recording(path)
     first, second = rec.rejected()
-    assert first["received"]["u_V"] == [1.0, "NaN", "Infinity", "-Infinity"]
-    assert first["received"]["nested"] == {"ac_scale": "NaN"}
-    assert first["reason"] == "non-finite voltage"
-    assert second["received"] == "\\xff{oops" and second["controller"] is None
+    assert first["received"]["bytes"] == len(huge)
+    assert first["received"]["sha256"] == hashlib.sha256(huge).hexdigest()
+    assert first["received"]["head"] == huge[:1024].decode()
+    assert second["received"]["head"] == "\\xff{oops" and second["received"]["bytes"] == len(odd) == 6
     v = jsonschema.Draft202012Validator(SCHEMAS["command/rejected"])
     assert v.is_valid(first) and v.is_valid(second)
     assert rec.topics() == {f"{T}/command/rejected": 2, f"{T}/state": 1}

@@ -38,7 +38,17 @@ class Keys:
 
     @property
     def command(self) -> str:
+        """Recording-only channel of the commands the twin applied, one per step."""
         return f"{self.prefix}/command"
+
+    def command_for(self, controller: str) -> str:
+        """Where controller puts its commands: the key names the sender, so access control can
+        bind it to an identity."""
+        return f"{self.prefix}/command/{controller}"
+
+    @property
+    def commands(self) -> str:
+        return f"{self.prefix}/command/*"
 
     @property
     def rejected(self) -> str:
@@ -63,6 +73,11 @@ class Keys:
     @property
     def scenario(self) -> str:
         return f"{self.prefix}/scenario"
+
+    @property
+    def status(self) -> str:
+        """Queryable: the twin's status, for anyone who may read."""
+        return f"{self.prefix}/status"
 
     @property
     def control(self) -> str:

@@ -54,9 +54,19 @@ def cmd_build_fmu(args) -> int:
     return 0
 
 
+def _check_names(names: list[str]) -> None:
+    from twin.messages import check_name
+
+    for name in names:
+        reason = check_name(name)
+        if reason:
+            raise UsageError(reason)
+
+
 def _check_controllers(names: list[str]) -> None:
     from controller_service.registry import available
 
+    _check_names(names)
     for name in names:
         if name not in available():
             raise UsageError(f"unknown controller {name!r}; available: {', '.join(available())}")
@@ -117,6 +127,8 @@ def cmd_serve(args) -> int:
         scenario = scenario.with_changes(**changes)
     # expected controllers run elsewhere: they need not be registered in this process
     names = args.controller or [scenario.controller["name"]]
+    _check_names(names)
+    limits = _limits(args)
     fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
     listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
     make_config(listen, args.connect, args.zenoh_config)  # a bad configuration fails before any file is made
@@ -126,12 +138,15 @@ def cmd_serve(args) -> int:
 
         path = Path(args.record) if args.record else default_path(scenario.name)
         recorder = Recorder(path, scenario.to_dict(), metadata={"command": "serve", "controllers": ",".join(names),
-                            "twin_id": args.twin_id}, fmu_path=fmu)  # fmt: skip
+                            "twin_id": args.twin_id}, fmu_path=fmu, flush_interval_s=0.5)  # fmt: skip
+    if not args.zenoh_config:
+        print(f"twin: open mode on {', '.join(listen)}: any process that reaches it may command this twin; "
+              "use --secure DIR for credentials and access control", file=sys.stderr)  # fmt: skip
     try:
         with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
             service = TwinService(scenario, session, Keys(args.twin_id), controllers=names, failover=args.failover,
                                   recorder=recorder, fmu_path=fmu, command_timeout_s=args.command_timeout,
-                                  start_timeout_s=args.start_timeout)  # fmt: skip
+                                  start_timeout_s=args.start_timeout, limits=limits)  # fmt: skip
             _install_stop_handlers(service.stop)
             try:
                 summary = service.run()
@@ -156,9 +171,13 @@ def cmd_controller(args) -> int:
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="controller: %(message)s")
     _check_controllers([args.controller])
+    if args.step_budget is not None and not args.step_budget > 0:
+        raise UsageError("--step-budget must be > 0")
     connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
-    with open_session(connect=connect, config_file=args.zenoh_config) as session:
-        service = ControllerService(args.controller, session, Keys(args.twin_id), twin_timeout_s=args.twin_timeout)
+    twin_timeout = args.twin_timeout if args.twin_timeout is not None else (30.0 if args.once else None)
+    with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
+        service = ControllerService(args.controller, session, Keys(args.twin_id), twin_timeout_s=twin_timeout,
+                                    once=args.once, step_budget_s=args.step_budget, limits=_limits(args))  # fmt: skip
         _install_stop_handlers(service.stop)
         try:
             return service.run()
@@ -167,22 +186,38 @@ def cmd_controller(args) -> int:
             return EXIT_ERROR
 
 
-def _control_query(args, payload: str | None):
+def _limits(args):
+    from twin.messages import Limits
+
+    try:
+        return Limits(command_bytes=args.max_command_bytes) if getattr(args, "max_command_bytes", None) else Limits()
+    except ValueError as exc:
+        raise UsageError(f"--max-command-bytes: {exc}") from None
+
+
+def _client_listen(args) -> list[str]:
+    """Processes other than the twin listen on a free loopback port only (open mode)."""
+    return [] if args.zenoh_config else ["tcp/127.0.0.1:0"]
+
+
+def _query_twin(args, key: str, payload: str | None):
     from controller_service.service import query_json
-    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
+    from twin.bus import DEFAULT_PORT, loopback_endpoint, open_session
 
     connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
-    with open_session(connect=connect, config_file=args.zenoh_config) as session:
-        reply = query_json(session, Keys(args.twin_id).control, payload, timeout_s=args.timeout)
-    if reply is None:
-        print(f"error: no twin '{args.twin_id}' answered on {Keys(args.twin_id).control} within {args.timeout:g} s",
-              file=sys.stderr)  # fmt: skip
+    with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
+        reply = query_json(session, key, payload, timeout_s=args.timeout)
+    if not isinstance(reply, dict):
+        print(f"error: no twin '{args.twin_id}' answered on {key} within {args.timeout:g} s", file=sys.stderr)
         raise SystemExit(EXIT_ERROR)
     return reply
 
 
 def cmd_switch(args) -> int:
-    reply = _control_query(args, json.dumps({"select": args.name}))
+    from twin.bus import Keys
+
+    _check_names([args.name])
+    reply = _query_twin(args, Keys(args.twin_id).control, json.dumps({"select": args.name}))
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):
@@ -195,14 +230,20 @@ def cmd_switch(args) -> int:
 
 
 def cmd_status(args) -> int:
-    st = _control_query(args, None)
+    from twin.bus import Keys
+
+    st = _query_twin(args, Keys(args.twin_id).status, None)
     if args.json:
         print(json.dumps(st))
         return 0
-    state = "running" if st["running"] else ("finished" if st["finished"] else "starting")
-    print(f"twin {st['twin']}: {state}, scenario {st['scenario']}, {st['mode']}, step {st['step']}")
-    print(f"active controller: {st['active'] or 'none'}; failover {'on' if st['failover'] else 'off'}")
-    print(f"live controllers: {', '.join(st['alive']) or 'none'}")
+    try:
+        print(f"twin {st['twin']}: {st['phase']}, scenario {st['scenario']}, {st['mode']}, step {st['step']}")
+        print(f"active controller: {st['active'] or 'none'}; failover {'on' if st['failover'] else 'off'}")
+        print(f"live controllers: {', '.join(st['alive']) or 'none'}")
+        print(f"rejected messages: {st['rejected']}; dropped in overload: {st['dropped']}")
+    except (KeyError, TypeError):
+        print(f"error: the status reply is not a twin's status: {json.dumps(st)[:200]}", file=sys.stderr)
+        return EXIT_ERROR
     return 0
 
 
@@ -333,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fmu", metavar="PATH", help="use this plant FMU instead of building one")
     s.add_argument("--record", metavar="PATH", help="recording file (default recordings/<scenario>-<UTC>.mcap)")
     s.add_argument("--no-record", action="store_true", help="do not record")
+    s.add_argument("--max-command-bytes", type=int, metavar="N",
+                   help="largest command payload accepted (default 65536); larger ones are rejected")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("-v", "--verbose", action="store_true", help="log events")
     s.set_defaults(func=cmd_serve)
@@ -340,7 +383,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("controller", help="run a controller service on the bus")
     s.add_argument("--controller", required=True, metavar="NAME", help="registered controller name")
     add_bus_arguments(s)
-    s.add_argument("--twin-timeout", type=float, default=30.0, metavar="S", help="how long to wait for the twin")
+    s.add_argument("--once", action="store_true", help="serve one run, then exit (default: serve runs until stopped)")
+    s.add_argument("--twin-timeout", type=float, metavar="S",
+                   help="how long to wait for a twin (default: forever; 30 s with --once)")
+    s.add_argument("--step-budget", type=float, metavar="S",
+                   help="time budget of one step; an overrun is answered with the last plan or zero volts "
+                        "(default: 2 s in lockstep, half of dt in realtime)")
     s.add_argument("-v", "--verbose", action="store_true", help="log progress")
     s.set_defaults(func=cmd_controller)
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from twin.bus import Keys, free_port, loopback_endpoint, open_session
+from twin.messages import MessageRejected, decode_state
 from twin.summary import RunSummary
 
 
@@ -53,7 +54,7 @@ def run_over_bus(
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     twin = subprocess.Popen(_cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     procs = [
-        subprocess.Popen(_cli("controller", "--controller", name, "--connect", endpoint, "--twin-id", twin_id),
+        subprocess.Popen(_cli("controller", "--controller", name, "--connect", endpoint, "--twin-id", twin_id, "--once"),
                          stdout=subprocess.DEVNULL, env=env)  # fmt: skip
         for name in controllers
     ]
@@ -64,15 +65,15 @@ def run_over_bus(
 
     def on_state(sample) -> None:
         try:
-            step = json.loads(bytes(sample.payload))["step"]
-        except (ValueError, KeyError):
+            step = decode_state(sample.payload.to_bytes()).step
+        except MessageRejected:
             return
         if step > last[0]:
             bar.update(step - last[0])
             last[0] = step
 
     try:
-        with open_session(connect=[endpoint]) as session:
+        with open_session(listen=["tcp/127.0.0.1:0"], connect=[endpoint]) as session:
             sub = session.declare_subscriber(keys.state, on_state) if progress else None
             out, err = twin.communicate()
             if sub is not None:

@@ -1,29 +1,155 @@
-"""The bus messages (UTF-8 JSON, SI units) and the checks a command must pass before it is applied.
+"""The bus messages (UTF-8 JSON, SI units): strict decoders, encoders, and the checks a command
+must pass before it is applied.
 
 State:   {"step", "t_s", "x_m", "y_m", "theta_rad", "field_V_per_m": [[ex, ey], ...]}
 Command: {"controller", "step", "u_V": [rows*cols values], "ac_scale"}
+Event:   {"kind", "step", "t_s", "detail": {...}}
+
+Every payload that arrives over the bus is hostile until decoded here. The decoders are typed
+(msgspec), so a payload is refused before anything is built from it when it is over its size
+limit, is not UTF-8 JSON, does not match its schema (unknown keys, wrong types, nesting that the
+schema does not allow), holds an integer beyond 2^53 or a number that does not fit a finite
+float64. No decoder raises anything but ``MessageRejected``; its text is the reason recorded.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
 import math
+import re
 from dataclasses import dataclass
+from typing import Annotated, Any
 
+import msgspec
 import numpy as np
 
 AC_SCALE_MAX = 10.0
+MAX_INT = 2**53  # integers beyond this lose precision in a float64, as JavaScript readers hold them
+RECORDED_HEAD_BYTES = 1024  # a rejected payload is recorded as its first KiB, its length and SHA-256
+
+# A controller name is the last chunk of its command key: no Zenoh wildcards or separators, and
+# not one of the twin's own names.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+RESERVED_NAMES = frozenset({"safe", "rejected", "twin"})
 
 
-class CommandRejected(ValueError):
-    """A command that is not applied; str() is the reason, as recorded."""
+@dataclass(frozen=True)
+class Limits:
+    """Size limits of incoming payloads, bytes. The schemas bound everything else."""
+
+    command_bytes: int = 64 * 1024
+    state_bytes: int = 1024 * 1024  # a State grows with the wires: 1 MiB holds thousands
+    event_bytes: int = 64 * 1024
+    diagnostics_bytes: int = 64 * 1024
+    query_bytes: int = 4 * 1024
+    scenario_bytes: int = 1024 * 1024
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 64:
+                raise ValueError(f"limit {name} must be an integer of at least 64 bytes")
+
+
+DEFAULT_LIMITS = Limits()
+
+
+class MessageRejected(ValueError):
+    """A payload that is not used; str() is the reason, as recorded."""
+
+
+CommandRejected = MessageRejected  # the name the twin's arbitration speaks of
+
+Int53 = Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)]
+SignedInt53 = Annotated[int, msgspec.Meta(ge=-MAX_INT, le=MAX_INT)]
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+
+
+class _Command(msgspec.Struct, forbid_unknown_fields=True):
+    controller: Name
+    step: Int53
+    u_V: Annotated[list[float], msgspec.Meta(max_length=4096)]
+    ac_scale: float = 1.0
+
+
+class _State(msgspec.Struct, forbid_unknown_fields=True):
+    step: Int53
+    t_s: float
+    x_m: list[float]
+    y_m: list[float]
+    theta_rad: list[float]
+    field_V_per_m: list[tuple[float, float]]
+
+
+class _EventDetail(msgspec.Struct):
+    # Only what a controller acts on is typed; the rest of a detail is skipped unread.
+    active: str | None = None
+    controller: str | None = None
+
+
+class _Event(msgspec.Struct, forbid_unknown_fields=True):
+    kind: Annotated[str, msgspec.Meta(max_length=64)]
+    step: SignedInt53
+    t_s: float
+    detail: _EventDetail
+
+
+class _Diagnostics(msgspec.Struct):
+    controller: Name
+    step: SignedInt53
+    solve_time_s: float
+    cost: float | None = None
+    status: Annotated[str, msgspec.Meta(max_length=4096)] = "ok"
+
+
+class _Select(msgspec.Struct, forbid_unknown_fields=True):
+    select: Name
+
+
+_DECODERS = {t: msgspec.json.Decoder(t) for t in (_Command, _State, _Event, _Diagnostics, _Select)}
+_encoder = msgspec.json.Encoder()
+
+
+def _decode(payload: bytes, kind: type, limit: int, what: str):
+    if len(payload) > limit:
+        raise MessageRejected(f"{what} of {len(payload)} bytes is over the limit of {limit} bytes")
+    try:
+        return _DECODERS[kind].decode(payload)
+    except msgspec.ValidationError as exc:
+        text = str(exc)
+        if text.startswith("Number out of range") or text.startswith("Integer value out of range"):
+            text = text.replace("Number out of range", "number beyond float64 or the allowed range")
+        raise MessageRejected(f"{what} does not match its schema: {text}") from None
+    except msgspec.DecodeError as exc:
+        raise MessageRejected(f"{what} is not valid UTF-8 JSON: {exc}") from None
+    except RecursionError:
+        raise MessageRejected(f"{what} is nested too deeply") from None
+    except Exception as exc:  # a decoder must never take the process with it
+        raise MessageRejected(f"{what} cannot be decoded: {type(exc).__name__}") from None
+
+
+def _finite(values, what: str) -> np.ndarray:
+    a = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise MessageRejected(f"{what} holds NaN or infinite values")
+    return a
+
+
+# ---- commands ----
+
+
+@dataclass(frozen=True)
+class CommandMessage:
+    controller: str
+    step: int
+    u_V: np.ndarray
+    ac_scale: float
 
 
 def check_voltages(u, n_electrodes: int, u_bound: float) -> str | None:
     """The reason voltages cannot be applied, or None when they can."""
     try:
         a = np.asarray(u, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return "u_V must be a list of numbers"
     if a.ndim != 1 or a.size != n_electrodes:
         return f"u_V must hold {n_electrodes} values (one per electrode), got shape {list(a.shape)}"
@@ -36,56 +162,149 @@ def check_voltages(u, n_electrodes: int, u_bound: float) -> str | None:
     return None
 
 
-@dataclass(frozen=True)
-class CommandMessage:
-    controller: str
-    step: int
-    u_V: np.ndarray
-    ac_scale: float
+def decode_command(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> CommandMessage:
+    """A Command that matches the schema (not yet checked against a device)."""
+    c = _decode(payload, _Command, limits.command_bytes, "command")
+    return CommandMessage(c.controller, c.step, np.asarray(c.u_V, dtype=float), float(c.ac_scale))
 
 
-def parse_command(payload: bytes | str, n_electrodes: int, u_bound: float) -> CommandMessage:
-    """Decode and check a Command; raises CommandRejected with the reason."""
-    try:
-        d = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CommandRejected(f"payload is not valid UTF-8 JSON: {exc}") from None
-    if not isinstance(d, dict):
-        raise CommandRejected("a command must be a JSON object")
-    missing = [k for k in ("controller", "step", "u_V") if k not in d]
-    if missing:
-        raise CommandRejected(f"missing keys: {', '.join(missing)}")
-    unknown = sorted(set(d) - {"controller", "step", "u_V", "ac_scale"})
-    if unknown:
-        raise CommandRejected(f"unknown keys: {', '.join(unknown)}")
-    controller, step, u, ac = d["controller"], d["step"], d["u_V"], d.get("ac_scale", 1.0)
-    if not isinstance(controller, str) or not controller:
-        raise CommandRejected("controller must be a non-empty string")
-    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
-        raise CommandRejected("step must be a non-negative integer")
-    if not isinstance(u, list) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in u):
-        raise CommandRejected("u_V must be a list of numbers")
-    reason = check_voltages(u, n_electrodes, u_bound)
+def check_command(cmd: CommandMessage, n_electrodes: int, u_bound: float) -> None:
+    """Raises MessageRejected when the command cannot be applied to this device."""
+    reason = check_voltages(cmd.u_V, n_electrodes, u_bound)
     if reason:
-        raise CommandRejected(reason)
-    if isinstance(ac, bool) or not isinstance(ac, (int, float)) or not math.isfinite(ac) or not 0 <= ac <= AC_SCALE_MAX:
-        raise CommandRejected(f"ac_scale must be a number in 0..{AC_SCALE_MAX:g}")
-    return CommandMessage(controller, step, np.asarray(u, dtype=float), float(ac))
+        raise MessageRejected(reason)
+    if not (math.isfinite(cmd.ac_scale) and 0.0 <= cmd.ac_scale <= AC_SCALE_MAX):
+        raise MessageRejected(f"ac_scale must be a number in 0..{AC_SCALE_MAX:g}")
+
+
+def parse_command(payload: bytes, n_electrodes: int, u_bound: float,
+                  limits: Limits = DEFAULT_LIMITS) -> CommandMessage:  # fmt: skip
+    """Decode and check a Command; raises MessageRejected with the reason."""
+    cmd = decode_command(payload, limits)
+    check_command(cmd, n_electrodes, u_bound)
+    return cmd
 
 
 def encode_command(controller: str, step: int, u_V: np.ndarray, ac_scale: float = 1.0) -> bytes:
-    return json.dumps(
-        {"controller": controller, "step": int(step), "u_V": [float(v) for v in u_V], "ac_scale": float(ac_scale)}
-    ).encode()
+    return _encoder.encode(_Command(controller, int(step), np.asarray(u_V, dtype=float).tolist(), float(ac_scale)))
 
 
-def state_dict(step: int, t_s: float, outputs: np.ndarray) -> dict:
+# ---- states ----
+
+
+@dataclass(frozen=True)
+class StateMessage:
+    step: int
+    t_s: float
+    x_m: np.ndarray
+    y_m: np.ndarray
+    theta_rad: np.ndarray
+
+
+def decode_state(payload: bytes, n_wires: int | None = None, limits: Limits = DEFAULT_LIMITS) -> StateMessage:
+    """A State with finite numbers and, given n_wires, one pose per wire."""
+    s = _decode(payload, _State, limits.state_bytes, "state")
+    n = len(s.x_m)
+    if not (len(s.y_m) == len(s.theta_rad) == len(s.field_V_per_m) == n):
+        raise MessageRejected("state: x_m, y_m, theta_rad and field_V_per_m must have one entry per wire")
+    if n_wires is not None and n != n_wires:
+        raise MessageRejected(f"state holds {n} wires, the scenario {n_wires}")
+    if not math.isfinite(s.t_s):
+        raise MessageRejected("state: t_s is not finite")
+    return StateMessage(s.step, s.t_s, _finite(s.x_m, "state x_m"), _finite(s.y_m, "state y_m"),
+                        _finite(s.theta_rad, "state theta_rad"))  # fmt: skip
+
+
+def encode_state(step: int, t_s: float, outputs: np.ndarray) -> bytes:
     """State message from the plant outputs (5, n): x, y, theta, Ex, Ey."""
+    return _encoder.encode(
+        _State(int(step), float(t_s), outputs[0].tolist(), outputs[1].tolist(), outputs[2].tolist(),
+               np.column_stack([outputs[3], outputs[4]]).tolist())  # fmt: skip
+    )
+
+
+# ---- events, diagnostics, queries ----
+
+
+@dataclass(frozen=True)
+class EventMessage:
+    kind: str
+    step: int
+    active: str | None
+    controller: str | None
+
+
+def decode_event(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> EventMessage:
+    e = _decode(payload, _Event, limits.event_bytes, "event")
+    return EventMessage(e.kind, e.step, e.detail.active, e.detail.controller)
+
+
+def encode_json(message: Any) -> bytes:
+    """Any message the twin or a controller sends (dicts, lists, numbers; non-finite floats are
+    refused, so nothing on the bus is JSON that strict readers cannot read)."""
+    return _encoder.encode(_check_finite(message))
+
+
+def _check_finite(message: Any) -> Any:
+    if isinstance(message, float) and not math.isfinite(message):
+        raise ValueError(f"non-finite number {message!r} in an outgoing message")
+    if isinstance(message, dict):
+        for v in message.values():
+            _check_finite(v)
+    elif isinstance(message, (list, tuple)):
+        for v in message:
+            _check_finite(v)
+    return message
+
+
+@dataclass(frozen=True)
+class DiagnosticsMessage:
+    controller: str
+    step: int
+    solve_time_s: float
+
+
+def decode_diagnostics(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> DiagnosticsMessage:
+    d = _decode(payload, _Diagnostics, limits.diagnostics_bytes, "diagnostics")
+    if not (math.isfinite(d.solve_time_s) and d.solve_time_s >= 0):
+        raise MessageRejected("diagnostics: solve_time_s must be a finite number >= 0")
+    return DiagnosticsMessage(d.controller, d.step, d.solve_time_s)
+
+
+def decode_select(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> str:
+    """The controller name of a ``{"select": NAME}`` query."""
+    return _decode(payload, _Select, limits.query_bytes, "selection").select
+
+
+def decode_json(payload: bytes, limit: int, what: str) -> Any:
+    """Free-form JSON within a size limit (the scenario): the caller validates the content."""
+    if len(payload) > limit:
+        raise MessageRejected(f"{what} of {len(payload)} bytes is over the limit of {limit} bytes")
+    try:
+        return msgspec.json.decode(payload)
+    except RecursionError:
+        raise MessageRejected(f"{what} is nested too deeply") from None
+    except Exception as exc:
+        raise MessageRejected(f"{what} is not valid JSON: {exc}") from None
+
+
+# ---- names and bounded records of what was refused ----
+
+
+def check_name(name: str) -> str | None:
+    """Why name cannot be a controller's name on the bus, or None when it can."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        return (f"controller name {name!r} must be 1-64 letters, digits, '_', '-' or '.', "
+                "starting with a letter, digit or '_'")  # fmt: skip
+    if name in RESERVED_NAMES:
+        return f"controller name {name!r} is reserved by the twin"
+    return None
+
+
+def bounded_payload(raw: bytes) -> dict:
+    """What is recorded of a refused payload: its first KiB as text, its length and SHA-256."""
     return {
-        "step": int(step),
-        "t_s": float(t_s),
-        "x_m": outputs[0].tolist(),
-        "y_m": outputs[1].tolist(),
-        "theta_rad": outputs[2].tolist(),
-        "field_V_per_m": np.column_stack([outputs[3], outputs[4]]).tolist(),
+        "head": raw[:RECORDED_HEAD_BYTES].decode("utf-8", "backslashreplace"),
+        "bytes": len(raw),
+        "sha256": hashlib.sha256(raw).hexdigest(),
     }

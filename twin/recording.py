@@ -109,11 +109,21 @@ SCHEMAS: dict[str, dict] = {
     "command/rejected": {
         "$schema": _DRAFT,
         "title": "nanowire.RejectedCommand",
-        "description": "A command the twin refused, with the reason and the payload as received.",
+        "description": "A message the twin refused: the reason, the key it came on, and the payload "
+                       "recorded bounded (its first KiB as text, its length and SHA-256).",
         "type": "object",
         "properties": {
             "reason": {"type": "string"},
-            "received": {},
+            "key": {"type": "string"},
+            "received": {
+                "type": "object",
+                "properties": {
+                    "head": {"type": "string"},
+                    "bytes": {"type": "integer", "minimum": 0},
+                    "sha256": {"type": "string"},
+                },
+                "required": ["head", "bytes", "sha256"],
+            },
             "controller": {"type": ["string", "null"]},
             "step": {"type": ["integer", "null"]},
         },
@@ -228,30 +238,6 @@ def _json_default(o: Any) -> Any:
 def _dumps(obj: Any) -> str:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False, ensure_ascii=False,
                       default=_json_default)
-
-
-def _float_text(x: float) -> str:
-    return "NaN" if math.isnan(x) else ("Infinity" if x > 0 else "-Infinity")
-
-
-def _lossless(obj: Any) -> Any:
-    """A JSON-safe copy of an arbitrary payload: non-finite floats become "NaN"/"Infinity"/
-    "-Infinity", bytes become text, anything else unknown becomes its repr. Nothing is dropped."""
-    if isinstance(obj, bool) or obj is None or isinstance(obj, (int, str)):
-        return obj
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else _float_text(obj)
-    if isinstance(obj, Mapping):
-        return {str(k): _lossless(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        return [_lossless(v) for v in obj]
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return bytes(obj).decode("utf-8", errors="backslashreplace")
-    if hasattr(obj, "tolist"):
-        return _lossless(obj.tolist())
-    if hasattr(obj, "item"):
-        return _lossless(obj.item())
-    return repr(obj)
 
 
 # ---- versions --------------------------------------------------------------------------------
@@ -422,16 +408,12 @@ class Recorder:
         """Record one message on ``topic`` (a full key such as ``nanowire/twin0/state``).
 
         ``log_time_ns`` defaults to now (ns since the Unix epoch), ``publish_time_ns`` to
-        ``log_time_ns``. Raises ``ValueError`` for a message that is not valid JSON (NaN, infinity)
-        except on ``.../command/rejected``, whose payload is kept with non-finite numbers as text.
+        ``log_time_ns``. Raises ``ValueError`` for a message that is not valid JSON (NaN, infinity).
         """
-        if schema_key(topic) == "command/rejected":
-            data = _dumps(_lossless(message))
-        else:
-            try:
-                data = _dumps(message)
-            except ValueError as e:
-                raise ValueError(f"message on {topic} is not valid JSON: {e}") from None
+        try:
+            data = _dumps(message)
+        except ValueError as e:
+            raise ValueError(f"message on {topic} is not valid JSON: {e}") from None
         self.write_raw(topic, data.encode("utf-8"), log_time_ns, publish_time_ns)
 
     def write_raw(

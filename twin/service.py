@@ -4,15 +4,15 @@ Lockstep (default): publish State k, wait for the active controller's Command k,
 State k+1. Realtime: step on the wall clock at dt with the latest valid command; a command older
 than the timeout gives way to safe voltages (all zero).
 
-One thread owns the plant and the run; Zenoh callbacks only put items into its inbox, except the
-``control`` queryable, which answers status and switches under a lock.
+One thread owns the plant, the arbitration and the recording's order; Zenoh callbacks only sort
+what arrives into the bounded inbox (``twin.inbox``), and answer status queries. The run thread
+takes one item at a time and hands it to the one handler of its kind; anything a handler raises
+is the rejection of that item, never the end of the run.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -20,15 +20,24 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from twin.bus import Keys
-from twin.messages import CommandRejected, parse_command, state_dict
+from twin.inbox import Inbox, Item
+from twin.messages import (
+    DEFAULT_LIMITS, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
+    decode_select, encode_json, encode_state,
+)  # fmt: skip
 from twin.plant import open_plant
-from twin.summary import RunSummary, all_within, position_errors_um
+from twin.summary import RunSummary, SolveTimes, all_within, position_errors_um
 
 log = logging.getLogger("twin.service")
 
 SAFE = "safe"  # controller name recorded for the twin's own safe-voltage commands
 COLLISION_DISTANCE_M = 10e-6
 LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
+IDLE_S = 0.2  # the run thread wakes at least this often: flushes the recording, checks its clocks
+SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
+REJECTION_EVENTS_PER_S = 100  # beyond this, rejections are recorded but announced as a count
+
+STARTING, RUNNING, FINISHED = "starting", "running", "finished"
 
 
 class TwinStartError(RuntimeError):
@@ -37,12 +46,24 @@ class TwinStartError(RuntimeError):
 
 @dataclass
 class _Arbiter:
-    """Who is alive and who is active; shared between the run thread and Zenoh callbacks."""
+    """Who is alive and who is active. Only the run thread changes ``active``; liveliness callbacks
+    change ``alive`` under the lock, status queries read both under it."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
     alive: set[str] = field(default_factory=set)
     active: str | None = None
-    lost: set[str] = field(default_factory=set)  # controllers that died during this run
+    selected: str | None = None  # chosen before the start
+
+
+@dataclass
+class _Selection:
+    """A selection query waiting for the run thread's answer."""
+
+    name: str
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    done: threading.Event = field(default_factory=threading.Event)
+    cancelled: bool = False
+    reply: dict | None = None
 
 
 class TwinService:
@@ -58,7 +79,8 @@ class TwinService:
         fmu_path=None,
         command_timeout_s: float | None = None,
         start_timeout_s: float = 60.0,
-        on_state=None,
+        limits: Limits = DEFAULT_LIMITS,
+        inbox: Inbox | None = None,
     ) -> None:
         self.scenario = scenario
         self.session = session
@@ -74,32 +96,54 @@ class TwinService:
             )
         self.timeout_s = command_timeout_s
         self.start_timeout_s = start_timeout_s
-        self.on_state = on_state
+        self.limits = limits
         self.mode = scenario.run.mode
         self.arb = _Arbiter()
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inbox = inbox or Inbox()
+        self.phase = STARTING
         self.step = 0
-        self.running = False
-        self.finished = False
+        self.rejected = 0
         self._stop = threading.Event()
-        self._solve_times: list[float] = []
+        self._solve_times = SolveTimes()
         self._pubs: dict[str, object] = {}
         self._colliding: set[tuple[int, int]] = set()
         self._last_state: bytes | None = None
         self._t_s = 0.0
+        self._handlers = {
+            "command": self._handle_command,
+            "diagnostics": self._handle_diagnostics,
+            "alive": self._handle_alive,
+            "lost": self._handle_lost,
+            "select": self._handle_select,
+            "stop": lambda item: self._stop.set(),
+        }
+        # the run's clocks and outcome, owned by the run thread
+        self._plant = None
+        self._outputs: np.ndarray | None = None
+        self._success = False
+        self._done = False
+        self._start_deadline = 0.0
+        self._waited_since = 0.0
+        self._next_tick = 0.0
+        self._latest: tuple[np.ndarray, float, float, str, int] | None = None  # realtime: u, ac, t, name, step
+        self._safe_announced = False
+        self._window_start = time.monotonic()
+        self._window_events = 0
+        self._suppressed = 0
+        self._dropped_reported = 0
 
     # ---- bus plumbing ----
 
     def _put(self, key: str, message: dict, record: bool = True) -> None:
-        payload = json.dumps(message, allow_nan=False).encode()
+        self._put_raw(key, encode_json(message), record)
+
+    def _put_raw(self, key: str, payload: bytes, record: bool = True) -> None:
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(key)
         pub.put(payload)
         if record and self.recorder is not None:
             self.recorder.write_raw(key, payload)
-        if key == self.keys.state:
-            self._last_state = payload
 
     def _record(self, topic: str, message: dict, t_ns: int | None = None) -> None:
         if self.recorder is not None:
@@ -112,85 +156,85 @@ class TwinService:
     def stop(self) -> None:
         """Ask the run to end (signal handlers call this); the recording is finished cleanly."""
         self._stop.set()
-        self.inbox.put(("stop", None, 0.0))
+        self.inbox.put_control(Item("stop"))
+
+    # ---- Zenoh callbacks: sort into the inbox, never raise ----
 
     def _on_command(self, sample) -> None:
-        self.inbox.put(("command", bytes(sample.payload), time.monotonic()))
+        try:
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
+            if name == self.arb.active:
+                self.inbox.put_active(item)
+            else:
+                self.inbox.put_other(item)
+        except Exception:  # a callback that raises would only be logged by Zenoh; keep it quiet
+            log.exception("command callback")
 
     def _on_diagnostics(self, sample) -> None:
-        # Only queue it: the run thread records it between steps, so this Zenoh thread does not
-        # compete for the interpreter while a command is being applied.
-        self.inbox.put(("diagnostics", (str(sample.key_expr), bytes(sample.payload)), time.time_ns()))
-
-    def _handle_diagnostics(self, key: str, raw: bytes, t_ns: int) -> None:
         try:
-            d = json.loads(raw)
-        except (ValueError, UnicodeDecodeError):
-            d = None
-        if not isinstance(d, dict):
-            self._record(key, {"malformed": raw.decode("utf-8", "replace")}, t_ns)
-            return
-        if self.recorder is not None:
-            try:
-                self.recorder.write_raw(key, json.dumps(d, allow_nan=False).encode(), t_ns)
-            except ValueError:
-                self._record(key, {"malformed": raw.decode("utf-8", "replace")}, t_ns)
-        if d.get("controller") == self.arb.active and isinstance(d.get("solve_time_s"), (int, float)):
-            self._solve_times.append(float(d["solve_time_s"]))
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
+        except Exception:
+            log.exception("diagnostics callback")
 
     def _on_liveliness(self, sample) -> None:
         import zenoh
 
-        name = self.keys.controller_from_alive_key(sample.key_expr)
-        with self.arb.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.arb.alive.add(name)
-                self.arb.lost.discard(name)
-            else:
-                self.arb.alive.discard(name)
-        self.inbox.put(("alive" if sample.kind == zenoh.SampleKind.PUT else "lost", name, time.monotonic()))
+        try:
+            name = self.keys.controller_from_alive_key(sample.key_expr)
+            put = sample.kind == zenoh.SampleKind.PUT
+            with self.arb.lock:
+                (self.arb.alive.add if put else self.arb.alive.discard)(name)
+            self.inbox.put_control(Item("alive" if put else "lost", name, None, time.monotonic()))
+        except Exception:
+            log.exception("liveliness callback")
 
     def _on_scenario_query(self, query) -> None:
-        query.reply(self.keys.scenario, json.dumps(self.scenario.to_dict()))
+        query.reply(self.keys.scenario, encode_json(self.scenario.to_dict()))
+
+    def _on_status_query(self, query) -> None:
+        query.reply(query.key_expr, encode_json(self.status()))
+
+    def _on_control_query(self, query) -> None:
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        reply = self.status() if not raw.strip() else self._select_request(raw)
+        query.reply(self.keys.control, encode_json(reply))
 
     def status(self) -> dict:
         with self.arb.lock:
-            return {
-                "twin": self.keys.twin,
-                "scenario": self.scenario.name,
-                "mode": self.mode,
-                "step": self.step,
-                "running": self.running,
-                "finished": self.finished,
-                "active": self.arb.active,
-                "alive": sorted(self.arb.alive),
-                "failover": self.failover,
-            }
-
-    def _on_control_query(self, query) -> None:
-        raw = bytes(query.payload) if query.payload is not None else b""
-        if not raw.strip():
-            reply = self.status()
-        else:
-            reply = self._select_request(raw)
-        query.reply(self.keys.control, json.dumps(reply))
+            alive, active = sorted(self.arb.alive), self.arb.active
+        return {
+            "twin": self.keys.twin,
+            "scenario": self.scenario.name,
+            "mode": self.mode,
+            "phase": self.phase,
+            "step": self.step,
+            "running": self.phase == RUNNING,
+            "finished": self.phase == FINISHED,
+            "active": active,
+            "alive": alive,
+            "failover": self.failover,
+            "rejected": self.rejected,
+            "dropped": self.inbox.total_dropped,
+        }
 
     def _select_request(self, raw: bytes) -> dict:
         try:
-            req = json.loads(raw)
-        except (ValueError, UnicodeDecodeError):
-            return {"ok": False, "error": 'payload must be JSON: {"select": NAME} or empty for status'}
-        if not isinstance(req, dict) or set(req) != {"select"} or not isinstance(req["select"], str):
-            return {"ok": False, "error": 'expected {"select": NAME}'}
-        name = req["select"]
-        with self.arb.lock:
-            if name not in self.arb.alive:
-                alive = ", ".join(sorted(self.arb.alive)) or "none"
-                return {"ok": False, "error": f"controller {name!r} is not alive (alive: {alive})"}
-            previous, self.arb.active = self.arb.active, name
-            step = self.step
-        self.inbox.put(("switched", (previous, name), time.monotonic()))
-        return {"ok": True, "active": name, "previous": previous, "step": step}
+            name = decode_select(raw, self.limits)
+        except MessageRejected as exc:
+            return {"ok": False, "error": f'{exc}; expected {{"select": NAME}} or an empty payload for status'}
+        if self.phase == FINISHED:
+            return {"ok": False, "error": "the run is finished"}
+        sel = _Selection(name)
+        if not self.inbox.put_control(Item("select", name, sel)):
+            return {"ok": False, "error": "the twin is overloaded; try again"}
+        if not sel.done.wait(SELECT_TIMEOUT_S):
+            with sel.lock:
+                if sel.reply is None:
+                    sel.cancelled = True
+                    return {"ok": False, "error": f"the twin did not take the selection within {SELECT_TIMEOUT_S:g} s"}
+        return sel.reply
 
     # ---- the run ----
 
@@ -198,68 +242,247 @@ class TwinService:
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
-            token = s.liveliness().declare_token(keys.alive_twin)
-            subs = [
-                s.declare_subscriber(keys.command, self._on_command),
+            self._plant = plant
+            self._outputs = plant.outputs
+            # Everything a controller may ask for exists before the token says the twin is here.
+            declared = [
+                s.declare_subscriber(keys.commands, self._on_command),
                 s.declare_subscriber(keys.all_diagnostics, self._on_diagnostics),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
-            ]
-            queryables = [
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
+                s.declare_queryable(keys.status, self._on_status_query),
                 s.declare_queryable(keys.control, self._on_control_query),
             ]
+            token = s.liveliness().declare_token(keys.alive_twin)
             try:
-                self.running = True
-                summary = self._loop(plant, t0)
+                self._loop()
             finally:
-                self.running = False
-                self.finished = True
-                for q in queryables:
-                    q.undeclare()
-                for sub in subs:
-                    sub.undeclare()
+                self.phase = FINISHED
                 token.undeclare()
-        return summary
+                for d in declared:
+                    d.undeclare()
+            return self._finish(time.perf_counter() - t0)
+
+    def _loop(self) -> None:
+        self._start_deadline = time.monotonic() + self.start_timeout_s
+        while not self._stop.is_set():
+            self._advance()
+            if self._done:
+                return
+            item = self.inbox.get(self._wait_s())
+            if item is not None:
+                self._dispatch(item)
+            self._housekeeping()
+
+    def _dispatch(self, item: Item) -> None:
+        try:
+            self._handlers[item.kind](item)
+        except Exception as exc:  # one bad item must not end the run
+            log.exception("handling %s from %s", item.kind, item.name)
+            reason = f"internal error while handling it: {type(exc).__name__}: {exc}"
+            if item.kind in ("command", "diagnostics"):
+                self._reject(reason, item)
+            else:
+                self.event("error", item=item.kind, name=item.name, reason=reason)
+
+    def _wait_s(self) -> float:
+        now = time.monotonic()
+        if self.phase == RUNNING and self.mode == "realtime":
+            return min(IDLE_S, max(0.0, self._next_tick - now))
+        if self.phase == RUNNING and self.arb.active is not None:
+            return min(IDLE_S, max(0.0, self._waited_since + self.timeout_s - now))
+        return IDLE_S
+
+    def _advance(self) -> None:
+        """The clocks: start the run, take the realtime tick, fire the lockstep watchdog."""
+        now = time.monotonic()
+        if self.phase == STARTING:
+            self._try_start(now)
+        elif self.mode == "realtime":
+            if now >= self._next_tick:
+                self._realtime_tick(now)
+        elif self.arb.active is not None and now >= self._waited_since + self.timeout_s:
+            self._lockstep_timeout()
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        if now - self._window_start >= 1.0:
+            if self._suppressed:
+                self.event("rejections_suppressed", count=self._suppressed, per_s=REJECTION_EVENTS_PER_S)
+            dropped = self.inbox.total_dropped
+            if dropped > self._dropped_reported:
+                self.event("overload", dropped=dropped - self._dropped_reported, dropped_total=dropped,
+                           lanes=dict(self.inbox.dropped))  # fmt: skip
+                self._dropped_reported = dropped
+            self._window_start, self._window_events, self._suppressed = now, 0, 0
+        if self.recorder is not None:
+            self.recorder.maybe_flush()
+
+    # ---- start ----
 
     def _pick_initial(self, timed_out: bool) -> str | None:
-        """The first preferred controller; another preferred one only with failover after the wait."""
+        """A selection made before the start, else the first preferred controller; another
+        preferred one only with failover after the wait."""
         with self.arb.lock:
-            if self.preferred[0] in self.arb.alive:
-                return self.preferred[0]
+            for name in (self.arb.selected, self.preferred[0]):
+                if name is not None and name in self.arb.alive:
+                    return name
             if timed_out and self.failover:
                 return next((n for n in self.preferred if n in self.arb.alive), None)
         return None
 
-    def _wait_for_start(self) -> None:
-        deadline = time.monotonic() + self.start_timeout_s
-        while not self._stop.is_set():
-            name = self._pick_initial(time.monotonic() > deadline)
-            if name:
-                with self.arb.lock:
-                    self.arb.active = name
-                self.event("switch", active=name, previous=None, reason="start")
-                return
-            try:
-                self.inbox.get(timeout=max(0.0, min(0.2, deadline - time.monotonic())))
-            except queue.Empty:
-                pass
-            if time.monotonic() > deadline and self._pick_initial(True) is None:
+    def _try_start(self, now: float) -> None:
+        timed_out = now > self._start_deadline
+        name = self._pick_initial(timed_out)
+        if name is None:
+            if timed_out:
                 raise TwinStartError(
                     f"no controller of {', '.join(self.preferred)} came alive within {self.start_timeout_s:g} s; "
                     f"start one with 'twin controller --controller NAME'"
                 )
+            return
+        with self.arb.lock:
+            self.arb.active = name
+            reason = "selected" if name == self.arb.selected else "start"
+        self.phase = RUNNING
+        self.event("switch", active=name, previous=None, reason=reason)
+        self._publish_state()
+        self._waited_since = self._next_tick = time.monotonic()
+        self._next_tick += self.scenario.run.dt_s
+        self._check_done()
 
-    def _publish_state(self, plant, outputs) -> None:
-        self._t_s = plant.time
-        self._put(self.keys.state, state_dict(self.step, plant.time, outputs))
-        if self.on_state:
-            self.on_state(self.step, outputs)
+    # ---- handlers ----
 
-    def _check_collisions(self, outputs) -> None:
-        n = outputs.shape[1]
+    def _handle_command(self, item: Item) -> None:
+        raw, name = item.payload, item.name
+        if self.phase != RUNNING:
+            self._reject("the run has not started", item)
+            return
+        try:
+            cmd = decode_command(raw, self.limits)
+            if cmd.controller != name:
+                raise MessageRejected(f"payload names controller {cmd.controller!r} but came on the key of {name!r}")
+            check_command(cmd, self.scenario.n_electrodes, self.scenario.device.u_bound_V)
+        except MessageRejected as exc:
+            self._reject(str(exc), item)
+            return
+        active = self.arb.active
+        if name != active:
+            self._reject(f"controller {name!r} is not active (active: {active})", item, cmd.step)
+        elif self.mode == "realtime":
+            self._hold(cmd, item)
+        elif cmd.step != self.step:
+            self._reject(f"step {cmd.step} is not the current step {self.step}", item, cmd.step)
+        else:
+            self._apply(cmd.u_V, cmd.ac_scale, cmd.controller)
+
+    def _hold(self, cmd, item: Item) -> None:
+        """Realtime: keep the newest command for the next tick; refuse the future and the past."""
+        if cmd.step > self.step:
+            self._reject(f"step {cmd.step} is in the future (current step {self.step})", item, cmd.step)
+        elif cmd.step < self.step - 1:
+            self._reject(f"step {cmd.step} is stale (current step {self.step})", item, cmd.step)
+        elif self._latest is not None and cmd.step <= self._latest[4] and self._latest[3] == cmd.controller:
+            self._reject(f"step {cmd.step} is not newer than the held command's step {self._latest[4]}",
+                         item, cmd.step)  # fmt: skip
+        else:
+            self._latest = (cmd.u_V, cmd.ac_scale, item.t, cmd.controller, cmd.step)
+
+    def _handle_diagnostics(self, item: Item) -> None:
+        try:
+            d = decode_diagnostics(item.payload, self.limits)
+            if d.controller != item.name:
+                raise MessageRejected(f"payload names controller {d.controller!r} but came on the key of {item.name!r}")
+        except MessageRejected as exc:
+            self._reject(f"diagnostics: {exc}", item)
+            return
+        if self.recorder is not None:
+            self.recorder.write_raw(self.keys.diagnostics(item.name), item.payload, item.t)
+        if d.controller == self.arb.active:
+            self._solve_times.add(d.solve_time_s)
+
+    def _handle_alive(self, item: Item) -> None:
+        if self.phase == RUNNING and self.arb.active is None and self.failover:
+            self._activate(item.name, None, "failover")
+
+    def _handle_lost(self, item: Item) -> None:
+        if self.phase == RUNNING and item.name == self.arb.active:
+            self._lose_active("liveliness lost")
+
+    def _handle_select(self, item: Item) -> None:
+        sel: _Selection = item.payload
+        with sel.lock:
+            if sel.cancelled:
+                return
+            with self.arb.lock:
+                alive = sel.name in self.arb.alive
+                names = ", ".join(sorted(self.arb.alive)) or "none"
+            if not alive:
+                sel.reply = {"ok": False, "error": f"controller {sel.name!r} is not alive (alive: {names})"}
+            elif self.phase == STARTING:
+                with self.arb.lock:
+                    self.arb.selected = sel.name
+                sel.reply = {"ok": True, "active": sel.name, "previous": None, "step": 0}
+            elif self.phase == RUNNING:
+                previous = self.arb.active
+                self._activate(sel.name, previous, "switch", reason="request")
+                # The new controller answers the State of this step, republished just now.
+                sel.reply = {"ok": True, "active": sel.name, "previous": previous, "step": self.step}
+            else:
+                sel.reply = {"ok": False, "error": "the run is finished"}
+            sel.done.set()
+
+    def _activate(self, name: str, previous: str | None, kind: str, **detail) -> None:
+        with self.arb.lock:
+            self.arb.active = name
+        self.event(kind, active=name, previous=previous, **detail)
+        self._republish()  # the newly active controller learns it is active only now
+        self._waited_since = time.monotonic()
+        self._latest = None
+
+    # ---- stepping ----
+
+    def _reject(self, reason: str, item: Item, step: int | None = None) -> None:
+        self.rejected += 1
+        key = f"{self.keys.command}/{item.name}" if item.kind == "command" else self.keys.diagnostics(item.name)
+        self._record(self.keys.rejected, {"reason": reason, "key": key, "controller": item.name, "step": step,
+                                          "received": bounded_payload(item.payload)})  # fmt: skip
+        if self._window_events < REJECTION_EVENTS_PER_S:
+            self._window_events += 1
+            self.event("rejection", reason=reason, controller=item.name, command_step=step)
+        else:
+            self._suppressed += 1
+
+    def _publish_state(self) -> None:
+        self._t_s = self._plant.time
+        self._last_state = encode_state(self.step, self._t_s, self._outputs)
+        self._put_raw(self.keys.state, self._last_state)
+
+    def _apply(self, u: np.ndarray, ac_scale: float, controller: str) -> None:
+        self._record(self.keys.command, {"controller": controller, "step": self.step, "u_V": u.tolist(),
+                                         "ac_scale": ac_scale})  # fmt: skip
+        self._outputs = self._plant.step(u, self.scenario.run.dt_s, ac_scale)
+        self.step += 1
+        self._publish_state()
+        self._check_collisions()
+        self._waited_since = time.monotonic()
+        self._check_done()
+
+    def _apply_safe(self) -> None:
+        self._apply(np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
+
+    def _check_done(self) -> None:
+        sc = self.scenario
+        errors = position_errors_um(self._outputs[0], self._outputs[1], sc.targets_m())
+        self._success = all_within(errors, sc.run.tolerance_um)
+        self._done = self._success or self.step >= sc.run.max_steps
+
+    def _check_collisions(self) -> None:
+        x, y = self._outputs[0], self._outputs[1]
+        n = x.size
         for i in range(n):
             for j in range(i + 1, n):
-                d = float(np.hypot(outputs[0, i] - outputs[0, j], outputs[1, i] - outputs[1, j]))
+                d = float(np.hypot(x[i] - x[j], y[i] - y[j]))
                 pair = (i, j)
                 if d < COLLISION_DISTANCE_M and pair not in self._colliding:
                     self._colliding.add(pair)
@@ -267,33 +490,22 @@ class TwinService:
                 elif d >= COLLISION_DISTANCE_M:
                     self._colliding.discard(pair)
 
-    def _reject(self, reason: str, raw: bytes, parsed=None) -> None:
-        received: object
-        try:
-            received = json.loads(raw)
-        except (ValueError, UnicodeDecodeError):
-            received = raw.decode("utf-8", "replace")
-        controller = parsed.controller if parsed else (received.get("controller") if isinstance(received, dict) else None)
-        step = parsed.step if parsed else (received.get("step") if isinstance(received, dict) else None)
-        rec = {
-            "reason": reason,
-            "received": _json_safe(received),
-            "controller": controller if isinstance(controller, str) else None,
-            "step": step if isinstance(step, int) and not isinstance(step, bool) else None,
-        }
-        self._record(self.keys.rejected, rec)
-        self.event("rejection", reason=reason, controller=rec["controller"], command_step=rec["step"])
+    def _realtime_tick(self, now: float) -> None:
+        latest = self._latest
+        if latest is not None and now - latest[2] <= self.timeout_s:
+            self._apply(latest[0], latest[1], latest[3])
+            self._safe_announced = False
+        else:
+            if not self._safe_announced:
+                self.event("timeout", controller=self.arb.active, timeout_s=self.timeout_s)
+                self.event("safe", voltages="zero")
+                self._safe_announced = True
+            self._apply_safe()
+        self._next_tick += self.scenario.run.dt_s
+        if self._next_tick < now - self.scenario.run.dt_s:  # far behind (a pause): no burst of catch-up steps
+            self._next_tick = now + self.scenario.run.dt_s
 
-    def _apply(self, plant, u: np.ndarray, ac_scale: float, controller: str):
-        cmd = {"controller": controller, "step": self.step, "u_V": u.tolist(), "ac_scale": ac_scale}
-        self._record(self.keys.command, cmd)
-        outputs = plant.step(u, self.scenario.run.dt_s, ac_scale)
-        self.step += 1
-        self._publish_state(plant, outputs)
-        self._check_collisions(outputs)
-        return outputs
-
-    def _on_lockstep_timeout(self, plant):
+    def _lockstep_timeout(self) -> None:
         """No command within the timeout: one step of safe voltages at once. A controller that is
         still alive stays active (it may only be slow) unless failover can hand over to another."""
         name = self.arb.active
@@ -302,155 +514,40 @@ class TwinService:
             alive = name in self.arb.alive
             others = bool(self.arb.alive - {name})
         if not alive or (self.failover and others):
-            return self._lose_active(plant, f"no command within {self.timeout_s:g} s")
-        outputs = self._apply(plant, np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
+            self._lose_active(f"no command within {self.timeout_s:g} s")
+            return
+        self._apply_safe()
         self.event("safe", controller=name, voltages="zero")
-        return outputs
 
-    def _lose_active(self, plant, why: str):
+    def _lose_active(self, why: str) -> None:
         """Safe voltages at once; then fail over or wait for a selection."""
         with self.arb.lock:
-            lost = self.arb.active
-            self.arb.active = None
-            if lost:
-                self.arb.lost.add(lost)
+            lost, self.arb.active = self.arb.active, None
         self.event("controller_lost", controller=lost, reason=why)
-        if self.mode == "realtime":  # the clock takes the next step, with safe voltages
-            outputs = plant.outputs
-        else:
-            outputs = self._apply(plant, np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
+        self._latest = None
+        if self.mode != "realtime":  # in realtime the clock takes the next step, with safe voltages
+            self._apply_safe()
         self.event("safe", controller=lost, voltages="zero")
         if self.failover:
             with self.arb.lock:
                 candidates = [n for n in self.preferred if n in self.arb.alive and n != lost]
                 candidates += sorted(self.arb.alive - set(candidates) - {lost})
-                new = candidates[0] if candidates else None
-                self.arb.active = new
-            if new:
-                self.event("failover", active=new, previous=lost)
-                self._republish()  # the standby learns it is active only now
-                return outputs
+            if candidates:
+                self._activate(candidates[0], lost, "failover")
+                return
+        self._waited_since = time.monotonic()
         self.event("waiting", reason="no active controller; select one with 'twin switch NAME'")
-        return outputs
 
-    def _loop(self, plant, t0: float) -> RunSummary:
+    def _finish(self, wall_s: float) -> RunSummary:
         sc = self.scenario
-        targets, tol = sc.targets_m(), sc.run.tolerance_um
-        m, bound = sc.n_electrodes, sc.device.u_bound_V
-        self._wait_for_start()
-        outputs = plant.outputs
-        self._publish_state(plant, outputs)
-        success = False
-        realtime = self.mode == "realtime"
-        latest = None  # realtime: (u, ac, t_received, controller)
-        next_tick = time.monotonic() + sc.run.dt_s
-        waited_since = time.monotonic()
-        safe_announced = False
-        while not self._stop.is_set():
-            errors = position_errors_um(outputs[0], outputs[1], targets)
-            if all_within(errors, tol):
-                success = True
-                break
-            if self.step >= sc.run.max_steps:
-                break
-            if realtime:
-                timeout = max(0.0, next_tick - time.monotonic())
-            else:
-                timeout = max(0.0, waited_since + self.timeout_s - time.monotonic())
-            try:
-                kind, item, t_recv = self.inbox.get(timeout=timeout)
-            except queue.Empty:
-                kind, item, t_recv = "tick", None, time.monotonic()
-            if kind == "stop":
-                break
-            if kind == "diagnostics":
-                self._handle_diagnostics(item[0], item[1], t_recv)
-                continue
-            if kind == "tick":
-                if realtime:
-                    fresh = latest is not None and time.monotonic() - latest[2] <= self.timeout_s
-                    if fresh:
-                        outputs = self._apply(plant, latest[0], latest[1], latest[3])
-                        safe_announced = False
-                    else:
-                        if not safe_announced:
-                            self.event("timeout", controller=self.arb.active, timeout_s=self.timeout_s)
-                            self.event("safe", voltages="zero")
-                            safe_announced = True
-                        outputs = self._apply(plant, np.zeros(m), 1.0, SAFE)
-                    next_tick += sc.run.dt_s
-                elif self.arb.active is not None:
-                    outputs = self._on_lockstep_timeout(plant)
-                    waited_since = time.monotonic()
-                else:
-                    waited_since = time.monotonic()
-                continue
-            if kind == "lost":
-                if item == self.arb.active:
-                    outputs = self._lose_active(plant, "liveliness lost")
-                    waited_since = time.monotonic()
-                    latest = None
-                continue
-            if kind == "alive":
-                if self.arb.active is None and self.failover:
-                    with self.arb.lock:
-                        self.arb.active = item
-                    self.event("failover", active=item, previous=None)
-                    self._republish()
-                    waited_since = time.monotonic()
-                continue
-            if kind == "switched":
-                previous, new = item
-                self.event("switch", active=new, previous=previous, reason="request")
-                self._republish()
-                waited_since = time.monotonic()
-                latest = None
-                continue
-            # a command
-            try:
-                cmd = parse_command(item, m, bound)
-            except CommandRejected as exc:
-                self._reject(str(exc), item)
-                continue
-            active = self.arb.active
-            if cmd.controller != active:
-                self._reject(f"controller {cmd.controller!r} is not active (active: {active})", item, cmd)
-                continue
-            if realtime:
-                if cmd.step > self.step:
-                    self._reject(f"step {cmd.step} is in the future (current step {self.step})", item, cmd)
-                    continue
-                latest = (cmd.u_V, cmd.ac_scale, t_recv, cmd.controller)
-                continue
-            if cmd.step != self.step:
-                self._reject(f"step {cmd.step} is not the current step {self.step}", item, cmd)
-                continue
-            outputs = self._apply(plant, cmd.u_V, cmd.ac_scale, cmd.controller)
-            waited_since = time.monotonic()
-            if self.recorder is not None:
-                self.recorder.maybe_flush()
-        stopped = self._stop.is_set()
-        errors = position_errors_um(outputs[0], outputs[1], targets)
-        summary = RunSummary.build(
-            sc.name, self.arb.active or SAFE, self.step, success, errors, plant.time,
-            time.perf_counter() - t0, self._solve_times,
-        )  # fmt: skip
-        self.event("finish", success=success, steps=self.step, stopped=stopped)
+        errors = position_errors_um(self._outputs[0], self._outputs[1], sc.targets_m())
+        summary = RunSummary.build(sc.name, self.arb.active or SAFE, self.step, self._success, errors,
+                                   self._plant.time, wall_s, self._solve_times)  # fmt: skip
+        self.event("finish", success=self._success, steps=self.step, stopped=self._stop.is_set())
         self._put(self.keys.summary, summary.to_dict())
         return summary
 
     def _republish(self) -> None:
         """Send the current State again (not recorded twice) for a newly active controller."""
         if self._last_state is not None:
-            self._pubs[self.keys.state].put(self._last_state)
-
-
-def _json_safe(value):
-    """Make a received payload recordable: NaN and infinities become strings, nothing is lost."""
-    if isinstance(value, float) and not np.isfinite(value):
-        return repr(value)
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_json_safe(v) for v in value]
-    return value
+            self._put_raw(self.keys.state, self._last_state, record=False)

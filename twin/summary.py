@@ -33,7 +33,7 @@ class RunSummary:
 
     @classmethod
     def build(cls, scenario: str, controller: str, steps: int, success: bool, errors_um: np.ndarray,
-              sim_time_s: float, wall_s: float, solve_times_s: list[float]) -> RunSummary:  # fmt: skip
+              sim_time_s: float, wall_s: float, solve_times_s) -> RunSummary:  # fmt: skip
         return cls(
             scenario=scenario,
             controller=controller,
@@ -77,12 +77,43 @@ class RunSummary:
         return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 
 
-def solve_stats_ms(solve_times_s: list[float]) -> dict:
-    if not solve_times_s:
+class SolveTimes:
+    """Solve times of a run in bounded memory: exact for the first ``capacity`` values, then a
+    uniform reservoir sample of them (Vitter's algorithm R, seeded, so equal runs report equally);
+    the maximum and the count are always exact."""
+
+    def __init__(self, capacity: int = 8192, seed: int = 0) -> None:
+        self.capacity = capacity
+        self.count = 0
+        self.max_s = 0.0
+        self._sample = np.empty(capacity)
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, seconds: float) -> None:
+        self.max_s = max(self.max_s, seconds)
+        if self.count < self.capacity:
+            self._sample[self.count] = seconds
+        else:
+            j = int(self._rng.integers(0, self.count + 1))
+            if j < self.capacity:
+                self._sample[j] = seconds
+        self.count += 1
+
+    def values(self) -> np.ndarray:
+        return self._sample[: min(self.count, self.capacity)]
+
+
+def solve_stats_ms(solve_times_s) -> dict:
+    """Median, p95 and max in ms of a list of seconds or a SolveTimes."""
+    if isinstance(solve_times_s, SolveTimes):
+        a, top = solve_times_s.values() * 1e3, solve_times_s.max_s * 1e3
+    else:
+        a = np.asarray(solve_times_s, dtype=float) * 1e3
+        top = float(np.max(a)) if a.size else 0.0
+    if not a.size:
         return {"median": 0.0, "p95": 0.0, "max": 0.0}
-    a = np.asarray(solve_times_s) * 1e3
     return {
         "median": round(float(np.median(a)), 4),
         "p95": round(float(np.percentile(a, 95)), 4),
-        "max": round(float(np.max(a)), 4),
+        "max": round(float(top), 4),
     }

@@ -1,0 +1,249 @@
+"""A controller behind a time budget: its steps run in a supervised worker process.
+
+The service asks for a step and waits at most the budget. A step that overruns is answered with
+the fallback (the last plan's voltages for this step, else zero) and the worker keeps solving; a
+worker still busy ``kill_after_s`` after the step began is killed and a fresh one is started and
+reset in the background, while the service answers with the fallback. A solver stuck in native
+code, deaf to signals, therefore costs a process, never the service.
+
+A controller class that declares ``isolate = False`` (nothing in its step can block) runs inline.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import multiprocessing as mp
+import os
+import signal
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller_service import registry
+from controller_service.base import Command, Diagnostics, Observation
+
+log = logging.getLogger("controller_service.worker")
+
+POLL_S = 0.05  # the service's waits are sliced so that a stop request is seen at once
+RESET_TIMEOUT_S = 300.0  # building a solver for a large array may take minutes
+
+
+class WorkerError(RuntimeError):
+    pass
+
+
+def _die_with_parent() -> None:
+    """Linux: the kernel kills the worker when the service dies, even mid-solve."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _worker_main(conn, name: str, parent_pid: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the service decides
+    _die_with_parent()
+    if os.getppid() != parent_pid:
+        return
+    from twin.scenario import Scenario
+
+    controller = registry.create(name)
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = msg[0]
+        try:
+            if kind == "reset":
+                controller.reset(Scenario.from_dict(msg[1], source="the twin"))
+                conn.send(("ready", msg[2]))
+            elif kind == "step":
+                _, step, t_s, x, y, th = msg
+                cmd = controller.step(Observation(step, t_s, x, y, th))
+                d = cmd.diagnostics
+                conn.send(("command", step, np.asarray(cmd.u_V, dtype=float), float(cmd.ac_scale),
+                           (d.solve_time_s, d.cost, str(d.status)), cmd.plan_u_V))  # fmt: skip
+        except Exception as exc:  # reported to the service, which falls back
+            text = f"{type(exc).__name__}: {exc}"
+            conn.send(("step_error", msg[1], text) if kind == "step" else ("reset_error", msg[2], text))
+
+
+@dataclass
+class StepResult:
+    command: Command
+    fallback: bool = False  # the command is the fallback, not the controller's answer
+
+
+class SupervisedController:
+    """Runs controller ``name`` and holds it to a budget per step."""
+
+    def __init__(self, name: str, kill_after_s: float = 5.0, stop=None) -> None:
+        self.name = name
+        self.kill_after_s = kill_after_s
+        self._stop = stop or (lambda: False)
+        self.inline = not registry.controller_class(name).isolate
+        self._ctx = mp.get_context("spawn")  # no fork of a process that runs Zenoh threads
+        self._proc = None
+        self._conn = None
+        self._busy_since: float | None = None
+        self._busy_step: int | None = None
+        self._ready = False
+        self._reset_id = 0
+        self._scenario: dict | None = None
+        self._m = 0
+        self._bound = 0.0
+        self._plan: tuple[int, np.ndarray] | None = None  # (first step, rows of voltages)
+        self.restarts = 0
+        self.reset_error: str | None = None
+        self._inline = registry.create(name) if self.inline else None
+
+    # ---- lifecycle ----
+
+    def reset(self, scenario) -> None:
+        """Reset for a run; blocks until the controller is ready (the reset has no budget but
+        RESET_TIMEOUT_S, and a stop request ends the wait)."""
+        self._m = scenario.n_electrodes
+        self._bound = scenario.device.u_bound_V
+        self._plan = None
+        if self.inline:
+            self._inline.reset(scenario)
+            return
+        self._scenario = scenario.to_dict()
+        if self._proc is None or not self._proc.is_alive() or self._busy_since is not None:
+            self._restart(reset=False)
+        self._send_reset()
+        deadline = time.monotonic() + RESET_TIMEOUT_S
+        while not self._ready:
+            if self._stop():
+                raise WorkerError("stopped")
+            if time.monotonic() > deadline:
+                raise WorkerError(f"controller {self.name} did not reset within {RESET_TIMEOUT_S:g} s")
+            if self.reset_error:
+                raise WorkerError(f"controller {self.name} could not reset: {self.reset_error}")
+            if not self._proc.is_alive():
+                raise WorkerError(f"the worker of controller {self.name} died during reset "
+                                  f"(exit code {self._proc.exitcode})")  # fmt: skip
+            self._drain(POLL_S)
+
+    def close(self) -> None:
+        if self._proc is not None:
+            self._kill()
+
+    def _start(self) -> None:
+        parent, child = self._ctx.Pipe()
+        self._proc = self._ctx.Process(target=_worker_main, args=(child, self.name, os.getpid()),
+                                       name=f"controller-{self.name}", daemon=True)  # fmt: skip
+        self._proc.start()
+        child.close()
+        self._conn = parent
+        self._busy_since = self._busy_step = None
+        self._ready = False
+
+    def _kill(self) -> None:
+        proc, self._proc = self._proc, None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+        proc.terminate()
+        proc.join(0.5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1.0)
+
+    def _restart(self, reset: bool = True) -> None:
+        if self._proc is not None:
+            self._kill()
+            self.restarts += 1
+        self._start()
+        if reset and self._scenario is not None:
+            self._send_reset()
+
+    def _send_reset(self) -> None:
+        self._reset_id += 1
+        self._ready = False
+        self.reset_error = None
+        self._conn.send(("reset", self._scenario, self._reset_id))
+
+    # ---- steps ----
+
+    def step(self, obs: Observation, budget_s: float) -> StepResult:
+        """The controller's command within budget_s, else the fallback."""
+        if self.inline:
+            cmd = self._inline.step(obs)
+            self._keep_plan(obs.step, cmd.plan_u_V)
+            return StepResult(cmd)
+        t0 = time.monotonic()
+        self._drain(0.0)
+        if self._busy_since is not None and t0 - self._busy_since > self.kill_after_s:
+            stuck = self._busy_step
+            self._restart()
+            return self._fallback(obs, f"worker stuck in step {stuck} for over {self.kill_after_s:g} s: replaced")
+        if not self._proc.is_alive():
+            code = self._proc.exitcode
+            self._restart()
+            return self._fallback(obs, f"worker died (exit code {code}): replaced")
+        if not self._ready:
+            return self._fallback(obs, "controller resetting")
+        if self._busy_since is not None:
+            return self._fallback(obs, f"controller still solving step {self._busy_step}")
+        self._conn.send(("step", obs.step, obs.t_s, np.asarray(obs.x_m), np.asarray(obs.y_m), np.asarray(obs.theta_rad)))
+        self._busy_since, self._busy_step = t0, obs.step
+        deadline = t0 + budget_s
+        while True:
+            reply = self._drain(min(POLL_S, max(0.0, deadline - time.monotonic())), want_step=obs.step)
+            if reply is not None:
+                return reply
+            if self._stop() or time.monotonic() >= deadline:
+                return self._fallback(obs, f"over the step budget of {budget_s:g} s")
+
+    def _drain(self, timeout: float, want_step: int | None = None) -> StepResult | None:
+        """Read what the worker sent; returns the answer to want_step if it came."""
+        try:
+            if not self._conn.poll(timeout):
+                return None
+            while True:
+                msg = self._conn.recv()
+                result = self._take(msg, want_step)
+                if result is not None or not self._conn.poll(0):
+                    return result
+        except (EOFError, OSError):
+            return None
+
+    def _take(self, msg, want_step: int | None) -> StepResult | None:
+        kind = msg[0]
+        if kind == "ready":
+            self._ready = msg[1] == self._reset_id
+            return None
+        if kind == "reset_error":
+            if msg[1] == self._reset_id:
+                self.reset_error = msg[2]
+            return None
+        step = msg[1]
+        if step == self._busy_step:
+            self._busy_since = self._busy_step = None
+        if step != want_step:
+            return None  # a late answer to a step already covered by the fallback
+        if kind == "step_error":
+            return self._fallback_for(step, f"controller failed: {msg[2]}")
+        _, step, u, ac, (solve_s, cost, status), plan = msg
+        self._keep_plan(step, plan)
+        return StepResult(Command(u, ac, Diagnostics(solve_s, cost, status)))
+
+    def _keep_plan(self, step: int, plan) -> None:
+        if plan is not None and np.ndim(plan) == 2 and np.shape(plan)[1] == self._m and np.all(np.isfinite(plan)):
+            self._plan = (step + 1, np.clip(np.asarray(plan, dtype=float), -self._bound, self._bound))
+
+    def _fallback(self, obs: Observation, why: str) -> StepResult:
+        return self._fallback_for(obs.step, why)
+
+    def _fallback_for(self, step: int, why: str) -> StepResult:
+        if self._plan is not None and 0 <= step - self._plan[0] < len(self._plan[1]):
+            u, source = self._plan[1][step - self._plan[0]], "the last plan"
+        else:
+            u, source = np.zeros(self._m), "zero volts"
+        log.warning("controller %s step %d: %s; %s", self.name, step, why, source)
+        return StepResult(Command(u.copy(), 1.0, Diagnostics(0.0, None, f"fallback: {why}; {source}")), True)

@@ -1,0 +1,80 @@
+"""The twin's bounded inbox: Zenoh callbacks put, the run thread takes.
+
+Three lanes, taken in this order:
+
+- control: stop, liveliness changes and selections. Few and small; bounded only as a last guard.
+- active: payloads on the active controller's command key. A short lane: the run thread answers
+  the newest, so when it overflows the oldest goes.
+- other: every other command, and diagnostics. Bounded; when it is full what arrives is dropped
+  and counted, so a flood on foreign keys can neither grow memory nor delay the active lane.
+
+One lock and one condition: a payload changes threads once, from the callback to the run thread.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Item:
+    kind: str  # "command", "diagnostics", "alive", "lost", "select", "stop"
+    name: str | None = None  # controller (from the key)
+    payload: Any = None
+    t: float = 0.0  # monotonic arrival (ns since the epoch for diagnostics)
+
+
+class Inbox:
+    def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._control: deque[Item] = deque()
+        self._active: deque[Item] = deque()
+        self._other: deque[Item] = deque()
+        self._max = {"control": control_max, "active": active_max, "other": other_max}
+        self.dropped = {"control": 0, "active": 0, "other": 0}
+
+    def _put(self, lane: deque, name: str, item: Item, drop_oldest: bool) -> bool:
+        with self._cond:
+            if len(lane) >= self._max[name]:
+                self.dropped[name] += 1
+                if not drop_oldest:
+                    return False
+                lane.popleft()
+            lane.append(item)
+            self._cond.notify()
+        return True
+
+    def put_control(self, item: Item) -> bool:
+        return self._put(self._control, "control", item, drop_oldest=False)
+
+    def put_active(self, item: Item) -> bool:
+        return self._put(self._active, "active", item, drop_oldest=True)
+
+    def put_other(self, item: Item) -> bool:
+        return self._put(self._other, "other", item, drop_oldest=False)
+
+    def get(self, timeout: float) -> Item | None:
+        """The next item by lane priority, or None after timeout seconds."""
+        deadline = time.monotonic() + max(0.0, timeout)
+        with self._cond:
+            while True:
+                for lane in (self._control, self._active, self._other):
+                    if lane:
+                        return lane.popleft()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self._cond.wait(remaining):
+                    if not (self._control or self._active or self._other):
+                        return None
+
+    @property
+    def total_dropped(self) -> int:
+        with self._cond:
+            return sum(self.dropped.values())
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._control) + len(self._active) + len(self._other)
