@@ -243,9 +243,8 @@ class ControllerService:
             elif kind == "state":
                 try:
                     newest = decode_state(payload, scenario.n_wires, self.limits)
-                except MessageRejected as exc:
+                except MessageRejected as exc:  # and the newest good state is still answered below
                     self._garbage.warn("state", f"ignored a state: {exc}")
-                    continue
             if newest is None or not active or not self._inbox.empty():
                 continue  # answer only the newest state: older ones are already past
             if newest.step == answered:

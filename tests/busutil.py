@@ -14,6 +14,7 @@ from pathlib import Path
 import zenoh
 
 from twin.bus import free_port, loopback_endpoint
+from twin.messages import MessageRejected, decode_state
 
 
 def cli(*args: str) -> list[str]:
@@ -61,7 +62,8 @@ def client_session(endpoint: str) -> zenoh.Session:
 class StateWatcher:
     """Subscribes to a twin's states; remembers (step, arrival time)."""
 
-    def __init__(self, session: zenoh.Session, twin: str = "twin0") -> None:
+    def __init__(self, session: zenoh.Session, twin: str = "twin0", n_wires: int | None = None) -> None:
+        self.n_wires = n_wires
         self.seen: list[tuple[int, float]] = []
         self.events: list[dict] = []
         self._q: queue.SimpleQueue = queue.SimpleQueue()
@@ -71,10 +73,17 @@ class StateWatcher:
         ]
 
     def _on_state(self, sample) -> None:
-        self.seen.append((json.loads(bytes(sample.payload))["step"], time.monotonic()))
+        try:  # tests that attack the bus put garbage on these keys too
+            step = decode_state(sample.payload.to_bytes(), self.n_wires).step
+        except MessageRejected:
+            return
+        self.seen.append((step, time.monotonic()))
 
     def _on_event(self, sample) -> None:
-        self.events.append(json.loads(bytes(sample.payload)))
+        try:
+            self.events.append(json.loads(sample.payload.to_bytes()))
+        except (ValueError, RecursionError):
+            pass
 
     @property
     def last_step(self) -> int:

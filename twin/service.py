@@ -423,6 +423,8 @@ class TwinService:
                 with self.arb.lock:
                     self.arb.selected = sel.name
                 sel.reply = {"ok": True, "active": sel.name, "previous": None, "step": 0}
+            elif self.phase == RUNNING and sel.name == self.arb.active:
+                sel.reply = {"ok": True, "active": sel.name, "previous": sel.name, "step": self.step}
             elif self.phase == RUNNING:
                 previous = self.arb.active
                 self._activate(sel.name, previous, "switch", reason="request")
