@@ -58,17 +58,25 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
   solver is built once in ``reset()``; ``step()`` sets the parameters (observed poses, targets,
   weights) and a warm start: the previous plan shifted by one step, its fields and states
   re-simulated from the observed poses so that the guess is feasible.
+- Every solve runs in a forked child process, killed after ``max_solve_time_s``: fatrop can
+  loop forever inside one iteration, deaf to ``max_iter`` and to signals (``MPCProblem.solve``).
+  IPOPT also stops itself, at half that time (``max_wall_time``). fatrop has no time limit.
 - ``step()`` never raises on a solver failure. A finite iterate is used even when the solver did
   not converge (its voltages are within the bounds: they are variable bounds of the NLP); a
-  non-finite one falls back to the previous plan's next voltages, else to zero volts; the
-  diagnostics say which. The voltages are clipped to +-u_bound as the last line of defence.
+  non-finite one, a solve over its time limit and a non-finite initial guess fall back to the
+  previous plan's next voltages, else to zero volts; the diagnostics say which. The voltages are clipped to +-u_bound as the last line of defence.
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
+import os
+import signal
 import time
+import weakref
 from dataclasses import dataclass, fields
+from multiprocessing import Pipe
 
 import casadi as ca
 import numpy as np
@@ -108,6 +116,7 @@ class MPCSettings:
     solver: str = "fatrop"  # "fatrop" | "ipopt"
     max_iter: int = 25  # solver iterations per step: a budget, the last iterate is used
     tol: float = 1e-4  # solver tolerance
+    max_solve_time_s: float = 1.0  # wall time of one solve; the solver's process is killed beyond
 
     @classmethod
     def from_controller(cls, settings: dict) -> "MPCSettings":
@@ -142,6 +151,8 @@ class MPCSettings:
             raise ValueError("controller.q_position: q_position + q_terminal must be > 0")
         if s.tol <= 0:
             raise ValueError("controller.tol: must be > 0")
+        if s.max_solve_time_s <= 0:
+            raise ValueError("controller.max_solve_time_s: must be > 0")
         return s
 
 
@@ -270,9 +281,10 @@ class MPCProblem:
                 "print_time": False,
                 "ipopt": {"print_level": 0, "sb": "yes", "max_iter": s.max_iter, "tol": s.tol,
                           "acceptable_tol": 10 * s.tol, "warm_start_init_point": "yes",
-                          "mu_init": MU_INIT},
+                          "mu_init": MU_INIT, "max_wall_time": 0.5 * s.max_solve_time_s},
             }
         self.solver = ca.nlpsol("mpc", s.solver, nlp, opts)
+        self._child: _SolverChild | None = None
 
     # ---- vectors -------------------------------------------------------------------------------
 
@@ -293,11 +305,7 @@ class MPCProblem:
         kw = dict(x0=w0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
         if lam is not None and self.s.solver == "ipopt":
             kw.update(lam_x0=lam[0], lam_g0=lam[1])
-        res = self.solver(**kw)
-        try:
-            st = self.solver.stats()
-        except RuntimeError:  # a plugin may leave no statistics behind after a failure
-            st = {}
+        res, st = self._run(kw)
         status = st.get("unified_return_status" if self.s.solver == "fatrop" else "return_status")
         return {
             "w": np.asarray(res["x"], dtype=float).ravel(),
@@ -308,6 +316,111 @@ class MPCProblem:
             "status": str(status if status is not None else "unknown"),
             "iterations": int(st.get("iter_count", -1)),
         }
+
+    def _run(self, kw) -> tuple[dict, dict]:
+        """solver(**kw) and its statistics, in a child process killed after max_solve_time_s.
+
+        fatrop 1.1.8 can loop forever inside one iteration: its inertia correction multiplies the
+        Hessian regularisation delta_w by 8 until the factorisation passes, with no upper bound,
+        and its pivot test is relative (pivot^2 > 1e-6 * diagonal), which for an ill-conditioned
+        KKT system fails for every delta_w (the ratio tends to a constant) until delta_w = inf,
+        whose NaNs fail it forever. max_iter is checked between iterations only, fatrop has no
+        time limit, and the loop never returns to Python, so SIGINT and SIGTERM wait too: only a
+        process can be ended. Without os.fork the solver runs here, unbounded.
+        """
+        if not hasattr(os, "fork"):
+            return _solve_once(self.solver, kw)
+        if self._child is None or not self._child.alive:
+            self._child = _SolverChild(self.solver)
+        return self._child.solve(kw, self.s.max_solve_time_s, self.s.solver)
+
+
+_STATS = ("success", "unified_return_status", "return_status", "iter_count")
+
+
+def _solve_once(solver, kw) -> tuple[dict, dict]:
+    res = solver(**kw)
+    try:
+        st = solver.stats()
+    except RuntimeError:  # a plugin may leave no statistics behind after a failure
+        st = {}
+    out = {k: np.asarray(v, dtype=float).ravel() for k, v in res.items()}
+    out["f"] = float(res["f"])
+    return out, {k: st[k] for k in _STATS if k in st}
+
+
+def _serve(solver, conn, parent: int) -> None:
+    """The child: answers solve requests until the pipe closes."""
+    for sig, how in ((signal.SIGINT, signal.SIG_IGN), (signal.SIGTERM, signal.SIG_DFL)):
+        try:
+            signal.signal(sig, how)  # Ctrl-C reaches the whole group: the parent decides
+        except ValueError:
+            pass
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:
+        return
+    while True:
+        try:
+            kw = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            reply = ("ok", *_solve_once(solver, kw))
+        except Exception as exc:
+            reply = ("error", str(exc))
+        conn.send(reply)
+
+
+def _end_child(pid: int, conn) -> None:
+    conn.close()
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass
+
+
+class _SolverChild:
+    """A forked copy of this process that runs the solver; killed when a solve overruns."""
+
+    def __init__(self, solver) -> None:
+        mine, theirs = Pipe()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:  # never return into the caller's stack
+            try:
+                mine.close()
+                _serve(solver, theirs, parent)
+            finally:
+                os._exit(0)
+        theirs.close()
+        self.conn = mine
+        self.close = weakref.finalize(self, _end_child, pid, mine)
+
+    @property
+    def alive(self) -> bool:
+        return self.close.alive
+
+    def solve(self, kw, limit_s: float, name: str) -> tuple[dict, dict]:
+        try:
+            self.conn.send(kw)
+            answered = self.conn.poll(limit_s)
+            reply = self.conn.recv() if answered else None
+        except (EOFError, OSError):
+            self.close()
+            raise RuntimeError(f"the {name} process died") from None
+        except BaseException:  # e.g. KeyboardInterrupt: its answer would come to the next call
+            self.close()
+            raise
+        if reply is None:
+            self.close()
+            raise TimeoutError(f"{name} did not return within {limit_s:g} s: its process was killed")
+        if reply[0] == "error":
+            raise RuntimeError(reply[1])
+        return reply[1], reply[2]
 
 
 class MPCController(Controller):
@@ -348,7 +461,10 @@ class MPCController(Controller):
             p = np.concatenate([x0, theta, self._targets, self._weights])
             if not np.all(np.isfinite(p)):
                 raise ValueError("the observation is not finite")
-            r = pr.solve(pr.initial_guess(plan, x0, theta), p, self._lam)
+            w0 = pr.initial_guess(plan, x0, theta)
+            if not np.all(np.isfinite(w0)):  # NaN in fatrop's KKT system stalls it for good
+                raise ValueError("the initial guess is not finite")
+            r = pr.solve(w0, p, self._lam)
             extra["iterations"] = r["iterations"]
             if np.all(np.isfinite(r["w"])):
                 U = pr.split(r["w"])[0]

@@ -167,7 +167,7 @@ class ControllerService:
             raise ServiceError(f"the twin's scenario is not usable: {exc}") from None
 
     def _status(self) -> dict | None:
-        st = query_json(self.session, self.keys.status, timeout_s=QUERY_TIMEOUT_S, limit=self.limits.query_bytes * 16)
+        st = query_json(self.session, self.keys.control, timeout_s=QUERY_TIMEOUT_S, limit=self.limits.query_bytes * 16)
         return st if isinstance(st, dict) else None
 
     def _serve_one_run(self) -> None:

@@ -174,8 +174,8 @@ attack = st.one_of(
               payloads.filter(lambda p: not _is_diagnostics(p))),
     st.tuples(st.just("state"), (payloads | hostile_command).filter(lambda p: not _is_state(p))),
     st.tuples(st.just("events"), payloads),
-    st.tuples(st.just("control"), payloads.filter(lambda p: p.strip() != b"")),
-    st.tuples(st.just("status"), payloads),
+    st.tuples(st.just("control/select"), payloads),
+    st.tuples(st.just("control"), payloads),
 )
 
 
@@ -194,7 +194,7 @@ def _write_scenario(tmp_path):
 
 
 def _status(session) -> dict | None:
-    for reply in session.get("nanowire/twin0/status", timeout=2.0):
+    for reply in session.get("nanowire/twin0/control", timeout=2.0):
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())
     return None
@@ -220,7 +220,7 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
                 for _ in range(ROUNDS):  # spread over a few steps, so it lands between states and commands
                     for key, payload in batch:
                         full = f"nanowire/twin0/{key}"
-                        if key in ("control", "status"):
+                        if key.startswith("control"):
                             for _ in session.get(full, payload=payload, timeout=2.0):
                                 pass
                             continue

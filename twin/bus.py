@@ -8,6 +8,7 @@ listens on a free loopback port and controllers and tools connect to it. ``--zen
 from __future__ import annotations
 
 import json
+import secrets
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ DEFAULT_TWIN_ID = "twin0"
 class ConfigError(ValueError):
     """A Zenoh configuration file that cannot be used; the message says why."""
 DEFAULT_PORT = 7447
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # above every payload limit of twin.messages
 
 
 @dataclass(frozen=True)
@@ -75,9 +77,9 @@ class Keys:
         return f"{self.prefix}/scenario"
 
     @property
-    def status(self) -> str:
-        """Queryable: the twin's status, for anyone who may read."""
-        return f"{self.prefix}/status"
+    def select(self) -> str:
+        """Queryable for ``{"select": NAME}``: its own key, so access control can keep it to operators."""
+        return f"{self.prefix}/control/select"
 
     @property
     def control(self) -> str:
@@ -113,6 +115,7 @@ def make_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | Path | None = None,
+    fresh_id: bool = False,
 ) -> zenoh.Config:
     """A peer configuration with explicit endpoints and no multicast scouting.
 
@@ -131,6 +134,10 @@ def make_config(
     if not config_file:
         # Controllers often start before the twin listens: retry soon rather than back off to seconds.
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
+    if fresh_id:  # a process that must not pass for the one whose configuration it borrows
+        conf.insert_json5("id", json.dumps(secrets.token_hex(16)))
+    # The transport refuses any message above this before it reaches the application.
+    conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
@@ -142,9 +149,10 @@ def open_session(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | Path | None = None,
+    fresh_id: bool = False,
 ) -> zenoh.Session:
     """Open a session; use it with ``with`` so it is closed on exit."""
-    return zenoh.open(make_config(listen, connect, config_file))
+    return zenoh.open(make_config(listen, connect, config_file, fresh_id))
 
 
 def add_bus_arguments(parser, listen_default: bool = False) -> None:
@@ -157,3 +165,5 @@ def add_bus_arguments(parser, listen_default: bool = False) -> None:
                         help=f"endpoint to connect to (default tcp/127.0.0.1:{DEFAULT_PORT})"
                         if not listen_default else "endpoint to connect to")  # fmt: skip
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (router, TLS, auth)")
+    parser.add_argument("--secure", metavar="DIR",
+                        help="secure mode: this role's credentials and access rules from DIR ('twin secure init')")

@@ -129,6 +129,7 @@ def cmd_serve(args) -> int:
     names = args.controller or [scenario.controller["name"]]
     _check_names(names)
     limits = _limits(args)
+    secure = _use_secure(args, "twin")
     fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
     listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
     make_config(listen, args.connect, args.zenoh_config)  # a bad configuration fails before any file is made
@@ -139,7 +140,9 @@ def cmd_serve(args) -> int:
         path = Path(args.record) if args.record else default_path(scenario.name)
         recorder = Recorder(path, scenario.to_dict(), metadata={"command": "serve", "controllers": ",".join(names),
                             "twin_id": args.twin_id}, fmu_path=fmu, flush_interval_s=0.5)  # fmt: skip
-    if not args.zenoh_config:
+    if secure:
+        print(f"twin: secure mode: users, passwords and access rules from {args.secure}", file=sys.stderr)
+    elif not args.zenoh_config:
         print(f"twin: open mode on {', '.join(listen)}: any process that reaches it may command this twin; "
               "use --secure DIR for credentials and access control", file=sys.stderr)  # fmt: skip
     try:
@@ -171,6 +174,7 @@ def cmd_controller(args) -> int:
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="controller: %(message)s")
     _check_controllers([args.controller])
+    _use_secure(args, "controller", args.controller)
     if args.step_budget is not None and not args.step_budget > 0:
         raise UsageError("--step-budget must be > 0")
     connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
@@ -184,6 +188,32 @@ def cmd_controller(args) -> int:
         except ServiceError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return EXIT_ERROR
+
+
+def _use_secure(args, kind: str, name: str | None = None) -> bool:
+    """With --secure DIR, take the role's Zenoh configuration from DIR (as --zenoh-config)."""
+    from twin.secure import SecureError, config_file
+
+    if not getattr(args, "secure", None):
+        return False
+    if args.zenoh_config:
+        raise UsageError("give --secure DIR or --zenoh-config FILE, not both")
+    try:
+        if kind == "reader":  # status: an observer, an operator or a controller may ask
+            name = name or None
+            for k in ("observer", "operator", "controller"):
+                try:
+                    args.zenoh_config = str(config_file(args.secure, k, name))
+                    return True
+                except SecureError:
+                    if name is None:
+                        continue
+            raise SecureError(f"{args.secure}: no observer, operator or controller configuration"
+                              + (f" named {name!r}" if name else "; name one with --as NAME"))  # fmt: skip
+        args.zenoh_config = str(config_file(args.secure, kind, name))
+    except SecureError as exc:
+        raise UsageError(str(exc)) from None
+    return True
 
 
 def _limits(args):
@@ -217,7 +247,8 @@ def cmd_switch(args) -> int:
     from twin.bus import Keys
 
     _check_names([args.name])
-    reply = _query_twin(args, Keys(args.twin_id).control, json.dumps({"select": args.name}))
+    _use_secure(args, "operator", args.as_name)
+    reply = _query_twin(args, Keys(args.twin_id).select, json.dumps({"select": args.name}))
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):
@@ -232,7 +263,8 @@ def cmd_switch(args) -> int:
 def cmd_status(args) -> int:
     from twin.bus import Keys
 
-    st = _query_twin(args, Keys(args.twin_id).status, None)
+    _use_secure(args, "reader", args.as_name)
+    st = _query_twin(args, Keys(args.twin_id).control, None)
     if args.json:
         print(json.dumps(st))
         return 0
@@ -314,10 +346,14 @@ def cmd_replay(args) -> int:
         return 0
     if not args.rate > 0:
         raise UsageError("--rate must be > 0")
+    # Replay speaks as the twin to observers, under its own Zenoh id: controllers, which trust
+    # the twin's id or certificate only, never take a replayed State for the real one... over TCP.
+    _use_secure(args, "twin")
     listen = args.listen or ([] if (args.zenoh_config or args.connect) else [loopback_endpoint(DEFAULT_PORT)])
     stopping = []
     _install_stop_handlers(lambda: stopping.append(True))
-    with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
+    with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config,
+                      fresh_id=bool(args.secure)) as session:  # fmt: skip
         time.sleep(args.wait)  # give subscribers time to connect
         try:
             sent = replay(path, session, rate=args.rate, loop=args.loop, topics=args.topics, start_s=args.start,
@@ -325,6 +361,23 @@ def cmd_replay(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     print(f"replayed {sent} messages")
+    return 0
+
+
+def cmd_secure_init(args) -> int:
+    from twin.secure import SecureError, init
+
+    try:
+        files = init(args.directory, args.controller, args.operator or [], args.observer or ["observer"],
+                     twin_id=args.twin_id, listen=args.listen, connect=args.connect, tls=args.tls,
+                     hosts=args.host or ["127.0.0.1", "localhost"])  # fmt: skip
+    except SecureError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {len(files)} files to {args.directory} (readable by you only):")
+    for f in files:
+        print(f"  {f.name}")
+    print(f"start the twin with 'twin serve SCENARIO --secure {args.directory}' and each controller with "
+          f"'twin controller --controller NAME --secure {args.directory}'")  # fmt: skip
     return 0
 
 
@@ -395,15 +448,37 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("switch", help="make another live controller active from the next step on")
     s.add_argument("name", help="controller name")
     add_bus_arguments(s)
+    s.add_argument("--as", dest="as_name", metavar="NAME", help="with --secure: the operator to act as")
     s.add_argument("--timeout", type=float, default=5.0, metavar="S")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_switch)
 
     s = sub.add_parser("status", help="the twin's state, the live controllers and which is active")
     add_bus_arguments(s)
+    s.add_argument("--as", dest="as_name", metavar="NAME", help="with --secure: the user to ask as")
     s.add_argument("--timeout", type=float, default=5.0, metavar="S")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_status)
+    s = sub.add_parser("secure", help="secure mode: credentials and access rules for the bus")
+    ssub = s.add_subparsers(dest="secure_command", metavar="ACTION", required=True)
+    s = ssub.add_parser("init", help="write a users file and one Zenoh configuration per role into DIR",
+                        description="Write random passwords and one Zenoh configuration per role (the twin, "
+                        "each controller, operators, observers) into DIR, readable by their owner only. "
+                        "Give each process its own files.")  # fmt: skip
+    s.add_argument("directory", metavar="DIR")
+    s.add_argument("--controller", action="append", required=True, metavar="NAME",
+                   help="a controller that may command the twin (repeat for several)")
+    s.add_argument("--operator", action="append", metavar="NAME", help="a user who may switch controllers")
+    s.add_argument("--observer", action="append", metavar="NAME", help="a read-only user (default: observer)")
+    s.add_argument("--tls", action="store_true", help="mutual TLS on every link (a CA and a certificate per role)")
+    s.add_argument("--listen", metavar="ENDPOINT", help="where the twin listens (default tcp/127.0.0.1:7447, "
+                   "tls/127.0.0.1:7447 with --tls; tls/0.0.0.0:7447 for other machines)")
+    s.add_argument("--connect", metavar="ENDPOINT", help="where the others connect (default: the listen endpoint)")
+    s.add_argument("--host", action="append", metavar="NAME",
+                   help="with --tls: a host name or IP the certificates are valid for (repeat; default 127.0.0.1, localhost)")
+    s.add_argument("--twin-id", default="twin0", help="twin id in the key space (default twin0)")
+    s.set_defaults(func=cmd_secure_init)
+
     s = sub.add_parser("info", help="what a recording holds: duration, topics, scenario, events, result")
     s.add_argument("recording")
     s.add_argument("--json", action="store_true")

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 from tqdm import tqdm
 
+from twin import secure
 from twin.bus import Keys, free_port, loopback_endpoint, open_session
 from twin.messages import MessageRejected, decode_state
 from twin.summary import RunSummary
@@ -39,7 +42,20 @@ def run_over_bus(
 
     cached_fmu(scenario.structure)  # build once here, not in the twin while controllers wait
     endpoint = loopback_endpoint(free_port())
-    serve = ["serve", scenario_arg, "--listen", endpoint, "--json", "--twin-id", twin_id]
+    # Fresh credentials for this run alone: no other process on the machine can drive it.
+    creds = Path(tempfile.mkdtemp(prefix="nanowire-run-"))
+    try:
+        secure.init(creds, controllers=list(dict.fromkeys(controllers)), twin_id=twin_id, listen=endpoint)
+        return _run(scenario, scenario_arg, controllers, creds, record=record, no_record=no_record,
+                    failover=failover, max_steps=max_steps, progress=progress, twin_id=twin_id,
+                    extra_serve_args=extra_serve_args)  # fmt: skip
+    finally:
+        shutil.rmtree(creds, ignore_errors=True)
+
+
+def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record, failover, max_steps, progress,
+         twin_id, extra_serve_args) -> tuple[RunSummary | None, int, str]:  # fmt: skip
+    serve = ["serve", scenario_arg, "--secure", str(creds), "--json", "--twin-id", twin_id]
     for name in controllers:
         serve += ["--controller", name]
     if failover:
@@ -54,7 +70,7 @@ def run_over_bus(
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     twin = subprocess.Popen(_cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     procs = [
-        subprocess.Popen(_cli("controller", "--controller", name, "--connect", endpoint, "--twin-id", twin_id, "--once"),
+        subprocess.Popen(_cli("controller", "--controller", name, "--secure", str(creds), "--twin-id", twin_id, "--once"),
                          stdout=subprocess.DEVNULL, env=env)  # fmt: skip
         for name in controllers
     ]
@@ -73,7 +89,7 @@ def run_over_bus(
             last[0] = step
 
     try:
-        with open_session(listen=["tcp/127.0.0.1:0"], connect=[endpoint]) as session:
+        with open_session(config_file=secure.config_file(creds, "observer")) as session:
             sub = session.declare_subscriber(keys.state, on_state) if progress else None
             out, err = twin.communicate()
             if sub is not None:

@@ -193,13 +193,16 @@ class TwinService:
     def _on_scenario_query(self, query) -> None:
         query.reply(self.keys.scenario, encode_json(self.scenario.to_dict()))
 
-    def _on_status_query(self, query) -> None:
-        query.reply(query.key_expr, encode_json(self.status()))
-
     def _on_control_query(self, query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
-        reply = self.status() if not raw.strip() else self._select_request(raw)
+        reply = self.status() if not raw.strip() else {
+            "ok": False, "error": f"{self.keys.control} answers status only (an empty query); "
+                                  f"send {{\"select\": NAME}} to {self.keys.select}"}  # fmt: skip
         query.reply(self.keys.control, encode_json(reply))
+
+    def _on_select_query(self, query) -> None:
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        query.reply(self.keys.select, encode_json(self._select_request(raw)))
 
     def status(self) -> dict:
         with self.arb.lock:
@@ -223,7 +226,7 @@ class TwinService:
         try:
             name = decode_select(raw, self.limits)
         except MessageRejected as exc:
-            return {"ok": False, "error": f'{exc}; expected {{"select": NAME}} or an empty payload for status'}
+            return {"ok": False, "error": f'{exc}; expected {{"select": NAME}}'}
         if self.phase == FINISHED:
             return {"ok": False, "error": "the run is finished"}
         sel = _Selection(name)
@@ -250,8 +253,8 @@ class TwinService:
                 s.declare_subscriber(keys.all_diagnostics, self._on_diagnostics),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
-                s.declare_queryable(keys.status, self._on_status_query),
                 s.declare_queryable(keys.control, self._on_control_query),
+                s.declare_queryable(keys.select, self._on_select_query),
             ]
             token = s.liveliness().declare_token(keys.alive_twin)
             try:

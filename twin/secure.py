@@ -1,0 +1,232 @@
+"""Secure mode: credentials and access control for the bus, with Zenoh's own mechanisms only.
+
+``twin secure init DIR`` writes, readable by their owner only:
+
+- ``users.txt``: one ``user:password`` per line (random passwords), read by the twin alone;
+- ``twin.json5``: the twin listens, checks every peer's user and password
+  (``transport/auth/usrpwd``) and enforces access-control rules on its ingress and egress:
+  user ``<name>`` may put only on ``command/<name>`` and ``diagnostics/<name>`` and hold only the
+  token ``alive/controller/<name>``; only operators may query ``control/select``; everyone with
+  credentials may read states, events and summary and query ``scenario`` and ``control``;
+- ``controller-<name>.json5``: connects with its user and password, accepts no connections
+  (no listen endpoint, no gossip), and takes states, events, tokens and replies only from the
+  twin: by the twin's Zenoh id over TCP, by its certificate's common name with ``--tls``;
+- ``operator-<name>.json5``, ``observer-<name>.json5``: connect and read (operators also select).
+
+Zenoh's user/password check proves the connecting peer to the listening one, not the reverse:
+over plain TCP a controller trusts the twin's id, which a peer holding a controller's password
+could claim while the twin is down. For links between machines use ``--tls``: every role then
+gets a certificate from a CA made here, links are mutual TLS, and controllers bind the twin to
+its certificate.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from twin.bus import DEFAULT_TWIN_ID, Keys
+from twin.messages import check_name
+
+USERS_FILE = "users.txt"
+TWIN_USER = "twin"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+TLS_DIR = "tls"
+
+
+class SecureError(ValueError):
+    """A secure directory that cannot be used; the message says why and how to fix it."""
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.chmod(path, 0o600)
+
+
+def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> dict:
+    return {"id": rid, "flows": flows, "permission": "allow", "messages": messages, "key_exprs": keys}
+
+
+def twin_acl(k: Keys, controllers: list[str], operators: list[str], readers: list[str]) -> dict:
+    """The twin's rules: an allow-list by username, everything else denied."""
+    p = k.prefix
+    rules = [
+        _rule("twin_out", ["egress"],
+              ["put", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
+               "declare_liveliness_subscriber"],
+              [k.state, k.events, k.summary, k.scenario, k.control, k.select, k.commands, k.all_diagnostics,
+               k.alive_twin, k.alive_controllers]),
+        _rule("read", ["ingress"], ["declare_subscriber"], [k.state, k.events, k.summary]),
+        _rule("presence", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
+        _rule("ask", ["ingress"], ["query"], [k.scenario, k.control]),
+        _rule("select", ["ingress"], ["query"], [k.select]),
+    ]
+    subjects = [{"id": "everyone", "usernames": sorted(set(controllers + operators + readers))}]
+    policies = [{"id": "everyone", "rules": ["twin_out", "read", "presence", "ask"], "subjects": ["everyone"]}]
+    if operators:
+        subjects.append({"id": "operators", "usernames": sorted(operators)})
+        policies.append({"id": "operators", "rules": ["select"], "subjects": ["operators"]})
+    for i, name in enumerate(controllers):
+        rules.append(_rule(f"controller{i}", ["ingress"], ["put"], [k.command_for(name), k.diagnostics(name)]))
+        rules.append(_rule(f"token{i}", ["ingress"], ["liveliness_token"], [k.alive_controller(name)]))
+        subjects.append({"id": f"controller{i}", "usernames": [name]})
+        policies.append({"id": f"controller{i}", "rules": [f"controller{i}", f"token{i}"], "subjects": [f"controller{i}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def controller_acl(k: Keys, name: str, twin_subject: dict) -> dict:
+    """A controller's rules: it hears only the twin, and says only what its name allows."""
+    rules = [
+        _rule("from_twin", ["ingress"], ["put"], [k.state, k.events, k.summary]),
+        _rule("twin_token", ["ingress"], ["liveliness_token"], [k.alive_twin]),
+        _rule("twin_replies", ["ingress"], ["reply"], [k.scenario, k.control]),
+        _rule("twin_subscribes", ["ingress"], ["declare_subscriber"], [k.commands, k.all_diagnostics]),
+        _rule("twin_answers", ["ingress"], ["declare_queryable"], [k.scenario, k.control, k.select]),
+        _rule("twin_watches", ["ingress"], ["declare_liveliness_subscriber"], [k.alive_controllers]),
+        _rule("say", ["egress"], ["put"], [k.command_for(name), k.diagnostics(name)]),
+        _rule("listen", ["egress"], ["declare_subscriber"], [k.state, k.events, k.summary]),
+        _rule("token", ["egress"], ["liveliness_token"], [k.alive_controller(name)]),
+        _rule("watch", ["egress"], ["declare_liveliness_subscriber", "liveliness_query"], [f"{k.prefix}/alive/**"]),
+        _rule("ask", ["egress"], ["query"], [k.scenario, k.control]),
+    ]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": "twin", **twin_subject}],
+        "policies": [{"id": "twin", "rules": [r["id"] for r in rules], "subjects": ["twin"]}],
+    }
+
+
+def _client(user: str, password: str, endpoint: str, tls: dict | None, acl: dict | None = None) -> dict:
+    conf = {
+        "mode": "peer",
+        "connect": {"endpoints": [endpoint]},
+        "listen": {"endpoints": []},  # a client accepts no connections: nobody can pose as the twin to it
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": user, "password": password}}},
+    }
+    if tls:
+        conf["transport"]["link"] = {"tls": tls}
+    if acl:
+        conf["access_control"] = acl
+    return conf
+
+
+def _tls_files(directory: Path, role: str) -> dict:
+    d = directory / TLS_DIR
+    return {
+        "root_ca_certificate": str(d / "ca.pem"),
+        "listen_private_key": str(d / f"{role}.key"),
+        "listen_certificate": str(d / f"{role}.pem"),
+        "connect_private_key": str(d / f"{role}.key"),
+        "connect_certificate": str(d / f"{role}.pem"),
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+    }
+
+
+def init(
+    directory: Path | str,
+    controllers: list[str],
+    operators: list[str] = (),
+    observers: list[str] = ("observer",),
+    *,
+    twin_id: str = DEFAULT_TWIN_ID,
+    listen: str | None = None,
+    connect: str | None = None,
+    tls: bool = False,
+    hosts: list[str] = ("127.0.0.1", "localhost"),
+) -> list[Path]:
+    """Write credentials and one Zenoh configuration per role into directory; returns the files."""
+    directory = Path(directory)
+    names = [*controllers, *operators, *observers]
+    if not controllers:
+        raise SecureError("name at least one controller (--controller NAME)")
+    for name in names:
+        reason = check_name(name)
+        if reason:
+            raise SecureError(reason)
+    if len(set(names)) != len(names) or TWIN_USER in names:
+        raise SecureError(f"every role needs its own name, and {TWIN_USER!r} is the twin's")
+    scheme = "tls" if tls else "tcp"
+    listen = listen or DEFAULT_ENDPOINT.replace("tcp/", f"{scheme}/")
+    connect = connect or listen.replace("0.0.0.0", "127.0.0.1")
+    for ep in (listen, connect):
+        if not ep.startswith(f"{scheme}/"):
+            raise SecureError(f"endpoint {ep!r} must start with {scheme}/ {'(with --tls)' if tls else ''}".strip())
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    directory = directory.resolve()
+    if tls:
+        from twin.tls import write_certificates
+
+        write_certificates(directory / TLS_DIR, [TWIN_USER, *names], hosts)
+    passwords = {n: secrets.token_urlsafe(24) for n in [TWIN_USER, *names]}
+    k = Keys(twin_id)
+    twin_zid = secrets.token_hex(16)
+    written = []
+
+    def write(name: str, conf: dict) -> None:
+        path = directory / name
+        _write_private(path, json.dumps(conf, indent=2) + "\n")
+        written.append(path)
+
+    users = directory / USERS_FILE
+    _write_private(users, "".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    written.append(users)
+    twin_conf = {
+        "id": twin_zid,
+        "mode": "peer",
+        "listen": {"endpoints": [listen]},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": TWIN_USER, "password": passwords[TWIN_USER],
+                                          "dictionary_file": str(users)}}},  # fmt: skip
+        "access_control": twin_acl(k, list(controllers), list(operators), list(observers)),
+    }
+    if tls:
+        twin_conf["transport"]["link"] = {"tls": _tls_files(directory, TWIN_USER)}
+    write("twin.json5", twin_conf)
+    twin_subject = {"cert_common_names": [TWIN_USER]} if tls else {"zids": [twin_zid]}
+    for name in controllers:
+        acl = controller_acl(k, name, twin_subject)
+        write(f"controller-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name), acl))
+    for role, group in (("operator", operators), ("observer", observers)):
+        for name in group:
+            write(f"{role}-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name)))
+    return written
+
+
+@dataclass(frozen=True)
+class Role:
+    kind: str  # "twin", "controller", "operator", "observer"
+    name: str
+
+
+def config_file(directory: Path | str, kind: str, name: str | None = None) -> Path:
+    """The configuration of a role in a secure directory, with advice when it is not there."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise SecureError(f"{directory}: no such directory; create it with 'twin secure init {directory} "
+                          f"--controller NAME'")  # fmt: skip
+    if kind == "twin":
+        path = directory / "twin.json5"
+    elif name is not None:
+        path = directory / f"{kind}-{name}.json5"
+    else:
+        found = sorted(directory.glob(f"{kind}-*.json5"))
+        if len(found) != 1:
+            have = ", ".join(p.stem for p in sorted(directory.glob("*-*.json5"))) or "none"
+            raise SecureError(f"{directory}: {'no' if not found else 'more than one'} {kind} configuration "
+                              f"(have: {have}); name one with --as NAME")  # fmt: skip
+        path = found[0]
+    if not path.is_file():
+        hint = f"--{kind} {name}" if kind != "twin" else "--controller NAME"
+        raise SecureError(f"{path}: no such file; add the role with 'twin secure init {directory} {hint} ...'")
+    return path
