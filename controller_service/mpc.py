@@ -64,7 +64,8 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
 - ``step()`` never raises on a solver failure. A finite iterate is used even when the solver did
   not converge (its voltages are within the bounds: they are variable bounds of the NLP); a
   non-finite one, a solve over its time limit and a non-finite initial guess fall back to the
-  previous plan's next voltages, else to zero volts; the diagnostics say which. The voltages are clipped to +-u_bound as the last line of defence.
+  previous plan's next voltages, else to zero volts; the diagnostics say which. The voltages
+  are clipped to +-u_bound as the last line of defence.
 """
 
 from __future__ import annotations
@@ -417,7 +418,8 @@ class _SolverChild:
             raise
         if reply is None:
             self.close()
-            raise TimeoutError(f"{name} did not return within {limit_s:g} s: its process was killed")
+            raise TimeoutError(f"{name} did not return within {limit_s:g} s: "
+                               "its process was killed")
         if reply[0] == "error":
             raise RuntimeError(reply[1])
         return reply[1], reply[2]
