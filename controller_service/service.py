@@ -22,6 +22,7 @@ import numpy as np
 from controller_service.base import Observation
 from controller_service.worker import SupervisedController, WorkerError
 from twin.bus import Keys
+from twin.ratelog import RateLimitedLog
 from twin.messages import (
     DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, decode_event, decode_json, decode_state, encode_command,
     encode_json,
@@ -53,21 +54,6 @@ def query_json(session, key: str, payload: str | bytes | None = None, timeout_s:
     return None
 
 
-class _RateLimitedLog:
-    """One warning per kind per second at most: a flood of garbage must not become a flood of logs."""
-
-    def __init__(self) -> None:
-        self._last: dict[str, float] = {}
-        self.counts: dict[str, int] = {}
-
-    def warn(self, kind: str, text: str) -> None:
-        self.counts[kind] = self.counts.get(kind, 0) + 1
-        now = time.monotonic()
-        if now - self._last.get(kind, -1e9) >= 1.0:
-            self._last[kind] = now
-            log.warning("%s (%d so far)", text, self.counts[kind])
-
-
 class ControllerService:
     def __init__(
         self,
@@ -90,7 +76,7 @@ class ControllerService:
         self._done = threading.Event()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.controller = SupervisedController(name, stop=self._done.is_set)
-        self._garbage = _RateLimitedLog()
+        self._garbage = RateLimitedLog(log)
         self.commands_sent = 0
         self.runs = 0
 

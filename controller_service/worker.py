@@ -2,7 +2,7 @@
 
 The service asks for a step and waits at most the budget. A step that overruns is answered with
 the fallback (the last plan's voltages for this step, else zero) and the worker keeps solving; a
-worker still busy ``kill_after_s`` after the step began is killed and a fresh one is started and
+worker still busy ``kill_after_s`` after the step began (by default four budgets, at least 2 s) is killed and a fresh one is started and
 reset in the background, while the service answers with the fallback. A solver stuck in native
 code, deaf to signals, therefore costs a process, never the service.
 
@@ -23,11 +23,14 @@ import numpy as np
 
 from controller_service import registry
 from controller_service.base import Command, Diagnostics, Observation
+from twin.ratelog import RateLimitedLog
 
 log = logging.getLogger("controller_service.worker")
 
 POLL_S = 0.05  # the service's waits are sliced so that a stop request is seen at once
 RESET_TIMEOUT_S = 300.0  # building a solver for a large array may take minutes
+KILL_AFTER_MIN_S = 2.0  # a worker busy this long (and KILL_AFTER_BUDGETS budgets) is replaced
+KILL_AFTER_BUDGETS = 4
 
 
 class WorkerError(RuntimeError):
@@ -81,7 +84,7 @@ class StepResult:
 class SupervisedController:
     """Runs controller ``name`` and holds it to a budget per step."""
 
-    def __init__(self, name: str, kill_after_s: float = 5.0, stop=None) -> None:
+    def __init__(self, name: str, kill_after_s: float | None = None, stop=None) -> None:
         self.name = name
         self.kill_after_s = kill_after_s
         self._stop = stop or (lambda: False)
@@ -98,6 +101,7 @@ class SupervisedController:
         self._bound = 0.0
         self._plan: tuple[int, np.ndarray] | None = None  # (first step, rows of voltages)
         self.restarts = 0
+        self._log = RateLimitedLog(log)
         self.reset_error: str | None = None
         self._inline = registry.create(name) if self.inline else None
 
@@ -178,18 +182,19 @@ class SupervisedController:
             return StepResult(cmd)
         t0 = time.monotonic()
         self._drain(0.0)
-        if self._busy_since is not None and t0 - self._busy_since > self.kill_after_s:
+        kill_after = self.kill_after_s or max(KILL_AFTER_MIN_S, KILL_AFTER_BUDGETS * budget_s)
+        if self._busy_since is not None and t0 - self._busy_since > kill_after:
             stuck = self._busy_step
             self._restart()
-            return self._fallback(obs, f"worker stuck in step {stuck} for over {self.kill_after_s:g} s: replaced")
+            return self._fallback(obs, "stuck", f"worker stuck in step {stuck} for over {kill_after:g} s: replaced")
         if not self._proc.is_alive():
             code = self._proc.exitcode
             self._restart()
-            return self._fallback(obs, f"worker died (exit code {code}): replaced")
+            return self._fallback(obs, "died", f"worker died (exit code {code}): replaced")
         if not self._ready:
-            return self._fallback(obs, "controller resetting")
+            return self._fallback(obs, "resetting", "controller resetting")
         if self._busy_since is not None:
-            return self._fallback(obs, f"controller still solving step {self._busy_step}")
+            return self._fallback(obs, "busy", f"controller still solving step {self._busy_step}")
         self._conn.send(("step", obs.step, obs.t_s, np.asarray(obs.x_m), np.asarray(obs.y_m), np.asarray(obs.theta_rad)))
         self._busy_since, self._busy_step = t0, obs.step
         deadline = t0 + budget_s
@@ -198,7 +203,7 @@ class SupervisedController:
             if reply is not None:
                 return reply
             if self._stop() or time.monotonic() >= deadline:
-                return self._fallback(obs, f"over the step budget of {budget_s:g} s")
+                return self._fallback(obs, "budget", f"over the step budget of {budget_s:g} s")
 
     def _drain(self, timeout: float, want_step: int | None = None) -> StepResult | None:
         """Read what the worker sent; returns the answer to want_step if it came."""
@@ -228,7 +233,7 @@ class SupervisedController:
         if step != want_step:
             return None  # a late answer to a step already covered by the fallback
         if kind == "step_error":
-            return self._fallback_for(step, f"controller failed: {msg[2]}")
+            return self._fallback_for(step, "failed", f"controller failed: {msg[2]}")
         _, step, u, ac, (solve_s, cost, status), plan = msg
         self._keep_plan(step, plan)
         return StepResult(Command(u, ac, Diagnostics(solve_s, cost, status)))
@@ -237,13 +242,13 @@ class SupervisedController:
         if plan is not None and np.ndim(plan) == 2 and np.shape(plan)[1] == self._m and np.all(np.isfinite(plan)):
             self._plan = (step + 1, np.clip(np.asarray(plan, dtype=float), -self._bound, self._bound))
 
-    def _fallback(self, obs: Observation, why: str) -> StepResult:
-        return self._fallback_for(obs.step, why)
+    def _fallback(self, obs: Observation, kind: str, why: str) -> StepResult:
+        return self._fallback_for(obs.step, kind, why)
 
-    def _fallback_for(self, step: int, why: str) -> StepResult:
+    def _fallback_for(self, step: int, kind: str, why: str) -> StepResult:
         if self._plan is not None and 0 <= step - self._plan[0] < len(self._plan[1]):
             u, source = self._plan[1][step - self._plan[0]], "the last plan"
         else:
             u, source = np.zeros(self._m), "zero volts"
-        log.warning("controller %s step %d: %s; %s", self.name, step, why, source)
+        self._log.warn(kind, f"controller {self.name} step {step}: {why}; {source}")
         return StepResult(Command(u.copy(), 1.0, Diagnostics(0.0, None, f"fallback: {why}; {source}")), True)
