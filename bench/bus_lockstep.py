@@ -2,7 +2,8 @@
 ping-pong round trip between two processes; with recording off and on.
 
 Trivial controller ("zero") in a separate process, the 2 x 3 array with one wire, dt 0.1 s.
-Prints medians over several runs. Goals: >= 2,000 lockstep steps/s; recording costs <= 10 %.
+Prints medians over several runs, open and secure mode side by side. Goals: lockstep at least 50 % of
+the ping-pong floor; recording and secure mode each cost at most 10 %.
 Usage: python bench/bus_lockstep.py [--steps N] [--runs R]
 """
 
@@ -13,6 +14,7 @@ import json
 import os
 import platform
 import queue
+import socket
 import subprocess
 import sys
 import tempfile
@@ -24,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from twin.bus import free_port, loopback_endpoint, open_session  # noqa: E402
+from twin.messages import decode_state  # noqa: E402
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 CLI = [sys.executable, "-m", "twin.cli"]
@@ -80,20 +83,37 @@ def in_process_rate(steps: int) -> float:
     return result.summary.steps / (time.perf_counter() - t)
 
 
-def bus_rate(steps: int, record: Path | None) -> float:
-    """Steady lockstep rate seen by a subscriber, from step 200 to the last step."""
-    ep = loopback_endpoint(free_port())
-    twin = subprocess.Popen(CLI + ["serve", "one-wire", "--listen", ep, "--controller", "zero", "--max-steps",
-                                   str(steps), "--json"] + (["--record", str(record)] if record else ["--no-record"]),
+def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None) -> float:
+    """Steady lockstep rate seen by a subscriber, from step 200 to the last step; open mode, or
+    secure mode (credentials and access rules) with the configurations in secure_dir."""
+    port = free_port()
+    ep = loopback_endpoint(port)
+    if secure_dir is not None:
+        from twin.secure import config_file, init
+
+        init(secure_dir, controllers=["zero"], listen=ep)
+        bus = ["--secure", str(secure_dir)]
+        watch = {"config_file": config_file(secure_dir, "observer")}
+    else:
+        bus, watch = ["--listen", ep], {"connect": [ep]}
+    twin = subprocess.Popen(CLI + ["serve", "one-wire", *bus, "--controller", "zero", "--max-steps", str(steps),
+                                   "--json"] + (["--record", str(record)] if record else ["--no-record"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)  # fmt: skip
     seen: dict[int, float] = {}
-    with open_session(connect=[ep]) as s:
+    while True:  # the twin listens before anyone connects
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            break
+        except OSError:
+            time.sleep(0.05)
+    with open_session(**watch) as s:
         sub = s.declare_subscriber("nanowire/twin0/state",
-                                   lambda sample: seen.setdefault(json.loads(bytes(sample.payload))["step"],
+                                   lambda sample: seen.setdefault(decode_state(sample.payload.to_bytes()).step,
                                                                   time.perf_counter()))  # fmt: skip
         while not any(r.ok for r in s.liveliness().get("nanowire/twin0/alive/twin", timeout=1.0)):
             time.sleep(0.05)  # subscribed and the twin is up: now the controller may start
-        ctrl = subprocess.Popen(CLI + ["controller", "--controller", "zero", "--connect", ep], env=ENV)
+        ctrl = subprocess.Popen(CLI + ["controller", "--controller", "zero", "--once",
+                                       *(bus if secure_dir else ["--connect", ep])], env=ENV)  # fmt: skip
         twin.communicate(timeout=600)
         sub.undeclare()
     ctrl.wait(timeout=30)
@@ -110,26 +130,30 @@ def main() -> None:
     from twin.scenario import load_scenario
 
     cached_fmu(load_scenario("one-wire").structure)
-    rtt, inproc, bus, bus_rec = [], [], [], []
+    rtt, inproc, bus, bus_rec, bus_sec = [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.runs):  # interleaved, so drifts of the machine hit all alike
             rtt.append(ping_pong_us(2000))
             inproc.append(in_process_rate(args.steps))
             bus.append(bus_rate(args.steps, None))
             bus_rec.append(bus_rate(args.steps, Path(tmp) / f"r{r}.mcap"))
+            bus_sec.append(bus_rate(args.steps, None, Path(tmp) / f"secure{r}"))
             print(f"run {r + 1}: rtt {rtt[-1]:.0f} us, in-process {inproc[-1]:,.0f}/s, bus {bus[-1]:,.0f}/s, "
-                  f"bus+record {bus_rec[-1]:,.0f}/s", file=sys.stderr)  # fmt: skip
+                  f"bus+record {bus_rec[-1]:,.0f}/s, secure {bus_sec[-1]:,.0f}/s", file=sys.stderr)  # fmt: skip
     med = {k: float(np.median(v)) for k, v in
-           {"rtt": rtt, "inproc": inproc, "bus": bus, "bus_rec": bus_rec}.items()}  # fmt: skip
+           {"rtt": rtt, "inproc": inproc, "bus": bus, "bus_rec": bus_rec, "bus_sec": bus_sec}.items()}  # fmt: skip
+    floor = 1e6 / med["rtt"]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"one wire, 2 x 3 array, trivial controller in its own process, {args.steps} steps x {args.runs} runs")
-    print(f"zenoh ping-pong round trip (median):  {med['rtt']:.0f} us  -> floor {1e6 / med['rtt']:,.0f} steps/s")
+    print(f"zenoh ping-pong round trip (median):  {med['rtt']:.0f} us  -> floor {floor:,.0f} steps/s")
     print(f"in-process stepping:                  {med['inproc']:,.0f} steps/s")
-    print(f"lockstep over zenoh, no recording:    {med['bus']:,.0f} steps/s  (goal 2,000)")
-    print(f"lockstep over zenoh, recording:       {med['bus_rec']:,.0f} steps/s")
-    print(f"recording cost: {100 * (1 - med['bus_rec'] / med['bus']):.1f} % (goal <= 10 %); "
-          f"bus / in-process: {med['bus'] / med['inproc']:.2f}; bus / ping-pong floor: {med['bus'] * med['rtt'] / 1e6:.2f}")
-
+    print(f"lockstep over zenoh, open mode:       {med['bus']:,.0f} steps/s  = {med['bus'] / floor:.0%} of the floor "
+          f"(goal >= 50 %)")
+    print(f"lockstep, open mode, recording:       {med['bus_rec']:,.0f} steps/s  -> recording costs "
+          f"{100 * (1 - med['bus_rec'] / med['bus']):.1f} % (goal <= 10 %)")
+    print(f"lockstep, secure mode:                {med['bus_sec']:,.0f} steps/s  -> secure mode costs "
+          f"{100 * (1 - med['bus_sec'] / med['bus']):.1f} % (goal <= 10 %)")
+    print(f"bus / in-process: {med['bus'] / med['inproc']:.2f}")
 
 if __name__ == "__main__":
     main()

@@ -100,6 +100,11 @@ class Keys:
         return str(key).rsplit("/", 1)[-1]
 
 
+def new_zid() -> str:
+    """A random Zenoh id: 128 bits in hex, without the leading zero Zenoh refuses."""
+    return f"{secrets.randbelow(2**128 - 2**124) + 2**124:032x}"
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that is free now on host."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -135,7 +140,7 @@ def make_config(
         # Controllers often start before the twin listens: retry soon rather than back off to seconds.
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     if fresh_id:  # a process that must not pass for the one whose configuration it borrows
-        conf.insert_json5("id", json.dumps(secrets.token_hex(16)))
+        conf.insert_json5("id", json.dumps(new_zid()))
     # The transport refuses any message above this before it reaches the application.
     conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     if listen:

@@ -28,7 +28,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from twin.bus import DEFAULT_TWIN_ID, Keys
+from twin.bus import DEFAULT_TWIN_ID, Keys, new_zid
 from twin.messages import check_name
 
 USERS_FILE = "users.txt"
@@ -169,7 +169,7 @@ def init(
         write_certificates(directory / TLS_DIR, [TWIN_USER, *names], hosts)
     passwords = {n: secrets.token_urlsafe(24) for n in [TWIN_USER, *names]}
     k = Keys(twin_id)
-    twin_zid = secrets.token_hex(16)
+    twin_zid = new_zid()
     written = []
 
     def write(name: str, conf: dict) -> None:
