@@ -13,6 +13,7 @@ import subprocess
 import time
 
 import pytest
+import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -299,3 +300,51 @@ def test_forged_events_and_garbage_states_do_not_steer_a_controller(tmp_path):
             watcher.close()
     finally:
         stop_all(twin, ctrl)
+
+
+def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_recording(tmp_path):
+    rec = tmp_path / "flood.mcap"
+    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "100000000", record=rec)
+    ctrl = start_controller("zero", ep)
+    n = 20_000
+    payload = _cmd(controller="intruder", step=0, u=[0.0] * N_EL) + b" " * 1000
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session, n_wires=1)
+            watcher.wait_step(50, timeout_s=60)
+            t0, s0 = time.monotonic(), watcher.last_step
+            time.sleep(1.0)
+            quiet_rate = (watcher.last_step - s0) / (time.monotonic() - t0)
+            # BLOCK: every payload reaches the twin (Zenoh would otherwise drop some at the sender)
+            pub = session.declare_publisher("nanowire/twin0/command/intruder",
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+            t0, s0 = time.monotonic(), watcher.last_step
+            for _ in range(n):
+                pub.put(payload)
+            flood_s = time.monotonic() - t0
+            time.sleep(max(0.0, 2.0 - flood_s))
+            window_rate = (watcher.last_step - s0) / (time.monotonic() - t0)  # the flood and what follows
+            deadline = time.monotonic() + 60
+            while True:
+                st = _status(session)
+                if st["rejected"] + st["dropped"] >= n:  # every payload is accounted for
+                    break
+                assert time.monotonic() < deadline, st
+                time.sleep(0.1)
+            step = watcher.last_step
+            watcher.wait_step(step + 100, timeout_s=10)
+            twin.terminate()
+            finish(twin)
+            watcher.close()
+    finally:
+        stop_all(twin, ctrl)
+    print(f"flood: {n} in {flood_s:.2f} s; {window_rate:.0f} steps/s over 2 s from its start, {quiet_rate:.0f} "
+          f"without; rejected {st['rejected']}, dropped {st['dropped']}")
+    # the active controller's diagnostics share the lane of the flood: some of them are dropped too
+    assert n <= st["rejected"] + st["dropped"] <= n + watcher.last_step, st
+    assert window_rate >= 0.5 * quiet_rate, f"{window_rate:.0f} steps/s with the flood, {quiet_rate:.0f} without"
+    r = read_recording(rec)
+    assert len(r.rejected()) == st["rejected"], {x["reason"] for x in r.rejected() if x["controller"] != "intruder"}
+    assert rec.stat().st_size < 40e6, "1,000-byte payloads are recorded bounded, the dropped not at all"
+    overload = [e for e in r.events() if e["kind"] == "overload"]
+    assert sum(e["detail"]["dropped"] for e in overload) == st["dropped"]

@@ -5,8 +5,9 @@ Three lanes, taken in this order:
 - control: stop, liveliness changes and selections. Few and small; bounded only as a last guard.
 - active: payloads on the active controller's command key. A short lane: the run thread answers
   the newest, so when it overflows the oldest goes.
-- other: every other command, and diagnostics. Bounded; when it is full what arrives is dropped
-  and counted, so a flood on foreign keys can neither grow memory nor delay the active lane.
+- other: every other command, and diagnostics. Bounded in length and in rate (2,000 a second,
+  bursts of 256); beyond, what arrives is dropped and counted, so a flood on foreign keys can
+  neither grow memory nor keep the run thread from the active lane.
 
 One lock and one condition: a payload changes threads once, from the callback to the run thread.
 """
@@ -16,12 +17,10 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 
-@dataclass(frozen=True)
-class Item:
+class Item(NamedTuple):  # a tuple: cheap to make in a callback that may run 100,000 times a second
     kind: str  # "command", "diagnostics", "alive", "lost", "select", "stop"
     name: str | None = None  # controller (from the key)
     payload: Any = None
@@ -29,13 +28,16 @@ class Item:
 
 
 class Inbox:
-    def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096) -> None:
+    def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096,
+                 other_per_s: float = 2000.0) -> None:  # fmt: skip
         self._cond = threading.Condition(threading.Lock())
         self._control: deque[Item] = deque()
         self._active: deque[Item] = deque()
         self._other: deque[Item] = deque()
         self._max = {"control": control_max, "active": active_max, "other": other_max}
         self.dropped = {"control": 0, "active": 0, "other": 0}
+        self._rate, self._burst = other_per_s, float(other_max)
+        self._tokens, self._refilled = float(other_max), time.monotonic()
 
     def _put(self, lane: deque, name: str, item: Item, drop_oldest: bool) -> bool:
         with self._cond:
@@ -56,6 +58,20 @@ class Inbox:
 
     def put_other(self, item: Item) -> bool:
         return self._put(self._other, "other", item, drop_oldest=False)
+
+    def other_full(self) -> bool:
+        """Whether the other lane takes no more now: it is full, or what arrives exceeds its rate
+        (a token bucket, so a flood on foreign keys cannot keep the run thread busy). A callback
+        asks first and spares itself the copy; a refusal is counted as dropped."""
+        now = time.monotonic()
+        with self._cond:
+            self._tokens = min(self._burst, self._tokens + (now - self._refilled) * self._rate)
+            self._refilled = now
+            if self._tokens >= 1.0 and len(self._other) < self._max["other"]:
+                self._tokens -= 1.0
+                return False
+            self.dropped["other"] += 1
+            return True
 
     def get(self, timeout: float) -> Item | None:
         """The next item by lane priority, or None after timeout seconds."""

@@ -69,10 +69,11 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
     serve += extra_serve_args or []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     twin = subprocess.Popen(_cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    logs = [tempfile.TemporaryFile("w+") for _ in controllers]
     procs = [
         subprocess.Popen(_cli("controller", "--controller", name, "--secure", str(creds), "--twin-id", twin_id, "--once"),
-                         stdout=subprocess.DEVNULL, env=env)  # fmt: skip
-        for name in controllers
+                         stdout=subprocess.DEVNULL, stderr=log, text=True, env=env)  # fmt: skip
+        for name, log in zip(controllers, logs)
     ]
     limit = max_steps if max_steps is not None else scenario.run.max_steps
     bar = tqdm(total=limit, disable=not progress, unit="step", desc=scenario.name, leave=False)
@@ -91,12 +92,13 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
     try:
         with open_session(config_file=secure.config_file(creds, "observer")) as session:
             sub = session.declare_subscriber(keys.state, on_state) if progress else None
-            out, err = twin.communicate()
+            out, err, failed = _await_twin(twin, procs, logs)
             if sub is not None:
                 sub.undeclare()
     except KeyboardInterrupt:
         twin.send_signal(signal.SIGINT)
         out, err = twin.communicate()
+        failed = False
     finally:
         bar.close()
         for p in procs:
@@ -109,14 +111,30 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
                 except subprocess.TimeoutExpired:
                     p.kill()
     summary = None
-    for line in reversed(out.strip().splitlines()):
+    for line in [] if failed else reversed(out.strip().splitlines()):
         try:
             d = json.loads(line)
         except ValueError:
             continue
         summary = RunSummary(**d)
         break
-    return summary, twin.returncode, err
+    return summary, 1 if failed else twin.returncode, err
+
+
+def _await_twin(twin: subprocess.Popen, procs: list[subprocess.Popen], logs) -> tuple[str, str, bool]:
+    """The twin's output once it ends; if every controller has ended with an error first, the run
+    cannot go on: the twin is stopped and the controllers' errors are reported."""
+    while True:
+        try:
+            return (*twin.communicate(timeout=0.5), False)
+        except subprocess.TimeoutExpired:
+            if procs and all(p.poll() not in (None, 0) for p in procs):
+                twin.terminate()
+                out, err = twin.communicate()
+                for log in logs:
+                    log.seek(0)
+                    err += log.read()[-4000:]
+                return out, err + "every controller ended with an error; the twin was stopped\n", True
 
 
 def wait_until(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:

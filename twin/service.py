@@ -106,6 +106,7 @@ class TwinService:
         self._stop = threading.Event()
         self._solve_times = SolveTimes()
         self._pubs: dict[str, object] = {}
+        self._command_chunk = len(keys.command) + 1  # where the controller's name starts in its key
         self._colliding: set[tuple[int, int]] = set()
         self._last_state: bytes | None = None
         self._t_s = 0.0
@@ -162,19 +163,19 @@ class TwinService:
 
     def _on_command(self, sample) -> None:
         try:
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
+            name = str(sample.key_expr)[self._command_chunk:]
             if name == self.arb.active:
-                self.inbox.put_active(item)
-            else:
-                self.inbox.put_other(item)
+                self.inbox.put_active(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
+            elif not self.inbox.other_full():
+                self.inbox.put_other(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
         except Exception:  # a callback that raises would only be logged by Zenoh; keep it quiet
             log.exception("command callback")
 
     def _on_diagnostics(self, sample) -> None:
         try:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
+            if not self.inbox.other_full():
+                self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
         except Exception:
             log.exception("diagnostics callback")
 
@@ -253,9 +254,10 @@ class TwinService:
                 s.declare_subscriber(keys.all_diagnostics, self._on_diagnostics),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
-                s.declare_queryable(keys.control, self._on_control_query),
                 s.declare_queryable(keys.select, self._on_select_query),
             ]
+            # Status stays answerable until the session closes, so "finished" can be seen.
+            s.declare_queryable(keys.control, self._on_control_query)
             token = s.liveliness().declare_token(keys.alive_twin)
             try:
                 self._loop()
