@@ -41,7 +41,14 @@ def _wait_alive(ep: str, name: str, timeout_s: float = 120) -> dict:
 def _workers(pid: int) -> list[int]:
     """The controller service's supervised worker processes."""
     out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
-    return [int(p) for p in out if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
+    found = []
+    for p in out:
+        try:
+            if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text():
+                found.append(int(p))
+        except OSError:  # it ended between the two looks
+            pass
+    return found
 
 
 def test_a_selection_before_the_start_starts_the_run_with_it():
