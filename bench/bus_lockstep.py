@@ -26,7 +26,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from twin.bus import free_port, loopback_endpoint, open_session  # noqa: E402
-from twin.messages import decode_state  # noqa: E402
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 CLI = [sys.executable, "-m", "twin.cli"]
@@ -99,7 +98,7 @@ def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None) ->
     twin = subprocess.Popen(CLI + ["serve", "one-wire", *bus, "--controller", "zero", "--max-steps", str(steps),
                                    "--json"] + (["--record", str(record)] if record else ["--no-record"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)  # fmt: skip
-    seen: dict[int, float] = {}
+    arrivals: list[float] = []  # one State per step, in order: the n-th arrival is step n
     while True:  # the twin listens before anyone connects
         try:
             socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
@@ -107,9 +106,8 @@ def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None) ->
         except OSError:
             time.sleep(0.05)
     with open_session(**watch) as s:
-        sub = s.declare_subscriber("nanowire/twin0/state",
-                                   lambda sample: seen.setdefault(decode_state(sample.payload.to_bytes()).step,
-                                                                  time.perf_counter()))  # fmt: skip
+        # The observer does as little as it can: a third busy process on two cores would slow the loop.
+        sub = s.declare_subscriber("nanowire/twin0/state", lambda sample: arrivals.append(time.perf_counter()))
         while not any(r.ok for r in s.liveliness().get("nanowire/twin0/alive/twin", timeout=1.0)):
             time.sleep(0.05)  # subscribed and the twin is up: now the controller may start
         ctrl = subprocess.Popen(CLI + ["controller", "--controller", "zero", "--once",
@@ -117,8 +115,8 @@ def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None) ->
         twin.communicate(timeout=600)
         sub.undeclare()
     ctrl.wait(timeout=30)
-    first, last = 200, max(seen)
-    return (last - first) / (seen[last] - seen[first])
+    first, last = 200, len(arrivals) - 1
+    return (last - first) / (arrivals[last] - arrivals[first])
 
 
 def main() -> None:

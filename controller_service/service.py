@@ -79,6 +79,7 @@ class ControllerService:
         self._garbage = RateLimitedLog(log)
         self.commands_sent = 0
         self.runs = 0
+        self._run: _Run | None = None
 
     def stop(self) -> None:
         self._done.set()
@@ -87,7 +88,14 @@ class ControllerService:
     # ---- Zenoh callbacks: hand over, never raise ----
 
     def _on_state(self, sample) -> None:
-        self._inbox.put(("state", sample.payload.to_bytes()))
+        run = self._run
+        if run is not None and self.controller.inline:  # answered here: no hand-over between threads
+            try:
+                run.offer(sample.payload.to_bytes())
+            except Exception:  # nothing from the bus may take the service down
+                log.exception("answering a state")
+        else:
+            self._inbox.put(("state", sample.payload.to_bytes()))
 
     def _on_event(self, sample) -> None:
         try:
@@ -202,9 +210,14 @@ class ControllerService:
 
     def _loop(self, scenario, budget: float, pub_cmd, pub_diag) -> None:
         st = self._status() or {}
-        active = st.get("active") == self.name
-        newest: StateMessage | None = None
-        answered = -1
+        run = self._run = _Run(self, scenario, budget, pub_cmd, pub_diag, st.get("active") == self.name)
+        try:
+            self._serve(run)
+        finally:
+            self._run = None
+            run.close()  # waits for an answer in progress, so the publishers can go
+
+    def _serve(self, run: _Run) -> None:
         while not self._done.is_set():
             try:
                 kind, payload = self._inbox.get(timeout=0.5)
@@ -223,20 +236,9 @@ class ControllerService:
                 elif payload == "finish":
                     self._garbage.warn("unconfirmed", "ignored a finish event the twin does not confirm")
                 if st is not None:
-                    # States and events arrive on different subscribers, in either order: once
-                    # active, answer the newest state (below), unless it was answered already.
-                    active = st.get("active") == self.name
+                    run.set_active(st.get("active") == self.name)
             elif kind == "state":
-                try:
-                    newest = decode_state(payload, scenario.n_wires, self.limits)
-                except MessageRejected as exc:  # and the newest good state is still answered below
-                    self._garbage.warn("state", f"ignored a state: {exc}")
-            if newest is None or not active or not self._inbox.empty():
-                continue  # answer only the newest state: older ones are already past
-            if newest.step == answered:
-                continue  # the twin sent it again (after a switch): answered already
-            answered = newest.step
-            self._answer(newest, budget, pub_cmd, pub_diag)
+                run.offer(payload, newest_only=self._inbox.empty())
 
     def _answer(self, state, budget: float, pub_cmd, pub_diag) -> None:
         obs = Observation(step=state.step, t_s=state.t_s, x_m=state.x_m, y_m=state.y_m, theta_rad=state.theta_rad)
@@ -256,3 +258,47 @@ class ControllerService:
             "worker_restarts": self.controller.restarts,
         }))  # fmt: skip
 
+
+class _Run:
+    """One run's answering state: the newest state, whether this controller is active, the step
+    answered last."""
+
+    def __init__(self, service: ControllerService, scenario, budget: float, pub_cmd, pub_diag, active: bool) -> None:
+        self.s = service
+        self.n_wires = scenario.n_wires
+        self.budget = budget
+        self.pub_cmd, self.pub_diag = pub_cmd, pub_diag
+        self.active = active
+        self.newest: StateMessage | None = None
+        self.answered = -1
+        self.lock = threading.Lock()
+
+    def offer(self, payload: bytes, newest_only: bool = True) -> None:
+        try:
+            state = decode_state(payload, self.n_wires, self.s.limits)
+        except MessageRejected as exc:  # the newest good state stays the one to answer
+            self.s._garbage.warn("state", f"ignored a state: {exc}")
+            state = None
+        with self.lock:
+            if state is not None:
+                self.newest = state
+            if newest_only:  # with more queued, answer only the newest: older ones are already past
+                self._answer_newest()
+
+    def set_active(self, active: bool) -> None:
+        # States and events arrive on different subscribers, in either order: once active,
+        # answer the newest state, unless it was answered already.
+        with self.lock:
+            self.active = active
+            self._answer_newest()
+
+    def close(self) -> None:
+        with self.lock:
+            self.active = False
+
+    def _answer_newest(self) -> None:
+        state = self.newest
+        if state is None or not self.active or state.step == self.answered:
+            return  # (the same step again: the twin republished it after a switch)
+        self.answered = state.step
+        self.s._answer(state, self.budget, self.pub_cmd, self.pub_diag)

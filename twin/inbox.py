@@ -9,11 +9,12 @@ Three lanes, taken in this order:
   bursts of 256); beyond, what arrives is dropped and counted, so a flood on foreign keys can
   neither grow memory nor keep the run thread from the active lane.
 
-One lock and one condition: a payload changes threads once, from the callback to the run thread.
+A payload changes threads once, from the callback to the run thread.
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections import deque
@@ -30,67 +31,75 @@ class Item(NamedTuple):  # a tuple: cheap to make in a callback that may run 100
 class Inbox:
     def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096,
                  other_per_s: float = 2000.0) -> None:  # fmt: skip
-        self._cond = threading.Condition(threading.Lock())
-        self._control: deque[Item] = deque()
-        self._active: deque[Item] = deque()
-        self._other: deque[Item] = deque()
+        # Lanes are deques (append and popleft are atomic); a SimpleQueue rings a bell per item
+        # put, the cheapest wake-up between threads that Python has.
+        self._lanes = {"control": deque(), "active": deque(), "other": deque()}
+        self._order = [self._lanes["control"], self._lanes["active"], self._lanes["other"]]
+        self._bell: queue.SimpleQueue = queue.SimpleQueue()
         self._max = {"control": control_max, "active": active_max, "other": other_max}
+        self._lock = threading.Lock()  # for the counters and the bucket, off the fast path
         self.dropped = {"control": 0, "active": 0, "other": 0}
         self._rate, self._burst = other_per_s, float(other_max)
         self._tokens, self._refilled = float(other_max), time.monotonic()
 
-    def _put(self, lane: deque, name: str, item: Item, drop_oldest: bool) -> bool:
-        with self._cond:
-            if len(lane) >= self._max[name]:
-                self.dropped[name] += 1
-                if not drop_oldest:
-                    return False
+    def _drop(self, lane: str) -> None:
+        with self._lock:
+            self.dropped[lane] += 1
+
+    def _put(self, name: str, item: Item, drop_oldest: bool) -> bool:
+        lane = self._lanes[name]
+        if len(lane) >= self._max[name]:
+            self._drop(name)
+            if not drop_oldest:
+                return False
+            try:
                 lane.popleft()
-            lane.append(item)
-            self._cond.notify()
+            except IndexError:
+                pass
+        lane.append(item)
+        self._bell.put(None)
         return True
 
     def put_control(self, item: Item) -> bool:
-        return self._put(self._control, "control", item, drop_oldest=False)
+        return self._put("control", item, drop_oldest=False)
 
     def put_active(self, item: Item) -> bool:
-        return self._put(self._active, "active", item, drop_oldest=True)
+        return self._put("active", item, drop_oldest=True)
 
     def put_other(self, item: Item) -> bool:
-        return self._put(self._other, "other", item, drop_oldest=False)
+        return self._put("other", item, drop_oldest=False)
 
     def other_full(self) -> bool:
         """Whether the other lane takes no more now: it is full, or what arrives exceeds its rate
         (a token bucket, so a flood on foreign keys cannot keep the run thread busy). A callback
         asks first and spares itself the copy; a refusal is counted as dropped."""
         now = time.monotonic()
-        with self._cond:
+        with self._lock:
             self._tokens = min(self._burst, self._tokens + (now - self._refilled) * self._rate)
             self._refilled = now
-            if self._tokens >= 1.0 and len(self._other) < self._max["other"]:
+            if self._tokens >= 1.0 and len(self._lanes["other"]) < self._max["other"]:
                 self._tokens -= 1.0
                 return False
             self.dropped["other"] += 1
             return True
 
     def get(self, timeout: float) -> Item | None:
-        """The next item by lane priority, or None after timeout seconds."""
+        """The next item by lane priority, or None after timeout seconds (one consumer only)."""
         deadline = time.monotonic() + max(0.0, timeout)
-        with self._cond:
-            while True:
-                for lane in (self._control, self._active, self._other):
-                    if lane:
-                        return lane.popleft()
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or not self._cond.wait(remaining):
-                    if not (self._control or self._active or self._other):
-                        return None
+        while True:
+            try:  # one bell per item put
+                self._bell.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                return None
+            for lane in self._order:
+                if lane:
+                    return lane.popleft()
+            # a bell whose item the active lane dropped as its oldest: wait on
 
     @property
     def total_dropped(self) -> int:
-        with self._cond:
+        with self._lock:
             return sum(self.dropped.values())
 
     def __len__(self) -> int:
-        with self._cond:
-            return len(self._control) + len(self._active) + len(self._other)
+        return sum(len(lane) for lane in self._order)

@@ -4,10 +4,11 @@ Lockstep (default): publish State k, wait for the active controller's Command k,
 State k+1. Realtime: step on the wall clock at dt with the latest valid command; a command older
 than the timeout gives way to safe voltages (all zero).
 
-One thread owns the plant, the arbitration and the recording's order; Zenoh callbacks only sort
-what arrives into the bounded inbox (``twin.inbox``), and answer status queries. The run thread
-takes one item at a time and hands it to the one handler of its kind; anything a handler raises
-is the rejection of that item, never the end of the run.
+The run thread owns the plant, the arbitration and the recording's order; Zenoh callbacks sort
+what arrives into the bounded inbox (``twin.inbox``) and answer status queries. One exception,
+for speed: the active controller's command is handled in its callback when the run thread is
+idle, under the run lock (``_handle_here``). Items are handed one at a time to the one handler
+of their kind; anything a handler raises is the rejection of that item, never the end of the run.
 """
 
 from __future__ import annotations
@@ -117,7 +118,9 @@ class TwinService:
             "lost": self._handle_lost,
             "select": self._handle_select,
             "stop": lambda item: self._stop.set(),
+            "wake": lambda item: None,
         }
+        self._run_lock = threading.Lock()  # the run's state: the run thread, or a command callback
         # the run's clocks and outcome, owned by the run thread
         self._plant = None
         self._outputs: np.ndarray | None = None
@@ -165,11 +168,29 @@ class TwinService:
         try:
             name = str(sample.key_expr)[self._command_chunk:]
             if name == self.arb.active:
-                self.inbox.put_active(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
+                item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
+                if not self._handle_here(item):
+                    self.inbox.put_active(item)
             elif not self.inbox.other_full():
                 self.inbox.put_other(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
         except Exception:  # a callback that raises would only be logged by Zenoh; keep it quiet
             log.exception("command callback")
+
+    def _handle_here(self, item: Item) -> bool:
+        """The active controller's command, handled in the callback itself when the run thread is
+        idle: the step then costs no hand-over between threads. The run lock keeps one thread
+        at a time on the run's state; a busy run thread gets the command through the inbox."""
+        if not self._run_lock.acquire(blocking=False):
+            return False
+        try:
+            if self.phase != RUNNING or self._done:
+                return False
+            self._dispatch(item)
+            if self._done:
+                self.inbox.put_control(Item("wake"))  # the run thread ends the run
+            return True
+        finally:
+            self._run_lock.release()
 
     def _on_diagnostics(self, sample) -> None:
         try:
@@ -271,13 +292,15 @@ class TwinService:
     def _loop(self) -> None:
         self._start_deadline = time.monotonic() + self.start_timeout_s
         while not self._stop.is_set():
-            self._advance()
-            if self._done:
-                return
+            with self._run_lock:
+                self._advance()
+                if self._done:
+                    return
             item = self.inbox.get(self._wait_s())
-            if item is not None:
-                self._dispatch(item)
-            self._housekeeping()
+            with self._run_lock:
+                if item is not None:
+                    self._dispatch(item)
+                self._housekeeping()
 
     def _dispatch(self, item: Item) -> None:
         try:
