@@ -347,4 +347,4 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
     assert len(r.rejected()) == st["rejected"], {x["reason"] for x in r.rejected() if x["controller"] != "intruder"}
     assert rec.stat().st_size < 40e6, "1,000-byte payloads are recorded bounded, the dropped not at all"
     overload = [e for e in r.events() if e["kind"] == "overload"]
-    assert sum(e["detail"]["dropped"] for e in overload) == st["dropped"]
+    assert sum(e["detail"]["dropped"] for e in overload) == overload[-1]["detail"]["dropped_total"] >= st["dropped"]

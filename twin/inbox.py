@@ -7,7 +7,8 @@ Three lanes, taken in this order:
   the newest, so when it overflows the oldest goes.
 - other: every other command, and diagnostics. Bounded in length and in rate (2,000 a second,
   bursts of 256); beyond, what arrives is dropped and counted, so a flood on foreign keys can
-  neither grow memory nor keep the run thread from the active lane.
+  neither grow memory nor keep the run thread from the active lane. Putting here rings no bell:
+  the run thread takes these items in batches whenever it is awake, at least every 0.1 s.
 
 A payload changes threads once, from the callback to the run thread.
 """
@@ -67,17 +68,33 @@ class Inbox:
         return self._put("active", item, drop_oldest=True)
 
     def put_other(self, item: Item) -> bool:
-        return self._put("other", item, drop_oldest=False)
+        """Into the other lane without waking the run thread: it takes these when it is awake
+        anyway (``take_other``), so that traffic beside the active controller's commands costs
+        the loop no wake-ups."""
+        lane = self._lanes["other"]
+        if len(lane) >= self._max["other"]:
+            self._drop("other")
+            return False
+        lane.append(item)
+        return True
 
-    def other_full(self) -> bool:
+    def take_other(self) -> Item | None:
+        try:
+            return self._lanes["other"].popleft()
+        except IndexError:
+            return None
+
+    def other_full(self, rate_limited: bool = True) -> bool:
         """Whether the other lane takes no more now: it is full, or what arrives exceeds its rate
         (a token bucket, so a flood on foreign keys cannot keep the run thread busy). A callback
         asks first and spares itself the copy; a refusal is counted as dropped."""
+        if not rate_limited and len(self._lanes["other"]) < self._max["other"]:
+            return False
         now = time.monotonic()
         with self._lock:
             self._tokens = min(self._burst, self._tokens + (now - self._refilled) * self._rate)
             self._refilled = now
-            if self._tokens >= 1.0 and len(self._lanes["other"]) < self._max["other"]:
+            if rate_limited and self._tokens >= 1.0 and len(self._lanes["other"]) < self._max["other"]:
                 self._tokens -= 1.0
                 return False
             self.dropped["other"] += 1
@@ -94,7 +111,7 @@ class Inbox:
             for lane in self._order:
                 if lane:
                     return lane.popleft()
-            # a bell whose item the active lane dropped as its oldest: wait on
+            # a bell whose item was dropped (the active lane's oldest) or taken by take_other
 
     @property
     def total_dropped(self) -> int:

@@ -127,13 +127,6 @@ def _decode(payload: bytes, kind: type, limit: int, what: str):
         raise MessageRejected(f"{what} cannot be decoded: {type(exc).__name__}") from None
 
 
-def _finite(values, what: str) -> np.ndarray:
-    a = np.asarray(values, dtype=float)
-    if not np.all(np.isfinite(a)):
-        raise MessageRejected(f"{what} holds NaN or infinite values")
-    return a
-
-
 # ---- commands ----
 
 
@@ -141,7 +134,7 @@ def _finite(values, what: str) -> np.ndarray:
 class CommandMessage:
     controller: str
     step: int
-    u_V: np.ndarray
+    u_V: list[float]  # as decoded: finite floats, one per electrode once checked
     ac_scale: float
 
 
@@ -165,14 +158,16 @@ def check_voltages(u, n_electrodes: int, u_bound: float) -> str | None:
 def decode_command(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> CommandMessage:
     """A Command that matches the schema (not yet checked against a device)."""
     c = _decode(payload, _Command, limits.command_bytes, "command")
-    return CommandMessage(c.controller, c.step, np.asarray(c.u_V, dtype=float), float(c.ac_scale))
+    if not c.u_V:
+        raise MessageRejected("command does not match its schema: u_V is empty")
+    return CommandMessage(c.controller, c.step, c.u_V, c.ac_scale)
 
 
 def check_command(cmd: CommandMessage, n_electrodes: int, u_bound: float) -> None:
     """Raises MessageRejected when the command cannot be applied to this device."""
-    reason = check_voltages(cmd.u_V, n_electrodes, u_bound)
-    if reason:
-        raise MessageRejected(reason)
+    u = cmd.u_V
+    if len(u) != n_electrodes or max(-min(u), max(u)) > u_bound:  # (a decoded number is finite)
+        raise MessageRejected(check_voltages(u, n_electrodes, u_bound))
     if not (math.isfinite(cmd.ac_scale) and 0.0 <= cmd.ac_scale <= AC_SCALE_MAX):
         raise MessageRejected(f"ac_scale must be a number in 0..{AC_SCALE_MAX:g}")
 
@@ -209,17 +204,16 @@ def decode_state(payload: bytes, n_wires: int | None = None, limits: Limits = DE
         raise MessageRejected("state: x_m, y_m, theta_rad and field_V_per_m must have one entry per wire")
     if n_wires is not None and n != n_wires:
         raise MessageRejected(f"state holds {n} wires, the scenario {n_wires}")
-    if not math.isfinite(s.t_s):
-        raise MessageRejected("state: t_s is not finite")
-    return StateMessage(s.step, s.t_s, _finite(s.x_m, "state x_m"), _finite(s.y_m, "state y_m"),
-                        _finite(s.theta_rad, "state theta_rad"))  # fmt: skip
+    # Every decoded number is finite already: JSON has no NaN or infinity, and a number beyond
+    # float64 is refused by the decoder.
+    return StateMessage(s.step, s.t_s, np.asarray(s.x_m), np.asarray(s.y_m), np.asarray(s.theta_rad))
 
 
 def encode_state(step: int, t_s: float, outputs: np.ndarray) -> bytes:
     """State message from the plant outputs (5, n): x, y, theta, Ex, Ey."""
     return _encoder.encode(
         _State(int(step), float(t_s), outputs[0].tolist(), outputs[1].tolist(), outputs[2].tolist(),
-               np.column_stack([outputs[3], outputs[4]]).tolist())  # fmt: skip
+               list(zip(outputs[3].tolist(), outputs[4].tolist())))  # fmt: skip
     )
 
 

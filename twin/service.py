@@ -34,7 +34,9 @@ log = logging.getLogger("twin.service")
 SAFE = "safe"  # controller name recorded for the twin's own safe-voltage commands
 COLLISION_DISTANCE_M = 10e-6
 LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
-IDLE_S = 0.2  # the run thread wakes at least this often: flushes the recording, checks its clocks
+IDLE_S = 0.1  # the run thread wakes at least this often: flushes the recording, checks its clocks
+OTHERS_PER_WAKE = 256  # items of the other lane the run thread takes each time it wakes
+OTHERS_PER_STEP = 4  # ... and after each step taken in a command's callback
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
 REJECTION_EVENTS_PER_S = 100  # beyond this, rejections are recorded but announced as a count
 
@@ -108,6 +110,7 @@ class TwinService:
         self._solve_times = SolveTimes()
         self._pubs: dict[str, object] = {}
         self._command_chunk = len(keys.command) + 1  # where the controller's name starts in its key
+        self._targets = scenario.targets_m()
         self._colliding: set[tuple[int, int]] = set()
         self._last_state: bytes | None = None
         self._t_s = 0.0
@@ -188,6 +191,8 @@ class TwinService:
             self._dispatch(item)
             if self._done:
                 self.inbox.put_control(Item("wake"))  # the run thread ends the run
+            else:  # the State is out: while the controller computes, take what waits beside
+                self._take_others(OTHERS_PER_STEP)
             return True
         finally:
             self._run_lock.release()
@@ -195,7 +200,8 @@ class TwinService:
     def _on_diagnostics(self, sample) -> None:
         try:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            if not self.inbox.other_full():
+            # the active controller's diagnostics come once a step: the rate limit is for the rest
+            if not self.inbox.other_full(rate_limited=name != self.arb.active):
                 self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
         except Exception:
             log.exception("diagnostics callback")
@@ -300,7 +306,16 @@ class TwinService:
             with self._run_lock:
                 if item is not None:
                     self._dispatch(item)
+                self._take_others(OTHERS_PER_WAKE)
                 self._housekeeping()
+
+    def _take_others(self, n: int) -> None:
+        """Up to n items of the other lane (foreign commands, diagnostics), which ring no bell."""
+        for _ in range(n):
+            item = self.inbox.take_other()
+            if item is None:
+                return
+            self._dispatch(item)
 
     def _dispatch(self, item: Item) -> None:
         try:
@@ -335,14 +350,8 @@ class TwinService:
     def _housekeeping(self) -> None:
         now = time.monotonic()
         if now - self._window_start >= 1.0:
-            if self._suppressed:
-                self.event("rejections_suppressed", count=self._suppressed, per_s=REJECTION_EVENTS_PER_S)
-            dropped = self.inbox.total_dropped
-            if dropped > self._dropped_reported:
-                self.event("overload", dropped=dropped - self._dropped_reported, dropped_total=dropped,
-                           lanes=dict(self.inbox.dropped))  # fmt: skip
-                self._dropped_reported = dropped
-            self._window_start, self._window_events, self._suppressed = now, 0, 0
+            self._report_overload()
+            self._window_start, self._window_events = now, 0
         if self.recorder is not None:
             self.recorder.maybe_flush()
 
@@ -488,9 +497,11 @@ class TwinService:
         self._last_state = encode_state(self.step, self._t_s, self._outputs)
         self._put_raw(self.keys.state, self._last_state)
 
-    def _apply(self, u: np.ndarray, ac_scale: float, controller: str) -> None:
-        self._record(self.keys.command, {"controller": controller, "step": self.step, "u_V": u.tolist(),
-                                         "ac_scale": ac_scale})  # fmt: skip
+    def _apply(self, u, ac_scale: float, controller: str) -> None:
+        """Step the plant with voltages u (a list or an array)."""
+        if self.recorder is not None:
+            self.recorder.write(self.keys.command, {"controller": controller, "step": self.step, "u_V": u,
+                                                    "ac_scale": ac_scale})  # fmt: skip
         self._outputs = self._plant.step(u, self.scenario.run.dt_s, ac_scale)
         self.step += 1
         self._publish_state()
@@ -502,10 +513,9 @@ class TwinService:
         self._apply(np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
 
     def _check_done(self) -> None:
-        sc = self.scenario
-        errors = position_errors_um(self._outputs[0], self._outputs[1], sc.targets_m())
-        self._success = all_within(errors, sc.run.tolerance_um)
-        self._done = self._success or self.step >= sc.run.max_steps
+        errors = position_errors_um(self._outputs[0], self._outputs[1], self._targets)
+        self._success = all_within(errors, self.scenario.run.tolerance_um)
+        self._done = self._success or self.step >= self.scenario.run.max_steps
 
     def _check_collisions(self) -> None:
         x, y = self._outputs[0], self._outputs[1]
@@ -568,8 +578,20 @@ class TwinService:
         self._waited_since = time.monotonic()
         self.event("waiting", reason="no active controller; select one with 'twin switch NAME'")
 
+    def _report_overload(self) -> None:
+        """What was suppressed or dropped since the last report, as events."""
+        if self._suppressed:
+            self.event("rejections_suppressed", count=self._suppressed, per_s=REJECTION_EVENTS_PER_S)
+            self._suppressed = 0
+        dropped = self.inbox.total_dropped
+        if dropped > self._dropped_reported:
+            self.event("overload", dropped=dropped - self._dropped_reported, dropped_total=dropped,
+                       lanes=dict(self.inbox.dropped))  # fmt: skip
+            self._dropped_reported = dropped
+
     def _finish(self, wall_s: float) -> RunSummary:
         sc = self.scenario
+        self._report_overload()
         errors = position_errors_um(self._outputs[0], self._outputs[1], sc.targets_m())
         summary = RunSummary.build(sc.name, self.arb.active or SAFE, self.step, self._success, errors,
                                    self._plant.time, wall_s, self._solve_times)  # fmt: skip
