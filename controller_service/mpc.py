@@ -70,7 +70,6 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import signal
@@ -83,6 +82,7 @@ import casadi as ca
 import numpy as np
 
 from controller_service.base import Command, Controller, Diagnostics, Observation
+from controller_service.childproc import become_child
 from controller_service.nominal import NominalModel
 from plant_fmu import physics
 
@@ -352,16 +352,7 @@ def _solve_once(solver, kw) -> tuple[dict, dict]:
 
 def _serve(solver, conn, parent: int) -> None:
     """The child: answers solve requests until the pipe closes."""
-    for sig, how in ((signal.SIGINT, signal.SIG_IGN), (signal.SIGTERM, signal.SIG_DFL)):
-        try:
-            signal.signal(sig, how)  # Ctrl-C reaches the whole group: the parent decides
-        except ValueError:
-            pass
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() != parent:
+    if not become_child(parent):
         return
     while True:
         try:

@@ -13,26 +13,27 @@ budget (``controller_service.worker``): the twin always hears an answer in time.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
 
 import numpy as np
 
-from controller_service.base import Observation
-from controller_service.worker import SupervisedController, WorkerError
+from controller_service.base import Command, Diagnostics, Observation
+from controller_service.worker import StepResult, SupervisedController, WorkerError
 from twin.bus import Keys
 from twin.ratelog import RateLimitedLog
 from twin.messages import (
-    DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, decode_event, decode_json, decode_state, encode_command,
-    encode_json,
+    AC_SCALE_MAX, DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, check_voltages, decode_event, decode_json,
+    decode_state, encode_command, encode_json,
 )  # fmt: skip
 
 log = logging.getLogger("controller_service")
 
 LOCKSTEP_BUDGET_S = 2.0  # default step budget in lockstep; realtime takes REALTIME_BUDGET_FRACTION of dt
 REALTIME_BUDGET_FRACTION = 0.5
-QUERY_TIMEOUT_S = 2.0
+QUERY_TIMEOUT_S = 1.0  # every wait is short, so that a stop request is heard within 2 s
 
 
 class ServiceError(RuntimeError):
@@ -152,7 +153,11 @@ class ControllerService:
     def _scenario(self):
         from twin.scenario import Scenario
 
-        d = query_json(self.session, self.keys.scenario, timeout_s=5.0, limit=self.limits.scenario_bytes)
+        d = None
+        for _ in range(5):
+            d = query_json(self.session, self.keys.scenario, timeout_s=QUERY_TIMEOUT_S, limit=self.limits.scenario_bytes)
+            if d is not None or self._done.is_set():
+                break
         if d is None:
             raise ServiceError(f"the twin did not answer the query on {self.keys.scenario}")
         try:
@@ -235,20 +240,33 @@ class ControllerService:
                         return  # confirmed, or the twin is gone with its queryables
                 elif payload == "finish":
                     self._garbage.warn("unconfirmed", "ignored a finish event the twin does not confirm")
-                if st is not None:
-                    run.set_active(st.get("active") == self.name)
+                # unconfirmed (no answer): as before; either way the newest state is answered
+                run.set_active(run.active if st is None else st.get("active") == self.name)
             elif kind == "state":
-                run.offer(payload, newest_only=self._inbox.empty())
+                try:
+                    run.offer(payload, newest_only=self._inbox.empty())
+                except Exception:  # e.g. the session closing under a put: this run is over, not the service
+                    log.exception("answering a state")
+                    return
 
-    def _answer(self, state, budget: float, pub_cmd, pub_diag) -> None:
+    def _answer(self, state, run: _Run) -> None:
         obs = Observation(step=state.step, t_s=state.t_s, x_m=state.x_m, y_m=state.y_m, theta_rad=state.theta_rad)
-        result = self.controller.step(obs, budget)
+        result = self.controller.step(obs, run.budget)
         cmd = result.command
-        pub_cmd.put(encode_command(self.name, obs.step, cmd.u_V, cmd.ac_scale))
+        # What goes on the bus is checked like anything the twin receives: a controller's NaN or
+        # wrong length would only be refused there, and lockstep would wait for its watchdog.
+        reason = check_voltages(cmd.u_V, run.n_electrodes, run.u_bound)
+        if reason is None and not (math.isfinite(cmd.ac_scale) and 0.0 <= cmd.ac_scale <= AC_SCALE_MAX):
+            reason = f"ac_scale {cmd.ac_scale!r} outside 0..{AC_SCALE_MAX:g}"
+        if reason:
+            cmd = Command(np.zeros(run.n_electrodes), 1.0, Diagnostics(cmd.diagnostics.solve_time_s, None,
+                          f"fallback: the controller's command is not valid ({reason}); zero volts"))  # fmt: skip
+            result = StepResult(cmd, fallback=True)
+        run.pub_cmd.put(encode_command(self.name, obs.step, cmd.u_V, cmd.ac_scale))
         self.commands_sent += 1
         d = cmd.diagnostics
         cost = d.cost if d.cost is not None and np.isfinite(d.cost) else None
-        pub_diag.put(encode_json({
+        run.pub_diag.put(encode_json({
             "controller": self.name,
             "step": obs.step,
             "solve_time_s": float(d.solve_time_s) if np.isfinite(d.solve_time_s) else 0.0,
@@ -266,6 +284,7 @@ class _Run:
     def __init__(self, service: ControllerService, scenario, budget: float, pub_cmd, pub_diag, active: bool) -> None:
         self.s = service
         self.n_wires = scenario.n_wires
+        self.n_electrodes, self.u_bound = scenario.n_electrodes, scenario.device.u_bound_V
         self.budget = budget
         self.pub_cmd, self.pub_diag = pub_cmd, pub_diag
         self.active = active
@@ -301,4 +320,4 @@ class _Run:
         if state is None or not self.active or state.step == self.answered:
             return  # (the same step again: the twin republished it after a switch)
         self.answered = state.step
-        self.s._answer(state, self.budget, self.pub_cmd, self.pub_diag)
+        self.s._answer(state, self)

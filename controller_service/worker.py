@@ -1,21 +1,21 @@
 """A controller behind a time budget: its steps run in a supervised worker process.
 
 The service asks for a step and waits at most the budget. A step that overruns is answered with
-the fallback (the last plan's voltages for this step, else zero) and the worker keeps solving; a
-worker still busy ``kill_after_s`` after the step began (by default four budgets, at least 2 s) is killed and a fresh one is started and
-reset in the background, while the service answers with the fallback. A solver stuck in native
-code, deaf to signals, therefore costs a process, never the service.
+the fallback (the last plan's voltages for this step, else zero) and the worker keeps solving;
+the next step waits (again at most the budget) for that late answer before it asks anew, so a
+lockstep run never races ahead on fallbacks. A worker still busy ``kill_after_s`` after its step
+began (by default four budgets, at least 2 s) is killed at the next step and a fresh one is
+started and reset in the background, while the service answers with the fallback. A solver
+stuck in native code, deaf to signals, therefore costs a process, never the service.
 
 A controller class that declares ``isolate = False`` (nothing in its step can block) runs inline.
 """
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import multiprocessing as mp
 import os
-import signal
 import time
 from dataclasses import dataclass
 
@@ -23,6 +23,7 @@ import numpy as np
 
 from controller_service import registry
 from controller_service.base import Command, Diagnostics, Observation
+from controller_service.childproc import become_child
 from twin.ratelog import RateLimitedLog
 
 log = logging.getLogger("controller_service.worker")
@@ -37,19 +38,8 @@ class WorkerError(RuntimeError):
     pass
 
 
-def _die_with_parent() -> None:
-    """Linux: the kernel kills the worker when the service dies, even mid-solve."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 def _worker_main(conn, name: str, parent_pid: int) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the service decides
-    _die_with_parent()
-    if os.getppid() != parent_pid:
+    if not become_child(parent_pid):
         return
     from twin.scenario import Scenario
 
@@ -101,6 +91,7 @@ class SupervisedController:
         self._bound = 0.0
         self._plan: tuple[int, np.ndarray] | None = None  # (first step, rows of voltages)
         self.restarts = 0
+        self._dead = False
         self._log = RateLimitedLog(log)
         self.reset_error: str | None = None
         self._inline = registry.create(name) if self.inline else None
@@ -138,6 +129,7 @@ class SupervisedController:
             self._kill()
 
     def _start(self) -> None:
+        self._dead = False
         parent, child = self._ctx.Pipe()
         self._proc = self._ctx.Process(target=_worker_main, args=(child, self.name, os.getpid()),
                                        name=f"controller-{self.name}", daemon=True)  # fmt: skip
@@ -152,11 +144,8 @@ class SupervisedController:
         if self._conn is not None:
             self._conn.close()
             self._conn = None
-        proc.terminate()
-        proc.join(0.5)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(1.0)
+        proc.kill()  # SIGKILL: a worker stuck in native code hears nothing else
+        proc.join(1.0)
 
     def _restart(self, reset: bool = True) -> None:
         if self._proc is not None:
@@ -170,40 +159,65 @@ class SupervisedController:
         self._reset_id += 1
         self._ready = False
         self.reset_error = None
-        self._conn.send(("reset", self._scenario, self._reset_id))
+        try:
+            self._conn.send(("reset", self._scenario, self._reset_id))
+        except (OSError, EOFError, ValueError):
+            self._dead = True
 
     # ---- steps ----
 
     def step(self, obs: Observation, budget_s: float) -> StepResult:
         """The controller's command within budget_s, else the fallback."""
         if self.inline:
-            cmd = self._inline.step(obs)
+            try:
+                cmd = self._inline.step(obs)
+            except Exception as exc:  # a controller's bug is a fallback, not the service's end
+                return self._fallback(obs, "failed", f"controller failed: {type(exc).__name__}: {exc}")
             self._keep_plan(obs.step, cmd.plan_u_V)
             return StepResult(cmd)
         t0 = time.monotonic()
-        self._drain(0.0)
+        deadline = t0 + budget_s
         kill_after = self.kill_after_s or max(KILL_AFTER_MIN_S, KILL_AFTER_BUDGETS * budget_s)
-        if self._busy_since is not None and t0 - self._busy_since > kill_after:
-            stuck = self._busy_step
-            self._restart()
-            return self._fallback(obs, "stuck", f"worker stuck in step {stuck} for over {kill_after:g} s: replaced")
-        if not self._proc.is_alive():
+        while self._busy_since is not None and not self._dead:  # a late answer: wait for it first
+            if time.monotonic() - self._busy_since > kill_after:
+                stuck = self._busy_step
+                self._restart()
+                return self._fallback(obs, "stuck", f"worker stuck in step {stuck} for over {kill_after:g} s: replaced")
+            if self._stop() or time.monotonic() >= deadline:
+                return self._fallback(obs, "busy", f"controller still solving step {self._busy_step}")
+            self._drain(min(POLL_S, max(0.0, deadline - time.monotonic())))
+        if self._dead or not self._proc.is_alive():
             code = self._proc.exitcode
             self._restart()
             return self._fallback(obs, "died", f"worker died (exit code {code}): replaced")
+        if self.reset_error:
+            return self._fallback(obs, "reset", f"controller could not reset: {self.reset_error}")
         if not self._ready:
-            return self._fallback(obs, "resetting", "controller resetting")
-        if self._busy_since is not None:
-            return self._fallback(obs, "busy", f"controller still solving step {self._busy_step}")
-        self._conn.send(("step", obs.step, obs.t_s, np.asarray(obs.x_m), np.asarray(obs.y_m), np.asarray(obs.theta_rad)))
-        self._busy_since, self._busy_step = t0, obs.step
-        deadline = t0 + budget_s
+            self._drain(0.0)
+            if not self._ready:
+                return self._fallback(obs, "resetting", "controller resetting")
+        if not self._send(("step", obs.step, obs.t_s, np.asarray(obs.x_m), np.asarray(obs.y_m),
+                           np.asarray(obs.theta_rad))):  # fmt: skip
+            return self._fallback(obs, "died", "worker gone: replaced")
+        self._busy_since, self._busy_step = time.monotonic(), obs.step
         while True:
             reply = self._drain(min(POLL_S, max(0.0, deadline - time.monotonic())), want_step=obs.step)
             if reply is not None:
                 return reply
+            if self._dead:
+                self._restart()
+                return self._fallback(obs, "died", "worker died during the step: replaced")
             if self._stop() or time.monotonic() >= deadline:
                 return self._fallback(obs, "budget", f"over the step budget of {budget_s:g} s")
+
+    def _send(self, msg) -> bool:
+        """Send to the worker; a broken pipe restarts it (False)."""
+        try:
+            self._conn.send(msg)
+            return True
+        except (OSError, EOFError, ValueError):
+            self._restart()
+            return False
 
     def _drain(self, timeout: float, want_step: int | None = None) -> StepResult | None:
         """Read what the worker sent; returns the answer to want_step if it came."""
@@ -215,7 +229,8 @@ class SupervisedController:
                 result = self._take(msg, want_step)
                 if result is not None or not self._conn.poll(0):
                     return result
-        except (EOFError, OSError):
+        except (EOFError, OSError):  # the worker is gone
+            self._dead = True
             return None
 
     def _take(self, msg, want_step: int | None) -> StepResult | None:
@@ -230,12 +245,13 @@ class SupervisedController:
         step = msg[1]
         if step == self._busy_step:
             self._busy_since = self._busy_step = None
+        if kind == "command":
+            self._keep_plan(step, msg[5])  # a late answer's plan still holds for the steps ahead
         if step != want_step:
             return None  # a late answer to a step already covered by the fallback
         if kind == "step_error":
             return self._fallback_for(step, "failed", f"controller failed: {msg[2]}")
-        _, step, u, ac, (solve_s, cost, status), plan = msg
-        self._keep_plan(step, plan)
+        _, step, u, ac, (solve_s, cost, status), _plan = msg
         return StepResult(Command(u, ac, Diagnostics(solve_s, cost, status)))
 
     def _keep_plan(self, step: int, plan) -> None:

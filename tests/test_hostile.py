@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from busutil import ENV, StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all
 from twin.messages import (
-    MessageRejected, bounded_payload, decode_command, decode_diagnostics, decode_event, decode_select, decode_state,
+    MessageRejected, bounded_payload, decode_diagnostics, decode_event, decode_select, decode_state,
     parse_command,
 )  # fmt: skip
 from twin.recording import read_recording

@@ -9,7 +9,6 @@ import stat
 import subprocess
 import time
 
-import pytest
 import zenoh
 
 from busutil import ENV, StateWatcher, cli, finish, stop_all, summary_of, wait_listening

@@ -120,7 +120,6 @@ def make_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | Path | None = None,
-    fresh_id: bool = False,
 ) -> zenoh.Config:
     """A peer configuration with explicit endpoints and no multicast scouting.
 
@@ -139,8 +138,6 @@ def make_config(
     if not config_file:
         # Controllers often start before the twin listens: retry soon rather than back off to seconds.
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
-    if fresh_id:  # a process that must not pass for the one whose configuration it borrows
-        conf.insert_json5("id", json.dumps(new_zid()))
     # The transport refuses any message above this before it reaches the application.
     conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     if listen:
@@ -154,10 +151,9 @@ def open_session(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
     config_file: str | Path | None = None,
-    fresh_id: bool = False,
 ) -> zenoh.Session:
     """Open a session; use it with ``with`` so it is closed on exit."""
-    return zenoh.open(make_config(listen, connect, config_file, fresh_id))
+    return zenoh.open(make_config(listen, connect, config_file))
 
 
 def add_bus_arguments(parser, listen_default: bool = False) -> None:

@@ -200,14 +200,12 @@ def _use_secure(args, kind: str, name: str | None = None) -> bool:
         raise UsageError("give --secure DIR or --zenoh-config FILE, not both")
     try:
         if kind == "reader":  # status: an observer, an operator or a controller may ask
-            name = name or None
             for k in ("observer", "operator", "controller"):
                 try:
                     args.zenoh_config = str(config_file(args.secure, k, name))
                     return True
                 except SecureError:
-                    if name is None:
-                        continue
+                    continue
             raise SecureError(f"{args.secure}: no observer, operator or controller configuration"
                               + (f" named {name!r}" if name else "; name one with --as NAME"))  # fmt: skip
         args.zenoh_config = str(config_file(args.secure, kind, name))
@@ -346,14 +344,13 @@ def cmd_replay(args) -> int:
         return 0
     if not args.rate > 0:
         raise UsageError("--rate must be > 0")
-    # Replay speaks as the twin to observers, under its own Zenoh id: controllers, which trust
-    # the twin's id or certificate only, never take a replayed State for the real one... over TCP.
+    # In secure mode a replay speaks with the twin's identity, on the twin's endpoint (so not while
+    # the twin runs): observers accept it; a controller serves no run without the twin's token.
     _use_secure(args, "twin")
     listen = args.listen or ([] if (args.zenoh_config or args.connect) else [loopback_endpoint(DEFAULT_PORT)])
     stopping = []
     _install_stop_handlers(lambda: stopping.append(True))
-    with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config,
-                      fresh_id=bool(args.secure)) as session:  # fmt: skip
+    with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
         time.sleep(args.wait)  # give subscribers time to connect
         try:
             sent = replay(path, session, rate=args.rate, loop=args.loop, topics=args.topics, start_s=args.start,

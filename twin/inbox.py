@@ -3,14 +3,16 @@
 Three lanes, taken in this order:
 
 - control: stop, liveliness changes and selections. Few and small; bounded only as a last guard.
-- active: payloads on the active controller's command key. A short lane: the run thread answers
-  the newest, so when it overflows the oldest goes.
-- other: every other command, and diagnostics. Bounded in length and in rate (2,000 a second,
-  bursts of 256); beyond, what arrives is dropped and counted, so a flood on foreign keys can
-  neither grow memory nor keep the run thread from the active lane. Putting here rings no bell:
-  the run thread takes these items in batches whenever it is awake, at least every 0.1 s.
+- active: payloads on the active controller's command key, first in, first out. A short lane:
+  when it overflows the oldest goes (in lockstep only one command is current anyway).
+- other: every other command, and diagnostics. Bounded in length and in rate (foreign commands
+  2,000 a second, diagnostics 10,000, bursts of 256); beyond, what arrives is dropped and
+  counted, so a flood on foreign keys can neither grow memory nor keep the run thread from the
+  active lane. Putting here rings no bell: the run thread takes these items in batches whenever
+  it is awake (at least every 0.1 s) and after each step.
 
-A payload changes threads once, from the callback to the run thread.
+A payload changes threads at most once: from the callback to the run thread, or not at all
+when the twin handles it in the callback (``TwinService._handle_here``).
 """
 
 from __future__ import annotations
@@ -29,9 +31,26 @@ class Item(NamedTuple):  # a tuple: cheap to make in a callback that may run 100
     t: float = 0.0  # monotonic arrival (ns since the epoch for diagnostics)
 
 
+class _Bucket:
+    """A token bucket: rate per second, bursts of burst. Callers hold the inbox's lock."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, float(burst)
+        self.tokens, self.refilled = float(burst), time.monotonic()
+
+    def take(self) -> bool:
+        now = time.monotonic()
+        self.tokens = min(self.burst, self.tokens + (now - self.refilled) * self.rate)
+        self.refilled = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
 class Inbox:
     def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096,
-                 other_per_s: float = 2000.0) -> None:  # fmt: skip
+                 other_per_s: float = 2000.0, diagnostics_per_s: float = 10_000.0) -> None:  # fmt: skip
         # Lanes are deques (append and popleft are atomic); a SimpleQueue rings a bell per item
         # put, the cheapest wake-up between threads that Python has.
         self._lanes = {"control": deque(), "active": deque(), "other": deque()}
@@ -40,8 +59,9 @@ class Inbox:
         self._max = {"control": control_max, "active": active_max, "other": other_max}
         self._lock = threading.Lock()  # for the counters and the bucket, off the fast path
         self.dropped = {"control": 0, "active": 0, "other": 0}
-        self._rate, self._burst = other_per_s, float(other_max)
-        self._tokens, self._refilled = float(other_max), time.monotonic()
+        self.commands_bucket = _Bucket(other_per_s, other_max)
+        # the active controller's diagnostics come once a step, faster than foreign commands may
+        self.diagnostics_bucket = _Bucket(diagnostics_per_s, other_max)
 
     def _drop(self, lane: str) -> None:
         with self._lock:
@@ -84,18 +104,14 @@ class Inbox:
         except IndexError:
             return None
 
-    def other_full(self, rate_limited: bool = True) -> bool:
-        """Whether the other lane takes no more now: it is full, or what arrives exceeds its rate
-        (a token bucket, so a flood on foreign keys cannot keep the run thread busy). A callback
-        asks first and spares itself the copy; a refusal is counted as dropped."""
-        if not rate_limited and len(self._lanes["other"]) < self._max["other"]:
-            return False
-        now = time.monotonic()
+    def other_full(self, bucket: _Bucket | None = None) -> bool:
+        """Whether the other lane takes no more now: it is full, or what arrives exceeds its
+        rate (a token bucket: foreign commands by default, ``diagnostics_bucket`` for diagnostics),
+        so a flood cannot keep the run thread busy. A callback asks first and spares itself the
+        copy; a refusal is counted as dropped."""
+        bucket = bucket or self.commands_bucket
         with self._lock:
-            self._tokens = min(self._burst, self._tokens + (now - self._refilled) * self._rate)
-            self._refilled = now
-            if rate_limited and self._tokens >= 1.0 and len(self._lanes["other"]) < self._max["other"]:
-                self._tokens -= 1.0
+            if len(self._lanes["other"]) < self._max["other"] and bucket.take():
                 return False
             self.dropped["other"] += 1
             return True

@@ -7,8 +7,8 @@ Event:   {"kind", "step", "t_s", "detail": {...}}
 
 Every payload that arrives over the bus is hostile until decoded here. The decoders are typed
 (msgspec), so a payload is refused before anything is built from it when it is over its size
-limit, is not UTF-8 JSON, does not match its schema (unknown keys, wrong types, nesting that the
-schema does not allow), holds an integer beyond 2^53 or a number that does not fit a finite
+limit, is not UTF-8 JSON, does not match its schema (unknown keys, except inside an event's free
+detail; wrong types; nesting that the schema does not allow), holds an integer beyond 2^53 or a number that does not fit a finite
 float64. No decoder raises anything but ``MessageRejected``; its text is the reason recorded.
 """
 
@@ -40,7 +40,7 @@ class Limits:
     command_bytes: int = 64 * 1024
     state_bytes: int = 1024 * 1024  # a State grows with the wires: 1 MiB holds thousands
     event_bytes: int = 64 * 1024
-    diagnostics_bytes: int = 64 * 1024
+    diagnostics_bytes: int = 4 * 1024
     query_bytes: int = 4 * 1024
     scenario_bytes: int = 1024 * 1024
 
@@ -56,8 +56,6 @@ DEFAULT_LIMITS = Limits()
 class MessageRejected(ValueError):
     """A payload that is not used; str() is the reason, as recorded."""
 
-
-CommandRejected = MessageRejected  # the name the twin's arbitration speaks of
 
 Int53 = Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)]
 SignedInt53 = Annotated[int, msgspec.Meta(ge=-MAX_INT, le=MAX_INT)]
@@ -93,12 +91,14 @@ class _Event(msgspec.Struct, forbid_unknown_fields=True):
     detail: _EventDetail
 
 
-class _Diagnostics(msgspec.Struct):
+class _Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
     controller: Name
     step: SignedInt53
     solve_time_s: float
     cost: float | None = None
-    status: Annotated[str, msgspec.Meta(max_length=4096)] = "ok"
+    status: Annotated[str, msgspec.Meta(max_length=1024)] = "ok"
+    fallback: bool = False
+    worker_restarts: Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)] = 0
 
 
 class _Select(msgspec.Struct, forbid_unknown_fields=True):
@@ -115,9 +115,7 @@ def _decode(payload: bytes, kind: type, limit: int, what: str):
     try:
         return _DECODERS[kind].decode(payload)
     except msgspec.ValidationError as exc:
-        text = str(exc)
-        if text.startswith("Number out of range") or text.startswith("Integer value out of range"):
-            text = text.replace("Number out of range", "number beyond float64 or the allowed range")
+        text = str(exc).replace("Number out of range", "number beyond float64 or the allowed range")
         raise MessageRejected(f"{what} does not match its schema: {text}") from None
     except msgspec.DecodeError as exc:
         raise MessageRejected(f"{what} is not valid UTF-8 JSON: {exc}") from None

@@ -32,7 +32,6 @@ from __future__ import annotations
 import datetime as _dt
 import importlib.metadata
 import json
-import math
 import os
 import platform
 import re

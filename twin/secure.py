@@ -8,16 +8,17 @@
   user ``<name>`` may put only on ``command/<name>`` and ``diagnostics/<name>`` and hold only the
   token ``alive/controller/<name>``; only operators may query ``control/select``; everyone with
   credentials may read states, events and summary and query ``scenario`` and ``control``;
-- ``controller-<name>.json5``: connects with its user and password, accepts no connections
-  (no listen endpoint, no gossip), and takes states, events, tokens and replies only from the
-  twin: by the twin's Zenoh id over TCP, by its certificate's common name with ``--tls``;
-- ``operator-<name>.json5``, ``observer-<name>.json5``: connect and read (operators also select).
+- ``controller-<name>.json5``, ``operator-<name>.json5``, ``observer-<name>.json5``: connect
+  with their user and password, accept no connections (no listen endpoint, no gossip), take
+  states, events, tokens and replies only from the twin (by the twin's Zenoh id over TCP, by its
+  certificate's common name with ``--tls``) and say only what their role may: a controller its
+  own keys, an operator selections, an observer nothing but queries of status and scenario.
 
 Zenoh's user/password check proves the connecting peer to the listening one, not the reverse:
 over plain TCP a controller trusts the twin's id, which a peer holding a controller's password
 could claim while the twin is down. For links between machines use ``--tls``: every role then
-gets a certificate from a CA made here, links are mutual TLS, and controllers bind the twin to
-its certificate.
+gets a certificate from a CA made here (only the twin's may serve), links are mutual TLS, and
+every client binds the twin to its certificate.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import secrets
-from dataclasses import dataclass
 from pathlib import Path
 
 from twin.bus import DEFAULT_TWIN_ID, Keys, new_zid
@@ -41,11 +41,12 @@ class SecureError(ValueError):
     """A secure directory that cannot be used; the message says why and how to fix it."""
 
 
-def _write_private(path: Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(path, 0o600)
+def write_private(path: Path, data: str | bytes) -> None:
+    """Write a file readable by its owner only, replacing what was there (never through a link)."""
+    path.unlink(missing_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
 
 
 def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> dict:
@@ -56,18 +57,20 @@ def twin_acl(k: Keys, controllers: list[str], operators: list[str], readers: lis
     """The twin's rules: an allow-list by username, everything else denied."""
     p = k.prefix
     rules = [
-        _rule("twin_out", ["egress"],
-              ["put", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
-               "declare_liveliness_subscriber"],
-              [k.state, k.events, k.summary, k.scenario, k.control, k.select, k.commands, k.all_diagnostics,
-               k.alive_twin, k.alive_controllers]),
+        # what the twin itself says: each kind of message on its own keys only
+        _rule("twin_puts", ["egress"], ["put"], [k.state, k.events, k.summary]),
+        _rule("twin_answers", ["egress"], ["declare_queryable", "reply"], [k.scenario, k.control, k.select]),
+        _rule("twin_listens", ["egress"], ["declare_subscriber"], [k.commands, k.all_diagnostics]),
+        _rule("twin_token", ["egress"], ["liveliness_token"], [k.alive_twin]),
+        _rule("twin_watches", ["egress"], ["declare_liveliness_subscriber"], [k.alive_controllers]),
         _rule("read", ["ingress"], ["declare_subscriber"], [k.state, k.events, k.summary]),
         _rule("presence", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
         _rule("ask", ["ingress"], ["query"], [k.scenario, k.control]),
         _rule("select", ["ingress"], ["query"], [k.select]),
     ]
     subjects = [{"id": "everyone", "usernames": sorted(set(controllers + operators + readers))}]
-    policies = [{"id": "everyone", "rules": ["twin_out", "read", "presence", "ask"], "subjects": ["everyone"]}]
+    twin_out = ["twin_puts", "twin_answers", "twin_listens", "twin_token", "twin_watches"]
+    policies = [{"id": "everyone", "rules": [*twin_out, "read", "presence", "ask"], "subjects": ["everyone"]}]
     if operators:
         subjects.append({"id": "operators", "usernames": sorted(operators)})
         policies.append({"id": "operators", "rules": ["select"], "subjects": ["operators"]})
@@ -79,21 +82,26 @@ def twin_acl(k: Keys, controllers: list[str], operators: list[str], readers: lis
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def controller_acl(k: Keys, name: str, twin_subject: dict) -> dict:
-    """A controller's rules: it hears only the twin, and says only what its name allows."""
+def client_acl(k: Keys, twin_subject: dict, name: str | None = None, may_select: bool = False) -> dict:
+    """The rules of a process that connects to the twin: it hears only the twin, and says only
+    what its role allows (a controller its own keys, an operator selections too)."""
+    ask = [k.scenario, k.control, *([k.select] if may_select else [])]
     rules = [
         _rule("from_twin", ["ingress"], ["put"], [k.state, k.events, k.summary]),
         _rule("twin_token", ["ingress"], ["liveliness_token"], [k.alive_twin]),
-        _rule("twin_replies", ["ingress"], ["reply"], [k.scenario, k.control]),
+        _rule("twin_replies", ["ingress"], ["reply"], ask),
         _rule("twin_subscribes", ["ingress"], ["declare_subscriber"], [k.commands, k.all_diagnostics]),
         _rule("twin_answers", ["ingress"], ["declare_queryable"], [k.scenario, k.control, k.select]),
         _rule("twin_watches", ["ingress"], ["declare_liveliness_subscriber"], [k.alive_controllers]),
-        _rule("say", ["egress"], ["put"], [k.command_for(name), k.diagnostics(name)]),
         _rule("listen", ["egress"], ["declare_subscriber"], [k.state, k.events, k.summary]),
-        _rule("token", ["egress"], ["liveliness_token"], [k.alive_controller(name)]),
         _rule("watch", ["egress"], ["declare_liveliness_subscriber", "liveliness_query"], [f"{k.prefix}/alive/**"]),
-        _rule("ask", ["egress"], ["query"], [k.scenario, k.control]),
+        _rule("ask", ["egress"], ["query"], ask),
     ]
+    if name is not None:
+        rules += [
+            _rule("say", ["egress"], ["put"], [k.command_for(name), k.diagnostics(name)]),
+            _rule("token", ["egress"], ["liveliness_token"], [k.alive_controller(name)]),
+        ]
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -174,11 +182,11 @@ def init(
 
     def write(name: str, conf: dict) -> None:
         path = directory / name
-        _write_private(path, json.dumps(conf, indent=2) + "\n")
+        write_private(path, json.dumps(conf, indent=2) + "\n")
         written.append(path)
 
     users = directory / USERS_FILE
-    _write_private(users, "".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    write_private(users, "".join(f"{u}:{p}\n" for u, p in passwords.items()))
     written.append(users)
     twin_conf = {
         "id": twin_zid,
@@ -195,18 +203,13 @@ def init(
     write("twin.json5", twin_conf)
     twin_subject = {"cert_common_names": [TWIN_USER]} if tls else {"zids": [twin_zid]}
     for name in controllers:
-        acl = controller_acl(k, name, twin_subject)
+        acl = client_acl(k, twin_subject, name=name)
         write(f"controller-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name), acl))
     for role, group in (("operator", operators), ("observer", observers)):
         for name in group:
-            write(f"{role}-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name)))
+            acl = client_acl(k, twin_subject, may_select=role == "operator")
+            write(f"{role}-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name), acl))
     return written
-
-
-@dataclass(frozen=True)
-class Role:
-    kind: str  # "twin", "controller", "operator", "observer"
-    name: str
 
 
 def config_file(directory: Path | str, kind: str, name: str | None = None) -> Path:

@@ -23,7 +23,7 @@ import numpy as np
 from twin.bus import Keys
 from twin.inbox import Inbox, Item
 from twin.messages import (
-    DEFAULT_LIMITS, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
+    DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
     decode_select, encode_json, encode_state,
 )  # fmt: skip
 from twin.plant import open_plant
@@ -186,7 +186,7 @@ class TwinService:
         if not self._run_lock.acquire(blocking=False):
             return False
         try:
-            if self.phase != RUNNING or self._done:
+            if self.phase != RUNNING or self._done or self._stop.is_set():
                 return False
             self._dispatch(item)
             if self._done:
@@ -201,7 +201,7 @@ class TwinService:
         try:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             # the active controller's diagnostics come once a step: the rate limit is for the rest
-            if not self.inbox.other_full(rate_limited=name != self.arb.active):
+            if not self.inbox.other_full(self.inbox.diagnostics_bucket):
                 self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
         except Exception:
             log.exception("diagnostics callback")
@@ -264,6 +264,8 @@ class TwinService:
             with sel.lock:
                 if sel.reply is None:
                     sel.cancelled = True
+                    if self.phase == FINISHED:
+                        return {"ok": False, "error": "the run is finished"}
                     return {"ok": False, "error": f"the twin did not take the selection within {SELECT_TIMEOUT_S:g} s"}
         return sel.reply
 
@@ -289,7 +291,8 @@ class TwinService:
             try:
                 self._loop()
             finally:
-                self.phase = FINISHED
+                with self._run_lock:  # no callback steps the plant from here on
+                    self.phase = FINISHED
                 token.undeclare()
                 for d in declared:
                     d.undeclare()
@@ -299,7 +302,13 @@ class TwinService:
         self._start_deadline = time.monotonic() + self.start_timeout_s
         while not self._stop.is_set():
             with self._run_lock:
-                self._advance()
+                try:
+                    self._advance()
+                except TwinStartError:
+                    raise
+                except Exception as exc:  # a clock's step failed: said, and the run goes on
+                    log.exception("advancing the run")
+                    self._safe_event("error", item="clock", reason=f"{type(exc).__name__}: {exc}")
                 if self._done:
                     return
             item = self.inbox.get(self._wait_s())
@@ -323,10 +332,19 @@ class TwinService:
         except Exception as exc:  # one bad item must not end the run
             log.exception("handling %s from %s", item.kind, item.name)
             reason = f"internal error while handling it: {type(exc).__name__}: {exc}"
-            if item.kind in ("command", "diagnostics"):
-                self._reject(reason, item)
-            else:
-                self.event("error", item=item.kind, name=item.name, reason=reason)
+            try:
+                if item.kind in ("command", "diagnostics"):
+                    self._reject(reason, item)
+                else:
+                    self.event("error", item=item.kind, name=item.name, reason=reason)
+            except Exception:  # the record or the event failed too (a full disk): logged above
+                log.exception("reporting the error")
+
+    def _safe_event(self, kind: str, **detail) -> None:
+        try:
+            self.event(kind, **detail)
+        except Exception:
+            log.exception("event %s", kind)
 
     def _wait_s(self) -> float:
         now = time.monotonic()
@@ -392,6 +410,9 @@ class TwinService:
 
     def _handle_command(self, item: Item) -> None:
         raw, name = item.payload, item.name
+        if not NAME_PATTERN.fullmatch(name):
+            self._reject("the key's last chunk is not a controller name", item)
+            return
         if self.phase != RUNNING:
             self._reject("the run has not started", item)
             return
@@ -426,6 +447,9 @@ class TwinService:
             self._latest = (cmd.u_V, cmd.ac_scale, item.t, cmd.controller, cmd.step)
 
     def _handle_diagnostics(self, item: Item) -> None:
+        if not NAME_PATTERN.fullmatch(item.name):
+            self._reject("diagnostics: the key's last chunk is not a controller name", item)
+            return
         try:
             d = decode_diagnostics(item.payload, self.limits)
             if d.controller != item.name:
@@ -483,12 +507,13 @@ class TwinService:
 
     def _reject(self, reason: str, item: Item, step: int | None = None) -> None:
         self.rejected += 1
-        key = f"{self.keys.command}/{item.name}" if item.kind == "command" else self.keys.diagnostics(item.name)
-        self._record(self.keys.rejected, {"reason": reason, "key": key, "controller": item.name, "step": step,
+        name = item.name if len(item.name) <= 64 else item.name[:64] + "..."  # a key may be long: bounded too
+        key = f"{self.keys.command}/{name}" if item.kind == "command" else self.keys.diagnostics(name)
+        self._record(self.keys.rejected, {"reason": reason, "key": key, "controller": name, "step": step,
                                           "received": bounded_payload(item.payload)})  # fmt: skip
         if self._window_events < REJECTION_EVENTS_PER_S:
             self._window_events += 1
-            self.event("rejection", reason=reason, controller=item.name, command_step=step)
+            self.event("rejection", reason=reason, controller=name, command_step=step)
         else:
             self._suppressed += 1
 
@@ -500,8 +525,9 @@ class TwinService:
     def _apply(self, u, ac_scale: float, controller: str) -> None:
         """Step the plant with voltages u (a list or an array)."""
         if self.recorder is not None:
-            self.recorder.write(self.keys.command, {"controller": controller, "step": self.step, "u_V": u,
-                                                    "ac_scale": ac_scale})  # fmt: skip
+            u_list = u.tolist() if isinstance(u, np.ndarray) else u
+            self.recorder.write_raw(self.keys.command, encode_json({"controller": controller, "step": self.step,
+                                                                    "u_V": u_list, "ac_scale": ac_scale}))  # fmt: skip
         self._outputs = self._plant.step(u, self.scenario.run.dt_s, ac_scale)
         self.step += 1
         self._publish_state()
@@ -531,8 +557,12 @@ class TwinService:
                     self._colliding.discard(pair)
 
     def _realtime_tick(self, now: float) -> None:
-        latest = self._latest
+        self._next_tick += self.scenario.run.dt_s  # first: a failing step must not retry at once
+        if self._next_tick < now - self.scenario.run.dt_s:  # far behind (a pause): no burst of catch-up steps
+            self._next_tick = now + self.scenario.run.dt_s
+        latest, self._latest = self._latest, None
         if latest is not None and now - latest[2] <= self.timeout_s:
+            self._latest = latest  # held until it is stale
             self._apply(latest[0], latest[1], latest[3])
             self._safe_announced = False
         else:
@@ -541,9 +571,6 @@ class TwinService:
                 self.event("safe", voltages="zero")
                 self._safe_announced = True
             self._apply_safe()
-        self._next_tick += self.scenario.run.dt_s
-        if self._next_tick < now - self.scenario.run.dt_s:  # far behind (a pause): no burst of catch-up steps
-            self._next_tick = now + self.scenario.run.dt_s
 
     def _lockstep_timeout(self) -> None:
         """No command within the timeout: one step of safe voltages at once. A controller that is

@@ -11,15 +11,11 @@ from pathlib import Path
 VALID_DAYS = 365
 
 
-def _private(path: Path, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(path, 0o600)
+def write_certificates(directory: Path, roles: list[str], hosts: list[str], server: str = "twin") -> None:
+    """ca.pem, and <role>.pem / <role>.key for each role, valid for the given host names and IPs.
+    Only the server role's certificate may serve TLS; the others can only be clients."""
+    from twin.secure import write_private
 
-
-def write_certificates(directory: Path, roles: list[str], hosts: list[str]) -> None:
-    """ca.pem, and <role>.pem / <role>.key for each role, valid for the given host names and IPs."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -68,10 +64,11 @@ def write_certificates(directory: Path, roles: list[str], hosts: list[str]) -> N
             .not_valid_after(until)
             .add_extension(x509.SubjectAlternativeName(alt), critical=False)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+                                                 if role == server else [ExtendedKeyUsageOID.CLIENT_AUTH]),
                            critical=False)  # fmt: skip
             .sign(ca_key, hashes.SHA256())
         )
         (directory / f"{role}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        _private(directory / f"{role}.key", key.private_bytes(serialization.Encoding.PEM,
+        write_private(directory / f"{role}.key", key.private_bytes(serialization.Encoding.PEM,
                  serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))  # fmt: skip
