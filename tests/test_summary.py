@@ -1,0 +1,31 @@
+"""Per-run statistics in bounded memory (pure logic)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.summary import SolveTimes, solve_stats_ms
+
+
+def test_solve_times_are_exact_until_the_capacity_then_bounded():
+    st = SolveTimes(capacity=1000)
+    values = np.random.default_rng(3).exponential(0.01, 1000)
+    for v in values:
+        st.add(float(v))
+    exact = solve_stats_ms(list(values))
+    assert solve_stats_ms(st) == exact
+    for v in np.random.default_rng(4).exponential(0.01, 200_000):
+        st.add(float(v))
+    st.add(5.0)  # the maximum is always exact, sampled or not
+    assert st.count == 201_001 and st.values().size == 1000, "memory does not grow with the steps"
+    stats = solve_stats_ms(st)
+    assert stats["max"] == 5000.0
+    assert abs(stats["median"] - np.log(2) * 10.0) < 1.0, stats  # the median of the exponential, sampled
+
+
+def test_equal_runs_report_equally():
+    a, b = SolveTimes(capacity=50), SolveTimes(capacity=50)
+    for v in np.linspace(0, 1, 5000):
+        a.add(float(v))
+        b.add(float(v))
+    assert solve_stats_ms(a) == solve_stats_ms(b)
