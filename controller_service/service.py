@@ -26,7 +26,7 @@ from twin.bus import Keys
 from twin.ratelog import RateLimitedLog
 from twin.messages import (
     AC_SCALE_MAX, DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, check_voltages, decode_event, decode_json,
-    decode_state, encode_command, encode_json,
+    decode_state, encode_command, encode_json, voltages_ok,
 )  # fmt: skip
 
 log = logging.getLogger("controller_service")
@@ -255,7 +255,8 @@ class ControllerService:
         cmd = result.command
         # What goes on the bus is checked like anything the twin receives: a controller's NaN or
         # wrong length would only be refused there, and lockstep would wait for its watchdog.
-        reason = check_voltages(cmd.u_V, run.n_electrodes, run.u_bound)
+        reason = None if voltages_ok(cmd.u_V, run.n_electrodes, run.u_bound) else check_voltages(
+            cmd.u_V, run.n_electrodes, run.u_bound)
         if reason is None and not (math.isfinite(cmd.ac_scale) and 0.0 <= cmd.ac_scale <= AC_SCALE_MAX):
             reason = f"ac_scale {cmd.ac_scale!r} outside 0..{AC_SCALE_MAX:g}"
         if reason:

@@ -153,6 +153,12 @@ def check_voltages(u, n_electrodes: int, u_bound: float) -> str | None:
     return None
 
 
+def voltages_ok(u, n_electrodes: int, u_bound: float) -> bool:
+    """check_voltages' verdict, fast for the few values of a command (NaN fails every comparison)."""
+    values = u.tolist() if isinstance(u, np.ndarray) else u
+    return len(values) == n_electrodes and all(-u_bound <= v <= u_bound for v in values)
+
+
 def decode_command(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> CommandMessage:
     """A Command that matches the schema (not yet checked against a device)."""
     c = _decode(payload, _Command, limits.command_bytes, "command")
@@ -163,9 +169,8 @@ def decode_command(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> CommandMe
 
 def check_command(cmd: CommandMessage, n_electrodes: int, u_bound: float) -> None:
     """Raises MessageRejected when the command cannot be applied to this device."""
-    u = cmd.u_V
-    if len(u) != n_electrodes or max(-min(u), max(u)) > u_bound:  # (a decoded number is finite)
-        raise MessageRejected(check_voltages(u, n_electrodes, u_bound))
+    if not voltages_ok(cmd.u_V, n_electrodes, u_bound):
+        raise MessageRejected(check_voltages(cmd.u_V, n_electrodes, u_bound))
     if not (math.isfinite(cmd.ac_scale) and 0.0 <= cmd.ac_scale <= AC_SCALE_MAX):
         raise MessageRejected(f"ac_scale must be a number in 0..{AC_SCALE_MAX:g}")
 
