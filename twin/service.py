@@ -524,13 +524,15 @@ class TwinService:
 
     def _apply(self, u, ac_scale: float, controller: str) -> None:
         """Step the plant with voltages u (a list or an array)."""
-        if self.recorder is not None:
-            u_list = u.tolist() if isinstance(u, np.ndarray) else u
-            self.recorder.write_raw(self.keys.command, encode_json({"controller": controller, "step": self.step,
-                                                                    "u_V": u_list, "ac_scale": ac_scale}))  # fmt: skip
+        applied_ns = time.time_ns()
         self._outputs = self._plant.step(u, self.scenario.run.dt_s, ac_scale)
         self.step += 1
         self._publish_state()
+        if self.recorder is not None:  # recorded after the State is out, with the time it was applied
+            u_list = u.tolist() if isinstance(u, np.ndarray) else u
+            self.recorder.write_raw(self.keys.command, encode_json({"controller": controller, "step": self.step - 1,
+                                                                    "u_V": u_list, "ac_scale": ac_scale}),
+                                    applied_ns)  # fmt: skip
         self._check_collisions()
         self._waited_since = time.monotonic()
         self._check_done()
