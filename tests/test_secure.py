@@ -185,3 +185,9 @@ def test_mutual_tls_run_and_a_plain_tcp_peer_is_refused(tmp_path):
     assert twin.returncode == 0, err
     assert summary_of(out)["success"] is True
     assert ctrl.returncode == 0
+
+
+def test_open_mode_refuses_to_listen_beyond_loopback(tmp_path):
+    res = subprocess.run(cli("serve", "one-wire", "--listen", "tcp/0.0.0.0:7447", "--no-record"), capture_output=True,
+                         text=True, env=ENV, timeout=60, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 2 and "open mode listens on loopback only" in res.stderr and "--secure" in res.stderr

@@ -26,7 +26,7 @@ MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # above every payload limit of twin.message
 
 @dataclass(frozen=True)
 class Keys:
-    """The key space of one twin (DESIGN.md)."""
+    """The key space of one twin (the README's table, "The bus")."""
 
     twin: str = DEFAULT_TWIN_ID
 

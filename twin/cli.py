@@ -132,6 +132,8 @@ def cmd_serve(args) -> int:
     secure = _use_secure(args, "twin")
     fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
     listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    if not args.zenoh_config:
+        _open_listen(listen)
     make_config(listen, args.connect, args.zenoh_config)  # a bad configuration fails before any file is made
     recorder = None
     if not args.no_record:
@@ -212,6 +214,18 @@ def _use_secure(args, kind: str, name: str | None = None) -> bool:
     except SecureError as exc:
         raise UsageError(str(exc)) from None
     return True
+
+
+def _open_listen(endpoints: list[str]) -> list[str]:
+    """Open mode listens on loopback only: anything else needs credentials (--secure) or a
+    configuration of one's own (--zenoh-config)."""
+    import re
+
+    for ep in endpoints:
+        if not re.fullmatch(r"(tcp|udp|tls|quic)/(127\.\d+\.\d+\.\d+|localhost|\[::1\]):\d+", ep):
+            raise UsageError(f"--listen {ep}: open mode listens on loopback only (e.g. tcp/127.0.0.1:7447); "
+                             "for other machines use --secure DIR (see the README, Security)")  # fmt: skip
+    return endpoints
 
 
 def _limits(args):
@@ -348,6 +362,8 @@ def cmd_replay(args) -> int:
     # the twin runs): observers accept it; a controller serves no run without the twin's token.
     _use_secure(args, "twin")
     listen = args.listen or ([] if (args.zenoh_config or args.connect) else [loopback_endpoint(DEFAULT_PORT)])
+    if not args.zenoh_config:
+        _open_listen(listen)
     stopping = []
     _install_stop_handlers(lambda: stopping.append(True))
     with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
