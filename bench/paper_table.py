@@ -13,19 +13,16 @@ Usage: python bench/paper_table.py [--only NAME ...] [--baseline]
 from __future__ import annotations
 
 import argparse
-import itertools
 import os
 import platform
 import sys
 import time
 from pathlib import Path
 
-import casadi as ca
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from controller_service.nominal import NominalModel  # noqa: E402
+from twin.floor import physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
 from twin.scenario import bundled_scenarios  # noqa: E402
 
@@ -38,26 +35,6 @@ PAPER = {
     "paper-mpc-5": "1052 steps",
     "paper-mpc-6": "13700 steps",
 }
-
-
-def physical_floor(scenario) -> float:
-    """max_i distance_i / (v_max,i dt), v_max,i the largest speed over the voltage box at the start.
-
-    The speed is linear in u, so its norm is largest at a vertex of the box: all 2^m are tried.
-    The scenario's truth is used (no [nominal] in the paper scenarios, so it is the same model).
-    """
-    model = NominalModel(scenario)
-    n, m = scenario.n_wires, scenario.n_electrodes
-    x0 = scenario.initial_state()
-    P, th = x0[: 2 * n], x0[2 * n :]
-    U = ca.SX.sym("U", m)
-    vx, vy = model.velocities(ca.DM(P), ca.DM(th), U)
-    speed = ca.Function("speed", [U], [ca.sqrt(vx**2 + vy**2)])
-    vertices = np.array(list(itertools.product([-1.0, 1.0], repeat=m))) * scenario.device.u_bound_V
-    speeds = np.array(speed.map(len(vertices))(vertices.T)).T  # (vertices, n)
-    v_max = speeds.max(axis=0)
-    dist = np.hypot(*(scenario.targets_m() - np.column_stack([P[:n], P[n:]])).T)
-    return float(np.max(dist / (v_max * scenario.run.dt_s)))
 
 
 def row(scenario, controller: str) -> dict:

@@ -18,32 +18,11 @@ from twin.scenario import load_scenario
 
 
 def write_scenario(tmp_path: Path, base: str, **changes) -> Path:
-    """A scenario file derived from a bundled one (TOML written from its dict)."""
-    d = load_scenario(base).with_changes(**changes).to_dict()
-    path = tmp_path / f"{d['name']}.toml"
-    path.write_text(_toml(d))
+    """A scenario file derived from a bundled one."""
+    sc = load_scenario(base).with_changes(**changes)
+    path = tmp_path / f"{sc.name}.toml"
+    path.write_text(sc.to_toml())
     return path
-
-
-def _toml(d: dict) -> str:
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = [f"{k} = {value(v)}" for k, v in d.items() if not isinstance(v, (dict, list))]
-    for k, v in d.items():
-        if isinstance(v, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-    for w in d["wires"]:
-        lines.append("[[wires]]")
-        lines += [f"{kk} = {value(vv)}" for kk, vv in w.items()]
-    return "\n".join(lines) + "\n"
 
 
 def test_run_across_processes_records_one_state_per_step(tmp_path):

@@ -550,3 +550,17 @@ def test_max_in_plane_field_with_bounded_voltages(point):
         best = max(best, float(np.linalg.norm(b @ u)))
     assert best == pytest.approx(exact, rel=1e-12)
     assert 1.5e5 <= exact <= 6e5, f"max |E| at {np.array(point) * 1e6} um = {exact:.4g} V/m"
+
+
+def test_top_speed_over_the_voltage_box_equals_the_corner_search():
+    """The floor's top speed is exact without enumerating the 2^m corners."""
+    import itertools
+
+    from twin.floor import top_speed
+
+    rng = np.random.default_rng(0)
+    for m in range(1, 11):
+        for _ in range(20):
+            A = rng.normal(size=(2, m))
+            corners = max(np.linalg.norm(A @ np.array(s)) for s in itertools.product([-1, 1], repeat=m))
+            assert top_speed(A, 200.0) == pytest.approx(200.0 * corners, rel=1e-12)

@@ -63,6 +63,7 @@ import copy
 import dataclasses
 import datetime
 import difflib
+import json
 import math
 import re
 import tomllib
@@ -609,6 +610,10 @@ class Scenario:
             "nominal": {k: list(v) for k, v in self.nominal.items()},
         }
 
+    def to_toml(self) -> str:
+        """The scenario as a TOML file that loads back to an equal scenario."""
+        return dict_to_toml(self.to_dict())
+
     def with_changes(self, **changes: Any) -> "Scenario":
         """A validated copy with some values changed.
 
@@ -735,6 +740,29 @@ def _load_file(path: Path) -> Scenario:
             where = None
         raise ScenarioError(source, where, f"TOML syntax error: {msg}") from None
     return Scenario.from_dict(data, source=source)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    return repr(v)
+
+
+def dict_to_toml(d: Mapping[str, Any]) -> str:
+    """A scenario's dict (``to_dict``) as TOML: top-level values, then tables, then [[wires]]."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, (dict, list))]
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    for w in d.get("wires", []):
+        lines += ["", "[[wires]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in w.items()]
+    return "\n".join(lines) + "\n"
 
 
 def bundled_names() -> list[str]:
