@@ -394,6 +394,35 @@ def cmd_secure_init(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from twin.sweep import SpecError, format_summary, plot_report, run_sweep, summarise
+
+    if args.target == "report":
+        if not args.dir or not args.output:
+            raise UsageError("usage: twin sweep report DIR -o FILE.png")
+        try:
+            out = plot_report(args.dir, args.output)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        print(f"wrote {out}")
+        return 0
+    if args.dir:
+        raise UsageError(f"unexpected argument {args.dir!r}; the output directory is -o DIR")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    spec = Path(args.target)
+    out = Path(args.output) if args.output else Path("sweeps") / spec.stem
+    try:
+        rows = run_sweep(spec, out, scheduler=args.scheduler, workers=args.workers, record=args.record,
+                         progress=sys.stderr.isatty(), time_limit_s=args.time_limit)  # fmt: skip
+    except SpecError as exc:
+        raise UsageError(str(exc)) from None
+    print(format_summary(summarise(rows)))
+    errors = sum(1 for r in rows if r.get("error"))
+    print(f"{len(rows)} cases in {out / 'results.csv'}" + (f"; {errors} with an error (see its column)" if errors else ""))
+    return 0
+
+
 # ---- parser ----
 
 
@@ -491,6 +520,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --tls: a host name or IP the certificates are valid for (repeat; default 127.0.0.1, localhost)")
     s.add_argument("--twin-id", default="twin0", help="twin id in the key space (default twin0)")
     s.set_defaults(func=cmd_secure_init)
+
+    s = sub.add_parser("sweep", help="run a campaign of cases on Dask and summarise it; 'sweep report' plots one",
+                       description="twin sweep SPEC.toml [-o DIR]: expand the spec into cases (scenario x controller), "
+                       "run each in process on a Dask cluster, append one row per case to DIR/results.csv (a rerun "
+                       "resumes) and print success rates with 95 %% Wilson intervals. twin sweep report DIR -o FILE.png "
+                       "plots success and steps against wire count.")  # fmt: skip
+    s.add_argument("target", metavar="SPEC.toml | report", help="the sweep spec, or 'report'")
+    s.add_argument("dir", nargs="?", metavar="DIR", help="with report: the sweep's output directory")
+    s.add_argument("-o", "--output", metavar="DIR | FILE.png",
+                   help="the output directory (default sweeps/<spec name>); with report: the plot")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="join a running Dask scheduler, e.g. tcp://host:8786 "
+                   "(default: a local cluster of worker processes)")
+    s.add_argument("--workers", type=int, metavar="N", help="worker processes of the local cluster (default: one per core)")
+    s.add_argument("--record", action="store_true", help="keep each case's MCAP recording in DIR/recordings")
+    s.add_argument("--time-limit", type=float, metavar="S", help="per case, overriding the spec's time_limit_s")
+    s.set_defaults(func=cmd_sweep)
 
     s = sub.add_parser("info", help="what a recording holds: duration, topics, scenario, events, result")
     s.add_argument("recording")

@@ -21,6 +21,7 @@ class RunResult:
     states: np.ndarray  # (steps + 1, 3n): x, y, theta after each step, row 0 the start
     voltages: np.ndarray  # (steps, rows*cols) applied
     rejected: list[tuple[int, str]]  # (step, reason) of commands that were not applied
+    timed_out: bool = False
 
 
 def run_in_process(
@@ -30,15 +31,22 @@ def run_in_process(
     fmu_path=None,
     max_steps: int | None = None,
     stop_on_success: bool = True,
+    time_limit_s: float | None = None,
+    on_step=None,
 ) -> RunResult:
     """Step plant and controller until every wire is within tolerance at one step, or max_steps.
 
     A command the twin would refuse (wrong length, non-finite, beyond u_bound) is not applied: the
     step runs with safe voltages (all zero) and the reason is kept, as on the bus. With
     stop_on_success False the run goes on to max_steps (an open-loop plan's error at its end).
+    With time_limit_s the run stops after that much wall time, the reset included
+    (``RunResult.timed_out``). ``on_step(k, t_s, outputs, u)`` sees the plant's outputs before
+    each step (and u None after the last).
     """
+    t_start = time.perf_counter()
     ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
     ctrl.reset(scenario)
+    timed_out = False
     n, m = scenario.n_wires, scenario.n_electrodes
     limit = scenario.run.max_steps if max_steps is None else max_steps
     targets = scenario.targets_m()
@@ -57,6 +65,9 @@ def run_in_process(
             success = all_within(errors, tol)
             if (success and stop_on_success) or k >= limit:
                 break
+            if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
+                timed_out = True
+                break
             obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
             cmd = ctrl.step(obs)
             solve_times.append(cmd.diagnostics.solve_time_s)
@@ -64,6 +75,8 @@ def run_in_process(
             u = safe if reason else np.asarray(cmd.u_V, dtype=float)
             if reason:
                 rejected.append((k, reason))
+            if on_step is not None:
+                on_step(k, plant.time, out, u)
             out = plant.step(u, dt, cmd.ac_scale)
             voltages.append(u.copy())
             states.append(plant.state())
@@ -72,7 +85,9 @@ def run_in_process(
                 bar.update(20)
                 bar.set_postfix(max_err_um=f"{errors.max():.1f}")
         sim_time = plant.time
+        if on_step is not None:
+            on_step(k, plant.time, out, None)
     summary = RunSummary.build(
         scenario.name, ctrl.name, k, success, errors, sim_time, time.perf_counter() - t0, solve_times
     )
-    return RunResult(summary, np.array(states), np.array(voltages).reshape(-1, m), rejected)
+    return RunResult(summary, np.array(states), np.array(voltages).reshape(-1, m), rejected, timed_out)
