@@ -295,8 +295,11 @@ def expand(spec: Spec) -> list[Case]:
             bases.append(("scenarios", load_scenario(s).to_dict(), 0.0))
         except ValueError as exc:
             raise SpecError(f"{spec.path}: scenarios: {exc}") from None
-    for fam in spec.families:
-        bases += [(fam.name, family_scenario(fam, i, spec.seed), fam.mismatch) for i in range(fam.cases)]
+    for i, fam in enumerate(spec.families):
+        try:
+            bases += [(fam.name, family_scenario(fam, k, spec.seed), fam.mismatch) for k in range(fam.cases)]
+        except ValueError as exc:  # a family that cannot be drawn, or draws a scenario that is not valid
+            raise SpecError(f"{spec.path}: family[{i}] ({fam.name}): {exc}") from None
     for family, d, mismatch in bases:
         Scenario.from_dict(d, source=d["name"])  # a generated scenario is valid, or the spec is wrong
         for ctrl in spec.controllers:

@@ -1,0 +1,161 @@
+"""Campaigns: the spec, its expansion, and sweeps on real Dask clusters (a local one of worker
+processes, and a scheduler and a worker started as separate processes)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from busutil import ENV
+from twin.bus import free_port
+from twin.scenario import Scenario
+from twin.sweep import SpecError, expand, load_spec, run_sweep, summarise, wilson
+
+SPEC = """
+seed = 3
+time_limit_s = 120
+scenarios = ["one-wire"]
+controllers = ["independent", { name = "mpc", max_solve_time_s = -1 }]   # the second is broken on purpose
+
+[[family]]
+name = "tiny"
+base = "one-wire"
+cases = 2
+wires = [1, 2]
+move_um = [30, 60]
+mismatch = 0.2
+max_steps = 400
+"""
+
+
+def _spec(tmp_path: Path, text: str = SPEC) -> Path:
+    p = tmp_path / "spec.toml"
+    p.write_text(text)
+    return p
+
+
+def test_spec_errors_name_the_file_the_key_and_the_fix(tmp_path):
+    cases = {
+        'controllers = ["mpc"]\n': "nothing to run",
+        'scenarios = ["one-wire"]\n': "controllers: missing",
+        'scenarios = ["one-wire"]\ncontrollers = ["mpc"]\nspeed = 1\n': "speed: unknown key",
+        'controllers = ["mpc"]\n[[family]]\nname = "f"\nwires = [5, 2]\n': "family[0].wires: low 5 is above high 2",
+        'controllers = ["mpc"]\n[[family]]\nname = "f"\nmismatch = 1.5\n': "family[0].mismatch",
+        'controllers = ["mpc"]\n[[family]]\nname = "f"\nwires = 40\nregion_um = [0, 30, 0, 30]\n': "cannot place",
+        "controllers = [\n": "not valid TOML",
+    }
+    for text, message in cases.items():
+        with pytest.raises(SpecError, match=re.escape(message)) as exc:
+            expand(load_spec(_spec(tmp_path, text)))
+        assert str(tmp_path / "spec.toml") in str(exc.value)
+
+
+def test_expansion_is_deterministic_valid_and_every_case_reruns_from_its_toml(tmp_path):
+    a, b = expand(load_spec(_spec(tmp_path))), expand(load_spec(_spec(tmp_path)))
+    assert [c.id for c in a] == [c.id for c in b] and [c.scenario for c in a] == [c.scenario for c in b]
+    assert len(a) == 3 * 2, "(one scenario + two of the family) x two controllers"
+    other = expand(load_spec(_spec(tmp_path, SPEC.replace("seed = 3", "seed = 4"))))
+    assert [c.scenario["wires"] for c in other] != [c.scenario["wires"] for c in a], "the seed changes the draw"
+    from twin.scenario import dict_to_toml
+
+    for c in a:
+        s = Scenario.from_dict(tomllib.loads(dict_to_toml(c.scenario)))
+        assert s.to_dict() == Scenario.from_dict(c.scenario).to_dict()
+        if c.family == "tiny":
+            assert 1 <= s.n_wires <= 2 and s.run.max_steps == 400 and s.nominal, "family values applied"
+            for w, zn in zip(s.wires, s.nominal["zeta_par_V"]):
+                assert abs(zn / w.zeta_par_V - 1) <= 0.2 + 1e-6, "mismatch within the fraction"
+
+
+def test_wilson_interval():
+    lo, hi = wilson(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == pytest.approx(1.0)
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_sweep_on_a_local_cluster_records_every_case_errors_included_and_resumes(tmp_path):
+    spec, out = _spec(tmp_path), tmp_path / "out"
+    rows = run_sweep(spec, out, workers=2, progress=False)
+    ids = {c.id for c in expand(load_spec(spec))}
+    assert {r["case"] for r in rows} == ids and len(rows) == len(ids), "one row per case"
+    broken = [r for r in rows if r["controller"].startswith("mpc")]
+    assert broken and all("max_solve_time_s" in r["error"] and r["success"] == "False" for r in broken)
+    good = [r for r in rows if r["controller"] == "independent"]
+    assert all(r["success"] == "True" and not r["error"] and float(r["steps_per_floor"]) >= 1 for r in good)
+    assert all(float(r["floor_steps"]) > 0 for r in good)
+    # a case's TOML reruns it alone, to the same result
+    case = next(r for r in good if r["family"] == "tiny")
+    res = subprocess.run([sys.executable, "-m", "twin.cli", "run", str(out / "cases" / f"{case['case']}.toml"),
+                          "--in-process", "--json"], capture_output=True, text=True, env=ENV, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert str(json.loads(res.stdout.strip().splitlines()[-1])["steps"]) == case["steps"]
+    # resume: nothing is redone; a row taken out is run again, alone
+    before = (out / "results.csv").read_text()
+    t = time.monotonic()
+    assert len(run_sweep(spec, out, workers=2, progress=False)) == len(ids)
+    assert (out / "results.csv").read_text() == before and time.monotonic() - t < 5, "no cluster for nothing to do"
+    kept = [r for r in _rows(out / "results.csv") if r["case"] != case["case"]]
+    with (out / "results.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(kept)
+    again = run_sweep(spec, out, workers=2, progress=False)
+    assert sorted(r["case"] for r in again) == sorted(ids)
+    assert next(r for r in again if r["case"] == case["case"])["steps"] == case["steps"]
+    summary = {(s["controller"], s["family"], s["wires"]): s for s in summarise(again)}
+    assert all(s["rate"] == 1.0 for k, s in summary.items() if k[0] == "independent")
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout_s: float = 60) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read()
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError(f"nothing listens on {port}")
+
+
+def test_sweep_on_a_scheduler_and_a_worker_started_apart(tmp_path):
+    port = free_port()
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    sched = subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    worker = None
+    try:
+        _wait_port(port, sched)
+        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", f"tcp://127.0.0.1:{port}",
+                                   "--nworkers", "1", "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+        spec = _spec(tmp_path, 'scenarios = ["one-wire"]\ncontrollers = ["independent", "zero"]\n')
+        res = subprocess.run([sys.executable, "-m", "twin.cli", "sweep", str(spec), "-o", str(tmp_path / "out"),
+                              "--scheduler", f"tcp://127.0.0.1:{port}", "--time-limit", "60"],
+                             capture_output=True, text=True, env=ENV, timeout=300)  # fmt: skip
+        assert res.returncode == 0, res.stderr
+        rows = {r["controller"]: r for r in _rows(tmp_path / "out" / "results.csv")}
+        assert rows["independent"]["success"] == "True" and rows["zero"]["success"] == "False"
+        assert "| independent | scenarios | 1 | 1 | 1 (100 %)" in res.stdout
+    finally:
+        for p in (worker, sched):
+            if p is not None:
+                p.terminate()
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
