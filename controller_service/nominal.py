@@ -188,7 +188,7 @@ class NominalModel:
         """Largest |E| (V/m) that voltages within +-u_bound can make in the scenario's region.
 
         The region is the array plus one pitch (where starts and targets may lie), sampled at
-        ``spacing``; |B u| is convex in u, so its maximum over the voltage box is at a vertex.
+        ``spacing``; at each point the exact maximum of |B u| over the box (``max_norm_over_box``).
         """
         x0, x1, y0, y1 = self.bounds
         xs = np.arange(x0, x1 + spacing / 2, spacing)
@@ -196,11 +196,7 @@ class NominalModel:
         X, Y = np.meshgrid(xs, ys)
         G = np.asarray(self.gain_fn.map(X.size)(X.ravel(), Y.ravel()))  # (2, m * points)
         G = G.reshape(2, X.size, self.n_electrodes)  # [component, point, electrode]
-        m = self.n_electrodes
-        vertices = np.array([[1.0 if (k >> b) & 1 else -1.0 for b in range(m)]
-                             for k in range(2**m)]) * self.u_bound
-        E = np.einsum("kpm,vm->kpv", G, vertices)
-        return float(np.sqrt((E**2).sum(axis=0)).max())
+        return float(np.max(max_norm_over_box(np.transpose(G, (1, 0, 2)), self.u_bound)))
 
     def heading_stiffness(self) -> float:
         """Largest relaxation rate of a heading under the DC alignment, kappa (eps/mu) |E|^2, 1/s.
@@ -208,3 +204,20 @@ class NominalModel:
         An explicit integrator of the headings needs its step below about 2.5 / this (RK4).
         """
         return float(self.mobility * np.max(self.kappa) * self.max_field() ** 2)
+
+
+def max_norm_over_box(A: np.ndarray, bound: float) -> np.ndarray:
+    """max |A u| over |u_j| <= bound for each (2, m) matrix in A (shape (..., 2, m)), exactly.
+
+    |A u| is convex, so the maximum is at a corner, but there are 2^m. For a direction c the best
+    corner is sign(A^T c), which changes only where c is normal to a column of A: the 2m
+    directions between those normals give every candidate, in O(m log m) without the corners.
+    """
+    A = np.asarray(A, dtype=float)
+    angles = np.arctan2(A[..., 1, :], A[..., 0, :])  # (..., m)
+    breaks = np.sort(np.concatenate([angles + np.pi / 2, angles - np.pi / 2], axis=-1) % (2 * np.pi), axis=-1)
+    gaps = np.diff(np.concatenate([breaks, breaks[..., :1] + 2 * np.pi], axis=-1), axis=-1)
+    mids = breaks + gaps / 2  # (..., 2m)
+    c = np.stack([np.cos(mids), np.sin(mids)], axis=-2)  # (..., 2, 2m)
+    signs = np.sign(np.swapaxes(A, -1, -2) @ c)  # (..., m, 2m)
+    return bound * np.max(np.linalg.norm(A @ signs, axis=-2), axis=-1)

@@ -1,10 +1,8 @@
 """The physical floor of a scenario: the fewest steps any controller could need, each wire at the
 top speed the voltage box can give it at its start (the scenario's truth).
 
-A wire's velocity is linear in the voltages, v = A u with A of shape (2, m), so its top speed over
-the box |u_j| <= b is b * max over sign vectors s of |A s|. The best s for a direction c is
-sign(A^T c), which changes only where c crosses a normal of one of A's columns: 2m candidate
-directions give the exact maximum in O(m log m), without the 2^m corners.
+A wire's velocity is linear in the voltages, v = A u with A of shape (2, m): its top speed over
+the box is found exactly without the 2^m corners (``controller_service.nominal.max_norm_over_box``).
 """
 
 from __future__ import annotations
@@ -15,13 +13,9 @@ import numpy as np
 
 def top_speed(A: np.ndarray, bound: float) -> float:
     """max |A u| over |u|_inf <= bound, for A of shape (2, m)."""
-    angles = np.arctan2(A[1], A[0])
-    # sign(A^T c) changes where c is normal to a column: there, and nowhere else
-    breaks = np.sort(np.concatenate([angles + np.pi / 2, angles - np.pi / 2]) % (2 * np.pi))
-    mids = (breaks + np.diff(np.concatenate([breaks, breaks[:1] + 2 * np.pi])) / 2)
-    c = np.stack([np.cos(mids), np.sin(mids)])  # (2, 2m)
-    signs = np.sign(A.T @ c)  # (m, 2m)
-    return float(bound * np.max(np.linalg.norm(A @ signs, axis=0)))
+    from controller_service.nominal import max_norm_over_box
+
+    return float(max_norm_over_box(A, bound))
 
 
 def physical_floor(scenario) -> float:
