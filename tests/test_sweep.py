@@ -13,6 +13,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from busutil import ENV
@@ -159,3 +160,24 @@ def test_sweep_on_a_scheduler_and_a_worker_started_apart(tmp_path):
                     p.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+def test_a_4x4_array_with_16_wires_builds_validates_and_the_mpc_steps():
+    """No 2^16 corners on the way: the FMU builds and validates, and the MPC runs 20 steps."""
+    from fmpy.validation import validate_fmu
+
+    from plant_fmu.build import cached_fmu
+    from twin.inprocess import run_in_process
+    from twin.sweep import Family, family_scenario
+
+    fam = Family(name="big", base="paper-mpc-4", rows=4, cols=4, wires=(16, 16), move_um=(40.0, 80.0), max_steps=20)
+    scenario = Scenario.from_dict(family_scenario(fam, 0, seed=5))
+    assert scenario.n_wires == 16 and scenario.n_electrodes == 16
+    fmu = cached_fmu(scenario.structure)
+    assert validate_fmu(str(fmu)) == []
+    result = run_in_process(scenario, "mpc", fmu_path=fmu)
+    assert result.summary.steps == 20 and not result.rejected
+    start = result.states[0].reshape(3, 16)[:2]
+    end = result.states[-1].reshape(3, 16)[:2]
+    targets = scenario.targets_m().T
+    assert np.mean(np.hypot(*(end - targets))) < np.mean(np.hypot(*(start - targets))), "the wires close in"
