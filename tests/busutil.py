@@ -110,6 +110,15 @@ def finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[str, str]:
         raise AssertionError(f"process did not end in {timeout_s} s; stderr:\n{err}") from None
 
 
+def stop_twin(twin: subprocess.Popen, watcher: StateWatcher | None = None) -> tuple[str, str]:
+    """SIGTERM the twin (it finishes its recording cleanly) and collect its output."""
+    twin.terminate()
+    out, err = finish(twin)
+    if watcher is not None:
+        watcher.close()
+    return out, err
+
+
 def summary_of(stdout: str) -> dict:
     return json.loads(stdout.strip().splitlines()[-1])
 

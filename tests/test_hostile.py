@@ -17,7 +17,9 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from busutil import ENV, StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all
+from busutil import (
+    ENV, cli, client_session, finish, start_controller, start_twin, StateWatcher, stop_all, stop_twin,
+)  # fmt: skip
 from twin.messages import (
     MessageRejected, bounded_payload, decode_diagnostics, decode_event, decode_select, decode_state,
     parse_command,
@@ -247,9 +249,7 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
             attack_once()
             last = watcher.last_step
             watcher.wait_step(last + 20)
-            twin.terminate()
-            out, err = finish(twin)
-            watcher.close()
+            out, err = stop_twin(twin, watcher)
     finally:
         stop_all(twin, ctrl)
     assert twin.returncode == 0, err
@@ -333,9 +333,7 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
                 time.sleep(0.1)
             step = watcher.last_step
             watcher.wait_step(step + 100, timeout_s=10)
-            twin.terminate()
-            finish(twin)
-            watcher.close()
+            stop_twin(twin, watcher)
     finally:
         stop_all(twin, ctrl)
     print(f"flood: {n} in {flood_s:.2f} s; {window_rate:.0f} steps/s over 2 s from its start, {quiet_rate:.0f} "

@@ -10,7 +10,9 @@ import subprocess
 import time
 from pathlib import Path
 
-from busutil import ENV, StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all, summary_of
+from busutil import (
+    ENV, cli, client_session, finish, start_controller, start_twin, StateWatcher, stop_all, stop_twin, summary_of,
+)  # fmt: skip
 from test_bus import write_scenario
 from twin.recording import read_recording
 
@@ -147,9 +149,7 @@ def test_a_stuck_worker_is_answered_for_replaced_and_sigterm_still_ends_the_serv
             ctrl.wait(timeout=10)
             assert time.monotonic() - t < 2.0, "SIGTERM ends the service within 2 s, whatever its worker does"
             assert not _workers(ctrl.pid)
-            twin.terminate()
-            finish(twin)
-            watcher.close()
+            stop_twin(twin, watcher)
     finally:
         stop_all(twin, ctrl)
     for pid in (worker, fresh):

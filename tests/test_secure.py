@@ -11,7 +11,7 @@ import time
 
 import zenoh
 
-from busutil import ENV, StateWatcher, cli, finish, stop_all, summary_of, wait_listening
+from busutil import ENV, cli, finish, StateWatcher, stop_all, stop_twin, summary_of, wait_listening
 from twin.bus import free_port, loopback_endpoint, open_session
 from twin.recording import read_recording
 from twin.secure import config_file, init
@@ -129,9 +129,7 @@ def test_intruders_and_impostors_have_no_effect(tmp_path):
             step = watcher.last_step
             watcher.wait_step(step + 100, timeout_s=30)
             assert ctrl.poll() is None, "the real controller is still serving"
-            twin.terminate()
-            out, err = finish(twin)
-            watcher.close()
+            out, err = stop_twin(twin, watcher)
     finally:
         stop_all(twin, ctrl)
     assert twin.returncode == 0, err

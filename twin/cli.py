@@ -524,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sweep", help="run a campaign of cases on Dask and summarise it; 'sweep report' plots one",
                        description="twin sweep SPEC.toml [-o DIR]: expand the spec into cases (scenario x controller), "
                        "run each in process on a Dask cluster, append one row per case to DIR/results.csv (a rerun "
-                       "resumes) and print success rates with 95 %% Wilson intervals. twin sweep report DIR -o FILE.png "
+                       "resumes) and print success rates with 95 % Wilson intervals. twin sweep report DIR -o FILE.png "
                        "plots success and steps against wire count.")  # fmt: skip
     s.add_argument("target", metavar="SPEC.toml | report", help="the sweep spec, or 'report'")
     s.add_argument("dir", nargs="?", metavar="DIR", help="with report: the sweep's output directory")
