@@ -92,17 +92,17 @@ def rk4_step(f, x, h):
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+# What one wire's dynamics read besides its own state and parameters (s_ac is an input).
+_WIRE_GLOBALS = ("pitch", "electrode_radius", "height", "relative_permittivity", "viscosity", "omega_ac", "s_ac")
+
+
 class PlantModel:
     """Symbolic plant of one structure: right-hand side, RK4 substep, outputs, noise scales."""
 
     def __init__(self, structure: Structure) -> None:
         self.structure = structure
         s = structure
-        self.X = ca.SX.sym("X", s.n_states)
-        self.U = ca.SX.sym("U", s.n_electrodes)
-        self.s_ac = ca.SX.sym("s_ac")
-        self.P = ca.SX.sym("P", s.n_params)
-        self.h = ca.SX.sym("h")
+        self.P = ca.SX.sym("P", s.n_params)  # for the parameter-only functions (noise scales)
 
     def _param(self, name: str, P=None):
         """Parameter name out of P (default: the symbolic P): an n-vector for wire parameters."""
@@ -112,64 +112,66 @@ class PlantModel:
             return P[off : off + self.structure.n_wires]
         return P[off]
 
-    def _wire_fields(self, X, U, P):
-        """(E_x, E_y) at every wire, each an n-vector."""
+    @cached_property
+    def wire(self) -> ca.Function:
+        """One wire: (x, y, theta), its (zeta_par, zeta_perp, epsilon, kappa), the voltages and the
+        fluid and geometry -> (vx, vy, omega, Ex, Ey). Mapped over the wires, it makes the plant's
+        C a loop over wires rather than one unrolled expression per wire."""
         s = self.structure
-        g = lambda name: self._param(name, P)  # noqa: E731
-        n = s.n_wires
-        ex, ey = [], []
-        for i in range(n):
-            gain = physics.field_gain(
-                X[i], X[n + i], s.rows, s.cols, g("pitch"), g("electrode_radius"), g("height")
-            )
-            e = ca.mtimes(gain, U)
-            ex.append(e[0])
-            ey.append(e[1])
-        return ca.vertcat(*ex), ca.vertcat(*ey)
+        xyt, wp = ca.SX.sym("xyt", 3), ca.SX.sym("wp", 4)
+        U, g = ca.SX.sym("U", s.n_electrodes), ca.SX.sym("g", len(_WIRE_GLOBALS))
+        glob = dict(zip(_WIRE_GLOBALS, ca.vertsplit(g)))
+        gain = physics.field_gain(xyt[0], xyt[1], s.rows, s.cols, glob["pitch"], glob["electrode_radius"],
+                                  glob["height"])  # fmt: skip
+        e = ca.mtimes(gain, U)
+        eps_f = physics.permittivity(glob["relative_permittivity"])
+        mu = glob["viscosity"]
+        vx, vy = physics.velocity(xyt[2], e[0], e[1], wp[0], wp[1], eps_f, mu)
+        om = physics.rotation_rate(xyt[2], e[0], e[1], wp[2], wp[3], glob["omega_ac"], glob["s_ac"], eps_f, mu)
+        return ca.Function("plant_wire", [xyt, wp, U, g], [ca.vertcat(vx, vy, om, e[0], e[1])],
+                           ["xyt", "wp", "U", "g"], ["out"])  # fmt: skip
+
+    @cached_property
+    def _wires(self) -> ca.Function:
+        # serial map: a loop in C; U and the globals are shared by every wire
+        return self.wire.map("plant_wires", "serial", self.structure.n_wires, [2, 3], [])
+
+    def _wire_outputs(self, X, U, s_ac, P):
+        """(5, n): vx, vy, omega, Ex, Ey of every wire."""
+        n = self.structure.n_wires
+        xyt = ca.reshape(X, n, 3).T
+        wp = ca.vertcat(*[ca.reshape(self._param(k, P), 1, n) for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")])
+        g = ca.vertcat(*[s_ac if k == "s_ac" else self._param(k, P) for k in _WIRE_GLOBALS])
+        return self._wires(xyt, wp, U, g)
 
     def _rhs_expr(self, X, U, s_ac, P):
+        out = self._wire_outputs(X, U, s_ac, P)
+        return ca.vertcat(out[0, :].T, out[1, :].T, out[2, :].T)
+
+    @cached_property
+    def _mx(self):
         s = self.structure
-        n = s.n_wires
-        p = lambda name: self._param(name, P)  # noqa: E731
-        ex, ey = self._wire_fields(X, U, P)
-        theta = X[2 * n : 3 * n]
-        eps_f = physics.permittivity(p("relative_permittivity"))
-        mu = p("viscosity")
-        vx, vy = physics.velocity(theta, ex, ey, p("zeta_par"), p("zeta_perp"), eps_f, mu)
-        om = physics.rotation_rate(
-            theta, ex, ey, p("epsilon"), p("kappa"), p("omega_ac"), s_ac, eps_f, mu
-        )
-        return ca.vertcat(vx, vy, om)
+        return (ca.MX.sym("X", s.n_states), ca.MX.sym("U", s.n_electrodes), ca.MX.sym("s_ac"),
+                ca.MX.sym("P", s.n_params), ca.MX.sym("h"))  # fmt: skip
 
     @cached_property
     def rhs(self) -> ca.Function:
-        return ca.Function(
-            "plant_rhs",
-            [self.X, self.U, self.s_ac, self.P],
-            [self._rhs_expr(self.X, self.U, self.s_ac, self.P)],
-            ["X", "U", "s_ac", "P"],
-            ["Xdot"],
-        )
+        X, U, s_ac, P, _ = self._mx
+        return ca.Function("plant_rhs", [X, U, s_ac, P], [self._rhs_expr(X, U, s_ac, P)],
+                           ["X", "U", "s_ac", "P"], ["Xdot"])  # fmt: skip
 
     @cached_property
     def rk4(self) -> ca.Function:
         """One classic RK4 substep of length h with U and s_ac held."""
-        x_next = rk4_step(lambda x: self._rhs_expr(x, self.U, self.s_ac, self.P), self.X, self.h)
-        h = self.h
-        return ca.Function(
-            "plant_rk4",
-            [self.X, self.U, self.s_ac, self.P, h],
-            [x_next],
-            ["X", "U", "s_ac", "P", "h"],
-            ["X_next"],
-        )
+        X, U, s_ac, P, h = self._mx
+        x_next = rk4_step(lambda x: self._rhs_expr(x, U, s_ac, P), X, h)
+        return ca.Function("plant_rk4", [X, U, s_ac, P, h], [x_next], ["X", "U", "s_ac", "P", "h"], ["X_next"])
 
     @cached_property
     def fields(self) -> ca.Function:
-        ex, ey = self._wire_fields(self.X, self.U, self.P)
-        return ca.Function(
-            "plant_fields", [self.X, self.U, self.P], [ex, ey], ["X", "U", "P"], ["Ex", "Ey"]
-        )
+        X, U, _, P, _ = self._mx
+        out = self._wire_outputs(X, U, ca.MX(1.0), P)
+        return ca.Function("plant_fields", [X, U, P], [out[3, :].T, out[4, :].T], ["X", "U", "P"], ["Ex", "Ey"])
 
     @cached_property
     def noise_scales(self) -> ca.Function:

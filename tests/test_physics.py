@@ -271,18 +271,17 @@ def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols):
     U0 = rng.uniform(-200.0, 200.0, structure.n_electrodes)
     P0 = default_params(structure)
 
-    X, U = model.X, model.U
-    xdot = model.rhs(X, U, model.s_ac, model.P)
+    X, U = ca.SX.sym("X", structure.n_states), ca.SX.sym("U", structure.n_electrodes)
+    s_ac, P = ca.SX.sym("s_ac"), ca.SX.sym("P", structure.n_params)
+    xdot = model.rhs(X, U, s_ac, P)
     jac_x = ca.jacobian(xdot, X)
     jac_u = ca.jacobian(xdot, U)
-    ex, ey = model.fields(X, U, model.P)
+    ex, ey = model.fields(X, U, P)
     hessians = []
     for i in range(n):
         xy_i = ca.vertcat(X[i], X[n + i])
         hessians += [ca.hessian(ex[i], xy_i)[0], ca.hessian(ey[i], xy_i)[0]]
-    f = ca.Function(
-        "f", [X, U, model.s_ac, model.P], [xdot, jac_x, jac_u, ex, ey, *hessians]
-    )
+    f = ca.Function("f", [X, U, s_ac, P], [xdot, jac_x, jac_u, ex, ey, *hessians])
     out = [num(v) for v in f(X0, U0, 1.0, P0)]
     for name, arr in zip(["xdot", "dX", "dU", "Ex", "Ey"], out[:5]):
         assert np.all(np.isfinite(arr)), name
