@@ -18,7 +18,7 @@ from pathlib import Path
 import casadi as ca
 
 from plant_fmu import variables
-from plant_fmu.model import PlantModel, Structure
+from plant_fmu.model import MAX_SUBSTEPS, STIFF_H_RATE, PlantModel, Structure
 
 C_DIR = Path(__file__).parent / "c"
 COMMON_SOURCES = ("plant.c", "physics_gen.c")
@@ -67,7 +67,9 @@ def write_sources(s: Structure, fmi: int, sources_dir: Path) -> str:
     for name in (LAYER[fmi], "plant.c", *HEADERS):
         shutil.copyfile(C_DIR / name, sources_dir / name)
     digest = hashlib.sha256()
-    digest.update(f"fmi{fmi}|{s}|{variables.VARIABLES}|{variables.default_start_values(s)}".encode())
+    # everything config.h is made of, besides the token that is made from this key
+    digest.update(f"fmi{fmi}|{s}|{variables.VARIABLES}|{variables.default_start_values(s)}|"
+                  f"{STIFF_H_RATE}|{MAX_SUBSTEPS}".encode())  # fmt: skip
     for name in sorted(os.listdir(sources_dir)):
         digest.update(name.encode())
         digest.update((sources_dir / name).read_bytes())

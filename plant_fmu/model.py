@@ -10,6 +10,8 @@ State ``X = [x_1..x_n, y_1..y_n, theta_1..theta_n]`` (m, rad), input ``U`` the e
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -92,6 +94,12 @@ def rk4_step(f, x, h):
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+# RK4 resolves the fastest heading relaxation, kappa (eps/mu) |E|^2: h * rate stays within this
+# (2.78 is RK4's stability limit; 0.2 keeps 1e-3 um and 1e-4 rad against 1,000 substeps at 700 V
+# in oil and 200 V in water), and a step takes at most MAX_SUBSTEPS.
+STIFF_H_RATE = 0.2
+MAX_SUBSTEPS = 100_000
+
 # What one wire's dynamics read besides its own state and parameters (s_ac is an input).
 _WIRE_GLOBALS = ("pitch", "electrode_radius", "height", "relative_permittivity", "viscosity", "omega_ac", "s_ac")
 
@@ -128,7 +136,9 @@ class PlantModel:
         mu = glob["viscosity"]
         vx, vy = physics.velocity(xyt[2], e[0], e[1], wp[0], wp[1], eps_f, mu)
         om = physics.rotation_rate(xyt[2], e[0], e[1], wp[2], wp[3], glob["omega_ac"], glob["s_ac"], eps_f, mu)
-        return ca.Function("plant_wire", [xyt, wp, U, g], [ca.vertcat(vx, vy, om, e[0], e[1])],
+        # how fast the heading relaxes (1/s): what an explicit step must resolve
+        stiffness = ca.fabs(ca.jacobian(om, xyt[2]))
+        return ca.Function("plant_wire", [xyt, wp, U, g], [ca.vertcat(vx, vy, om, e[0], e[1], stiffness)],
                            ["xyt", "wp", "U", "g"], ["out"])  # fmt: skip
 
     @cached_property
@@ -137,7 +147,7 @@ class PlantModel:
         return self.wire.map("plant_wires", "serial", self.structure.n_wires, [2, 3], [])
 
     def _wire_outputs(self, X, U, s_ac, P):
-        """(5, n): vx, vy, omega, Ex, Ey of every wire."""
+        """(6, n): vx, vy, omega, Ex, Ey and the heading's stiffness of every wire."""
         n = self.structure.n_wires
         xyt = ca.reshape(X, n, 3).T
         wp = ca.vertcat(*[ca.reshape(self._param(k, P), 1, n) for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")])
@@ -168,6 +178,14 @@ class PlantModel:
         return ca.Function("plant_rk4", [X, U, s_ac, P, h], [x_next], ["X", "U", "s_ac", "P", "h"], ["X_next"])
 
     @cached_property
+    def stiffness(self) -> ca.Function:
+        """The largest heading relaxation rate |d omega_i / d theta_i| over the wires, 1/s."""
+        X, U, s_ac, P, _ = self._mx
+        out = self._wire_outputs(X, U, s_ac, P)
+        return ca.Function("plant_stiffness", [X, U, s_ac, P], [ca.mmax(out[5, :])], ["X", "U", "s_ac", "P"],
+                           ["rate"])  # fmt: skip
+
+    @cached_property
     def fields(self) -> ca.Function:
         X, U, _, P, _ = self._mx
         out = self._wire_outputs(X, U, ca.MX(1.0), P)
@@ -187,7 +205,7 @@ class PlantModel:
         )
 
     def functions(self) -> list[ca.Function]:
-        return [self.rk4, self.fields, self.noise_scales]
+        return [self.rk4, self.fields, self.noise_scales, self.stiffness]
 
 
 def integrate_reference(
@@ -200,12 +218,20 @@ def integrate_reference(
     ac_scale: float = 1.0,
 ) -> np.ndarray:
     """Noise-free trajectory from the CasADi RK4 itself: X after each of len(voltages) steps."""
-    rk4 = PlantModel(structure).rk4
-    h = dt / substeps
+    model = PlantModel(structure)
     x = np.asarray(x0, dtype=float)
     out = np.empty((len(voltages), structure.n_states))
     for k, u in enumerate(voltages):
-        for _ in range(substeps):
-            x = physics.as_array(rk4(x, u, ac_scale, params, h))
+        n = substeps_for(float(model.stiffness(x, u, ac_scale, params)), dt, substeps)
+        for _ in range(n):
+            x = physics.as_array(model.rk4(x, u, ac_scale, params, dt / n))
         out[k] = x
     return out
+
+
+def substeps_for(rate: float, step: float, minimum: int) -> int:
+    """RK4 substeps of one step: the parameter's minimum, or as many as keep h * rate within
+    STIFF_H_RATE (rate the fastest heading relaxation at the step's start), at most MAX_SUBSTEPS.
+    The FMU's plant.c applies the same rule with the same constants (config.h)."""
+    need = math.ceil(step * rate / STIFF_H_RATE) if math.isfinite(rate) else 0
+    return int(min(MAX_SUBSTEPS, max(minimum, need)))

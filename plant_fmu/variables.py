@@ -13,7 +13,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from plant_fmu.model import GLOBAL_PARAMS, WIRE_PARAMS, Structure
+from plant_fmu.model import GLOBAL_PARAMS, MAX_SUBSTEPS, STIFF_H_RATE, WIRE_PARAMS, Structure
 
 FMI2_VR_STRIDE = 1000
 
@@ -148,6 +148,8 @@ def config_header(s: Structure, token: str) -> str:
     lines.append(f"#define DEFAULT_NOISE {int(bool(start['noise']))}")
     lines.append(f"#define DEFAULT_SEED {int(start['seed'])}ULL")
     lines.append(f"#define DEFAULT_SUBSTEPS {int(start['substeps'])}")
+    lines.append(f"#define STIFF_H_RATE {STIFF_H_RATE!r}")
+    lines.append(f"#define MAX_SUBSTEPS {MAX_SUBSTEPS}")
     lines.append("#endif")
     return "\n".join(lines) + "\n"
 

@@ -199,3 +199,45 @@ def test_bad_step_size_and_late_parameter_are_refused(fmu_2x3):
         status = plant._set_f64(plant._inst, vr, 1, value, 1)
         assert status == 3 and "fixed" in plant.log[-1].message
         assert np.all(np.isfinite(plant.step(np.zeros(6), 0.1)))
+
+
+WATER = {"viscosity": 1e-3, "relative_permittivity": 80.0}
+
+
+def _final_state(s: Structure, substeps: int, volts: float, fluid: dict, steps: int = 100) -> np.ndarray:
+    """After 10 s of random +-volts on every electrode (the same draw for every call)."""
+    voltages = np.random.default_rng(1).choice([-1.0, 1.0], size=(steps, s.n_electrodes)) * volts
+    params = start_parameters(s, substeps=substeps, u_bound=max(volts, 200.0), **fluid)
+    with PlantRunner(cached_fmu(s)) as plant:
+        plant.initialize(params)
+        for u in voltages:
+            out = plant.step(u, 0.1)
+    return out[:3].copy()
+
+
+@pytest.mark.parametrize("volts, fluid", [(700.0, {}), (200.0, WATER)], ids=["oil-700V", "water-200V"])
+def test_stiff_fields_match_a_1000_substep_reference(volts, fluid):
+    """Beyond RK4's stability the default 10 substeps were silently wrong; now a step takes as many
+    as the headings' relaxation needs."""
+    s = Structure(2, 3, 6)
+    got, ref = _final_state(s, 10, volts, fluid), _final_state(s, 1000, volts, fluid)
+    assert np.max(np.abs(got[:2] - ref[:2])) * 1e6 <= 1e-3, "positions within 1e-3 um"
+    turn = (got[2] - ref[2] + np.pi / 2) % np.pi - np.pi / 2  # a wire's heading is an axis: mod pi
+    assert np.max(np.abs(turn)) <= 1e-4, "headings within 1e-4 rad"
+
+
+def test_weak_fields_take_exactly_the_substeps_asked_for():
+    s = Structure(2, 3, 6)
+    volts, steps, substeps = 5.0, 20, 10
+    voltages = np.random.default_rng(1).choice([-1.0, 1.0], size=(steps, s.n_electrodes)) * volts
+    params = start_parameters(s, substeps=substeps)
+    with PlantRunner(cached_fmu(s)) as plant:
+        plant.initialize(params)
+        for u in voltages:
+            got = plant.step(u, 0.1)[:3].ravel().copy()
+    rk4, P = PlantModel(s).rk4, pack_params(s, params)
+    x = np.concatenate([params["x0"], params["y0"], params["theta0"]])
+    for u in voltages:
+        for _ in range(substeps):
+            x = as_array(rk4(x, u, 1.0, P, 0.1 / substeps))
+    np.testing.assert_allclose(got, x, rtol=1e-12, atol=0)

@@ -96,6 +96,8 @@ Plant *plant_new(const char *name, void *env, PlantLogger logger, int logging_on
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     plant_noise_work(&a, &r, &i, &w);
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
+    plant_stiffness_work(&a, &r, &i, &w);
+    n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     p->arg = (const double **)calloc(n_arg + 1, sizeof(double *));
     p->res = (double **)calloc(n_res + 1, sizeof(double *));
     p->iw = (long long *)calloc(n_iw + 1, sizeof(long long));
@@ -149,6 +151,30 @@ void plant_set_defaults(Plant *p) {
     }
     memset(p->Ex, 0, sizeof p->Ex);
     memset(p->Ey, 0, sizeof p->Ey);
+}
+
+/* RK4 must resolve the fastest heading relaxation, kappa (eps/mu) |E|^2 at strong fields: the
+ * substeps of a step are the parameter's, or as many as keep h * rate <= STIFF_H_RATE, whichever
+ * is more (so weak fields cost nothing extra). The rate is taken at the step's start; the rule
+ * and its constants are plant_fmu.model.substeps_for's (config.h). */
+
+static int stiff_substeps(Plant *p, double step) {
+    double rate = 0.0, s_ac = p->ac_scale;
+    p->arg[0] = p->X;
+    p->arg[1] = p->u;
+    p->arg[2] = &s_ac;
+    p->arg[3] = p->P;
+    p->res[0] = &rate;
+    plant_stiffness(p->arg, p->res, p->iw, p->w, 0);
+    double need = ceil(step * rate / STIFF_H_RATE);
+    if (!(need > p->substeps)) return p->substeps;  /* also for a NaN rate */
+    if (need > MAX_SUBSTEPS) {
+        plant_log(p, PLANT_WARNING, "logStatusWarning",
+                  "the headings relax at %g 1/s: %g substeps would resolve it, %d are taken", rate, need,
+                  MAX_SUBSTEPS);
+        return MAX_SUBSTEPS;
+    }
+    return (int)need;
 }
 
 static void compute_fields(Plant *p) {
@@ -266,9 +292,11 @@ PlantStatus plant_do_step(Plant *p, double current_time, double step) {
                   current_time, p->time);
         return PLANT_ERROR;
     }
-    double h = step / p->substeps, sqrt_h = sqrt(h), s_ac = p->ac_scale;
+    double s_ac = p->ac_scale;
+    int substeps = stiff_substeps(p, step);
+    double h = step / substeps, sqrt_h = sqrt(h);
     memcpy(x, p->X, sizeof x);
-    for (int k = 0; k < p->substeps; k++) {
+    for (int k = 0; k < substeps; k++) {
         p->arg[0] = x;
         p->arg[1] = p->u;
         p->arg[2] = &s_ac;
