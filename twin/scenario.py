@@ -46,7 +46,8 @@ starts of any two wires at least 10 um apart, and so the targets.
 
 Extensions beyond the design's key list:
 
-- ``[run] substeps`` (integer 1..100000, default 10): RK4 substeps of the plant per ``dt_s``.
+- ``[run] substeps`` (integer 1..100000, default 10): the fewest RK4 substeps of the plant per
+  ``dt_s``; a step takes more where the field makes the headings stiff.
 - ``[run] command_timeout_s`` (> 0, default 0.5): in realtime mode a command older than this gives
   way to the safe state (all electrodes at zero).
 - ``[[wires]] kappa`` (>= 0, default 1.0): the wire's DC alignment factor (PHYSICS.md section 3).
