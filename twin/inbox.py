@@ -67,7 +67,7 @@ class Inbox:
         with self._lock:
             self.dropped[lane] += 1
 
-    def _put(self, name: str, item: Item, drop_oldest: bool) -> bool:
+    def _put(self, name: str, item: Item, drop_oldest: bool, ring: bool = True) -> bool:
         lane = self._lanes[name]
         if len(lane) >= self._max[name]:
             self._drop(name)
@@ -78,7 +78,8 @@ class Inbox:
             except IndexError:
                 pass
         lane.append(item)
-        self._bell.put(None)
+        if ring:
+            self._bell.put(None)
         return True
 
     def put_control(self, item: Item) -> bool:
@@ -91,12 +92,7 @@ class Inbox:
         """Into the other lane without waking the run thread: it takes these when it is awake
         anyway (``take_other``), so that traffic beside the active controller's commands costs
         the loop no wake-ups."""
-        lane = self._lanes["other"]
-        if len(lane) >= self._max["other"]:
-            self._drop("other")
-            return False
-        lane.append(item)
-        return True
+        return self._put("other", item, drop_oldest=False, ring=False)
 
     def take_other(self) -> Item | None:
         try:
@@ -127,12 +123,9 @@ class Inbox:
             for lane in self._order:
                 if lane:
                     return lane.popleft()
-            # a bell whose item was dropped (the active lane's oldest) or taken by take_other
+            # a bell whose item was dropped as the active lane's oldest: wait on
 
     @property
     def total_dropped(self) -> int:
         with self._lock:
             return sum(self.dropped.values())
-
-    def __len__(self) -> int:
-        return sum(len(lane) for lane in self._order)

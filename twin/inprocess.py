@@ -47,7 +47,7 @@ def run_in_process(
     ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
     ctrl.reset(scenario)
     timed_out = False
-    n, m = scenario.n_wires, scenario.n_electrodes
+    m = scenario.n_electrodes
     limit = scenario.run.max_steps if max_steps is None else max_steps
     targets = scenario.targets_m()
     dt, tol = scenario.run.dt_s, scenario.run.tolerance_um

@@ -202,13 +202,17 @@ def init(
         twin_conf["transport"]["link"] = {"tls": _tls_files(directory, TWIN_USER)}
     write("twin.json5", twin_conf)
     twin_subject = {"cert_common_names": [TWIN_USER]} if tls else {"zids": [twin_zid]}
+
+    def tls_of(role: str) -> dict | None:
+        return _tls_files(directory, role) if tls else None
+
     for name in controllers:
         acl = client_acl(k, twin_subject, name=name)
-        write(f"controller-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name), acl))
+        write(f"controller-{name}.json5", _client(name, passwords[name], connect, tls_of(name), acl))
     for role, group in (("operator", operators), ("observer", observers)):
         for name in group:
             acl = client_acl(k, twin_subject, may_select=role == "operator")
-            write(f"{role}-{name}.json5", _client(name, passwords[name], connect, tls and _tls_files(directory, name), acl))
+            write(f"{role}-{name}.json5", _client(name, passwords[name], connect, tls_of(name), acl))
     return written
 
 

@@ -24,7 +24,7 @@ from twin.bus import Keys
 from twin.inbox import Inbox, Item
 from twin.messages import (
     DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
-    decode_select, encode_json, encode_state,
+    decode_select, encode_command, encode_json, encode_state,
 )  # fmt: skip
 from twin.plant import open_plant
 from twin.summary import RunSummary, SolveTimes, all_within, position_errors_um
@@ -200,7 +200,7 @@ class TwinService:
     def _on_diagnostics(self, sample) -> None:
         try:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            # the active controller's diagnostics come once a step: the rate limit is for the rest
+            # diagnostics have a bucket of their own: the active controller sends one a step
             if not self.inbox.other_full(self.inbox.diagnostics_bucket):
                 self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
         except Exception:
@@ -529,9 +529,7 @@ class TwinService:
         self.step += 1
         self._publish_state()
         if self.recorder is not None:  # recorded after the State is out, with the time it was applied
-            u_list = u.tolist() if isinstance(u, np.ndarray) else u
-            self.recorder.write_raw(self.keys.command, encode_json({"controller": controller, "step": self.step - 1,
-                                                                    "u_V": u_list, "ac_scale": ac_scale}),
+            self.recorder.write_raw(self.keys.command, encode_command(controller, self.step - 1, u, ac_scale),
                                     applied_ns)  # fmt: skip
         self._check_collisions()
         self._waited_since = time.monotonic()

@@ -384,7 +384,7 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
 
 def _case_recorder(path: Path, scenario, fmu):
     from twin.bus import Keys
-    from twin.messages import encode_json, encode_state
+    from twin.messages import encode_command, encode_state
     from twin.recording import Recorder
 
     keys = Keys()
@@ -393,8 +393,7 @@ def _case_recorder(path: Path, scenario, fmu):
     def on_step(k, t_s, outputs, u) -> None:
         rec.write_raw(keys.state, encode_state(k, t_s, outputs))
         if u is not None:
-            rec.write_raw(keys.command, encode_json({"controller": scenario.controller["name"], "step": k,
-                                                     "u_V": np.asarray(u).tolist(), "ac_scale": 1.0}))  # fmt: skip
+            rec.write_raw(keys.command, encode_command(scenario.controller["name"], k, u))
 
     return rec, on_step
 
@@ -407,6 +406,11 @@ def read_results(path: Path) -> list[dict]:
         return []
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
+
+
+def _succeeded(row: dict) -> bool:
+    """A row's success, as written to the CSV (or still a bool, fresh from a worker)."""
+    return str(row.get("success")) in ("True", "true", "1")
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -426,7 +430,7 @@ def summarise(rows: list[dict]) -> list[dict]:
         groups.setdefault((r["controller"], r["family"], int(r["wires"])), []).append(r)
     out = []
     for (ctrl, fam, wires), rs in sorted(groups.items()):
-        ok = [r for r in rs if str(r["success"]) in ("True", "true", "1")]
+        ok = [r for r in rs if _succeeded(r)]
         steps = np.array([float(r["steps"]) for r in ok]) if ok else np.array([])
         lo, hi = wilson(len(ok), len(rs))
         out.append({"controller": ctrl, "family": fam, "wires": wires, "cases": len(rs), "successes": len(ok),
@@ -490,10 +494,8 @@ def run_sweep(spec_path: Path | str, out_dir: Path | str, *, scheduler: str | No
         record_dir.mkdir(parents=True, exist_ok=True)
     if todo:
         # The FMU of each device configuration is built once, here, and shipped to the workers.
-        fmus: dict[tuple, Path] = {}
-        for c in todo:
-            st = Scenario.from_dict(c.scenario).structure
-            fmus.setdefault((st.rows, st.cols, st.n_wires), cached_fmu(st))
+        structures = {c.id: Scenario.from_dict(c.scenario).structure for c in todo}
+        fmus = {st: cached_fmu(st) for st in set(structures.values())}
         cluster = None if scheduler else LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                                       processes=True, dashboard_address=None)  # fmt: skip
         try:
@@ -501,8 +503,7 @@ def run_sweep(spec_path: Path | str, out_dir: Path | str, *, scheduler: str | No
                 blobs = {k: client.scatter(p.read_bytes(), broadcast=True) for k, p in fmus.items()}
                 futures = []
                 for c in todo:
-                    st = Scenario.from_dict(c.scenario).structure
-                    k = (st.rows, st.cols, st.n_wires)
+                    k = structures[c.id]
                     futures.append(client.submit(run_case, c, blobs[k], fmus[k].name, limit,
                                                  str(record_dir) if record_dir else None, key=f"case-{c.id}",
                                                  pure=False))  # fmt: skip
@@ -543,18 +544,13 @@ def plot_report(out_dir: Path | str, output: Path | str) -> Path:
     for r in rows:
         by_ctrl.setdefault(r["controller"], {}).setdefault(int(r["wires"]), []).append(r)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ctrl, per in sorted(by_ctrl.items()):
+    for ctrl, per in sorted(by_ctrl.items()):  # families pooled per wire count
         ws = sorted(per)
-        s = summarise([r for w in ws for r in per[w]])
-        agg: dict[int, list] = {}
-        for x in s:  # families pooled per wire count
-            a = agg.setdefault(x["wires"], [0, 0])
-            a[0] += x["successes"]
-            a[1] += x["cases"]
-        rate = np.array([agg[w][0] / agg[w][1] for w in ws])
-        ci = np.array([wilson(*agg[w]) for w in ws])
+        wins = [sum(map(_succeeded, per[w])) for w in ws]
+        rate = np.array([k / len(per[w]) for k, w in zip(wins, ws)])
+        ci = np.array([wilson(k, len(per[w])) for k, w in zip(wins, ws)])
         line = a1.errorbar(ws, 100 * rate, yerr=100 * np.abs(ci.T - rate), marker="o", capsize=3, label=ctrl)
-        steps = [[float(r["steps"]) for r in per[w] if str(r["success"]) in ("True", "true", "1")] for w in ws]
+        steps = [[float(r["steps"]) for r in per[w] if _succeeded(r)] for w in ws]
         med = [np.median(x) if x else np.nan for x in steps]
         lo = [np.percentile(x, 10) if x else np.nan for x in steps]
         hi = [np.percentile(x, 90) if x else np.nan for x in steps]
