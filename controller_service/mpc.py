@@ -48,16 +48,40 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
 - The stiff headings: the DC alignment relaxes a heading at up to kappa (eps/mu) |E|^2, about
   30 1/s at 200 V, so ``substeps`` (0 = automatic) RK4 substeps per step are chosen from
   ``NominalModel.heading_stiffness`` to keep RK4 stable (2 at 200 V, 9 at 500 V).
-- Solver: multiple shooting over SX functions, the field at every wire lifted into variables
-  (it halves the Hessian's cost), solved by fatrop (an interior-point method that exploits the
-  stage structure; the variable and constraint layout below is what it is told) or IPOPT. For
-  six wires fatrop's median solve was 12.5 ms, IPOPT's 19 ms. CasADi's sqpmethod diverged on
-  this problem, and a Gauss-Newton SQP, faster per step, did not converge on the stiff heading
-  dynamics: its poor solutions cost 75 % more steps. ``max_iter`` is an iteration budget: the
-  closed loop hardly changes between 25 and 50 iterations, the p95 solve time halves. The
-  solver is built once in ``reset()``; ``step()`` sets the parameters (observed poses, targets,
-  weights) and a warm start: the previous plan shifted by one step, its fields and states
-  re-simulated from the observed poses so that the guess is feasible.
+- The field over the horizon (``field_model``): B(p) at the wires' positions is what makes the
+  NLP expensive (each column is a disk's closed-form field, and its second derivatives fill the
+  Hessian). A wire moves about 1 um per step and the field varies over tens of micrometres, so
+  ``"frozen"`` (default) holds every wire's B at its observed position over the horizon, passed
+  in as parameters each step (``NominalModel.gains_with_gradients``): the field constraints become
+  linear in the voltages. ``"linear"`` adds the first-order term in the distance moved, and
+  ``"exact"`` evaluates B(p_j) at every predicted position. On 19 bundled and random cases
+  (``bench/mpc_steps.py``) all three reached every target, frozen in 0.993 and linear in 0.989
+  times the steps of exact (worst single cases 1.056 and 1.038); the receding horizon re-reads
+  the positions every step.
+- Solver: multiple shooting, the field at every wire lifted into variables (it halves the
+  Hessian's cost), stated once per wire (``_wire_step``: one wire's RK4 step in its own field,
+  mapped over the wires) so that the functions stay small whatever the wire count. Those
+  functions, their Jacobian and the Lagrangian's Hessian are compiled to C once per structure
+  and cached (``controller_service.compiled``; ``compile = false`` keeps them interpreted).
+  ``solver = "auto"`` takes fatrop (an interior-point method that exploits the stage structure;
+  the variable and constraint layout below is what it is told) up to FATROP_MAX_WIRES wires and
+  IPOPT (sparse, MUMPS) beyond, where fatrop's dense stage blocks of 3n states and m + 2n
+  controls cost more than IPOPT's sparse factorisation. The cost reaches the solver scaled by
+  ``cost_scale`` (1e-3: thousands of um^2 at the start of a move) and the warm start is moved
+  only ``bound_push`` (1e-5) off the voltage bounds: unscaled, with the solvers' default push
+  (1e-2), fatrop took twice the iterations (median 10 for 6 wires, a quarter of the steps at the
+  iteration cap) to re-centre voltages that were at their bounds in the last plan. Median solve
+  for 6 wires on 2 x 3, from 14 ms to 3 ms; for 16 wires on 4 x 4, from 210 ms to 40 ms
+  (``bench/mpc_solve.py`` has every variant side by side). Tried and left: CasADi's sqpmethod
+  with HPIPM or qrqp, three iterations a step (as slow, and its first voltages up to a full
+  bound apart from the interior-point solution), fatrop with its own functions JIT-compiled
+  over the fully expanded problem (22 s to compile for 6 wires, 4 min for 16, and no faster
+  than the per-wire functions compiled), the field left out of the decision variables (twice
+  the Hessian cost for 16 wires). ``max_iter`` is an iteration budget: the closed loop hardly
+  changes between 25 and 50 iterations. The solver is built once in ``reset()``; ``step()`` sets
+  the parameters (observed poses, targets, weights, wire parameters, gains) and a warm start:
+  the previous plan shifted by one step, its fields and states re-simulated from the observed
+  poses so that the guess is feasible.
 - Every solve runs in a forked child process, killed after ``max_solve_time_s``: fatrop can
   loop forever inside one iteration, deaf to ``max_iter`` and to signals (``MPCProblem.solve``).
   IPOPT also stops itself, at half that time (``max_wall_time``). fatrop has no time limit.
@@ -83,7 +107,8 @@ import numpy as np
 
 from controller_service.base import Command, Controller, Diagnostics, Observation
 from controller_service.childproc import become_child
-from controller_service.nominal import NominalModel
+from controller_service.compiled import CompileError, compiled_nlpsol
+from controller_service.nominal import WIRE_PARAMETERS, NominalModel
 from plant_fmu import physics
 
 __all__ = ["MPCController", "MPCProblem", "MPCSettings"]
@@ -91,13 +116,16 @@ __all__ = ["MPCController", "MPCProblem", "MPCSettings"]
 UM = 1e-6
 E_REF = 1e5  # V/m: the unit of the lifted field variables
 RK4_STABLE = 2.5  # |lambda| h below which classic RK4 is stable (the bound is 2.785)
-MU_INIT = 1e-3  # initial barrier parameter: the warm start is close to the solution
+MU_INIT = 1e-3
+FATROP_MAX_WIRES = 12  # beyond, IPOPT's sparse solve is faster (bench/mpc_solve.py)
+  # initial barrier parameter: the warm start is close to the solution
 
 _CHOICES = {
     "heading_model": ("full", "ac"),
     "alignment": ("auto", "hard", "soft"),
     "weighting": ("mobility", "none"),
-    "solver": ("fatrop", "ipopt"),
+    "solver": ("auto", "fatrop", "ipopt"),
+    "field_model": ("frozen", "linear", "exact"),
 }
 
 
@@ -114,10 +142,16 @@ class MPCSettings:
     heading_model: str = "full"  # "full": AC + DC rotation; "ac": AC rotation only (paper)
     alignment: str = "auto"  # "auto" | "hard" | "soft" (hard needs heading_model "ac")
     substeps: int = 0  # RK4 substeps per step of the full model; 0: chosen for stability
-    solver: str = "fatrop"  # "fatrop" | "ipopt"
+    solver: str = "auto"  # "fatrop" | "ipopt" | "auto": fatrop up to FATROP_MAX_WIRES wires, else IPOPT
+    field_model: str = "frozen"  # B(p) over the horizon: "frozen" | "linear" about the observed p, or "exact"
+    lift_field: bool = True  # the field at every wire as decision variables
+    expand: bool = False  # the interpreted solver's functions expanded to scalar expressions
+    compile: bool = True  # the NLP's functions compiled to C (cached per structure)
     max_iter: int = 25  # solver iterations per step: a budget, the last iterate is used
     tol: float = 1e-4  # solver tolerance
     max_solve_time_s: float = 1.0  # wall time of one solve; the solver's process is killed beyond
+    cost_scale: float = 1e-3  # the solver sees the cost times this (thousands of um^2)
+    bound_push: float = 1e-5  # how far the solver moves the warm start off the voltage bounds
 
     @classmethod
     def from_controller(cls, settings: dict) -> "MPCSettings":
@@ -131,7 +165,10 @@ class MPCSettings:
             if key not in known:
                 raise ValueError(f"{where}: unknown MPC setting; known: {', '.join(known)}")
             kind = type(known[key].default)
-            if kind is int:
+            if kind is bool:
+                if not isinstance(value, bool):
+                    raise ValueError(f"{where}: expected true or false, got {value!r}")
+            elif kind is int:
                 lowest = 0 if key == "substeps" else 1
                 if isinstance(value, bool) or not isinstance(value, int):
                     raise ValueError(f"{where}: expected an integer, got {value!r}")
@@ -152,9 +189,38 @@ class MPCSettings:
             raise ValueError("controller.q_position: q_position + q_terminal must be > 0")
         if s.tol <= 0:
             raise ValueError("controller.tol: must be > 0")
+        if s.cost_scale <= 0 or s.bound_push <= 0:
+            raise ValueError("controller.cost_scale and controller.bound_push: must be > 0")
         if s.max_solve_time_s <= 0:
             raise ValueError("controller.max_solve_time_s: must be > 0")
         return s
+
+
+def _wire_step(model: NominalModel, full: bool, substeps: int) -> ca.Function:
+    """One wire's state one step on in a given field, in decision units (um, rad, E_REF).
+
+    Full model: (pose [x, y, theta], field [E_x, E_y], wire parameters) -> pose; the paper's:
+    (position [x, y], heading, field, wire parameters) -> position, by Eq. 9.
+    """
+    wp = ca.SX.sym("wire", len(WIRE_PARAMETERS))
+    wires = tuple(wp[i] for i in range(len(WIRE_PARAMETERS)))
+    e = ca.SX.sym("e", 2)
+    ex, ey = e[0] * E_REF, e[1] * E_REF
+    if full:
+        x = ca.SX.sym("x", 3)
+        scale = ca.DM([UM, UM, 1.0])
+        nxt = model.pose_step(x * scale, ex, ey, substeps, wires=wires) / scale
+        return ca.Function("wire_step", [x, e, wp], [nxt])
+    x, th = ca.SX.sym("x", 2), ca.SX.sym("theta")
+    v = model.pose_rate(ca.vertcat(x * UM, th), ex, ey, wires)[:2]
+    return ca.Function("wire_step", [x, th, e, wp], [x + model.dt * v / UM])
+
+
+def _wire_field(model: NominalModel) -> ca.Function:
+    """B(p) u at one wire, in E_REF: (position [x, y] in um, voltages / u_bound) -> field."""
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", model.n_electrodes)
+    e = ca.mtimes(model.gain(x[0] * UM, x[1] * UM), u * model.u_bound) / E_REF
+    return ca.Function("wire_field", [x, u], [e])
 
 
 class MPCProblem:
@@ -163,8 +229,12 @@ class MPCProblem:
     Decision vector ``w = [U_0, E_0, X_1, U_1, E_1, X_2, ..., U_{N-1}, E_{N-1}, X_N]``: voltages
     divided by u_bound (bounds +-1); the field at every wire, lifted into variables
     ``E_j = [E_x, E_y] / E_REF`` with the constraint E_j = B(p_j) u_j (this halves the cost of
-    the Hessian against substituting it into the dynamics); positions in um and, with the full
-    model, headings in rad. Parameters ``[X_0, theta_0, targets (um), per-wire weights]``.
+    the Hessian against substituting it into the dynamics; ``lift_field = false`` substitutes it);
+    positions in um and, with the full model, headings in rad. Parameters ``[X_0, theta_0,
+    targets (um), per-wire weights, wire parameters (WIRE_PARAMETERS x n, column-major), gains]``:
+    the gains are B at the observed positions (and, for "linear", dB/dx and dB/dy), per decision
+    unit; none for "exact". dt, the voltage bound, the substeps, the settings and (for "exact")
+    the geometry are constants: one compiled library serves every scenario that shares them.
     Constraints stage by stage: the dynamics X_{j+1} - F(X_j, E_j), then the field of stage j,
     then (hard alignment) E_perp of stage j = 0. That is the stage-wise layout fatrop is given:
     stage 0 has no state variables (X_0 is a parameter) and (U_j, E_j) are its controls.
@@ -188,51 +258,70 @@ class MPCProblem:
         if self.full and not self.substeps:
             self.substeps = max(1, math.ceil(model.heading_stiffness() * dt / RK4_STABLE))
         self.nx = nx = 3 * n if self.full else 2 * n
-        self.nu = nu = m + 2 * n
+        self.lift = s.lift_field
+        ne = 2 * n if self.lift else 0
+        self.nu = nu = m + ne
         ub = model.u_bound
-        scale = ca.DM([UM] * (2 * n) + [1.0] * (nx - 2 * n))  # decision units -> SI
-        rate = ca.DM(model.heading_rate)
+        k = nx // n  # state rows per wire: x, y (um) [, theta (rad)]
 
-        X0 = ca.SX.sym("X0", nx)
-        th0 = ca.SX.sym("theta0", n)
-        T = ca.SX.sym("T", 2 * n)
-        Wq = ca.SX.sym("Wq", n)
-        U = [ca.SX.sym(f"U{j}", m) for j in range(N)]
-        E = [ca.SX.sym(f"E{j}", 2 * n) for j in range(N)]
-        X = [ca.SX.sym(f"X{j + 1}", nx) for j in range(N)]
+        X0 = ca.MX.sym("X0", nx)
+        th0 = ca.MX.sym("theta0", n)
+        T = ca.MX.sym("T", 2 * n)
+        Wq = ca.MX.sym("Wq", n)
+        Wp = ca.MX.sym("wires", len(WIRE_PARAMETERS), n)  # nominal parameters, one column per wire
+        # the gains about the observed positions, [ex rows; ey rows] x m, per decision unit
+        self.field_model = s.field_model
+        n_gains = {"exact": 0, "frozen": 1, "linear": 3}[s.field_model]
+        G = [ca.MX.sym(f"G{i}", 2 * n, m) for i in range(n_gains)]
+        U = [ca.MX.sym(f"U{j}", m) for j in range(N)]
+        E = [ca.MX.sym(f"E{j}", ne) for j in range(N)]
+        X = [ca.MX.sym(f"X{j + 1}", nx) for j in range(N)]
+        wire_step = _wire_step(model, self.full, self.substeps).map(n)
+        wire_field = _wire_field(model).map(n) if s.field_model == "exact" else None
+
+        def per_wire(v, rows):  # [a_1..a_n, b_1..b_n, ...] -> rows x n, one column per wire
+            return ca.reshape(v, n, rows).T
+
+        def stacked(M):  # the inverse of per_wire
+            return ca.vec(M.T)
 
         def field(x, u):
             """B(p) u at every wire, in E_REF, for a state x and voltages u in decision units."""
-            ex, ey = model.fields(x[: 2 * n] * UM, u * ub)
-            return ca.vertcat(ex, ey) / E_REF
+            if wire_field is not None:
+                return stacked(wire_field(per_wire(x[: 2 * n], 2), u))
+            e = ca.mtimes(G[0], u)
+            if s.field_model == "linear":  # first order in the distance moved since X_0
+                d = x[: 2 * n] - X0[: 2 * n]
+                dx, dy = ca.vertcat(d[:n], d[:n]), ca.vertcat(d[n:], d[n:])
+                e += dx * ca.mtimes(G[1], u) + dy * ca.mtimes(G[2], u)
+            return e
 
         def stage(x, e, j):
             """Stage j in decision units: the next state and the alignment term (or None)."""
-            xs = x * scale
-            ex, ey = e[:n] * E_REF, e[n:] * E_REF
             if self.full:
-                th = xs[2 * n :]
-                nxt = model.pose_step(xs, ex, ey, self.substeps) / scale
+                th = x[2 * n :]
+                nxt = stacked(wire_step(per_wire(x, k), per_wire(e, 2), Wp))
             else:  # the paper's Eq. 7 headings, Eq. 9 positions
-                th = th0 + rate * (j * dt)
-                v = model.pose_rate(ca.vertcat(xs, th), ex, ey)[: 2 * n]
-                nxt = (xs + dt * v) / scale
+                rate = physics.ac_rotation_rate(Wp[2, :].T, Wp[6, :].T, Wp[7, :].T)
+                th = th0 + rate * (j * model.dt)
+                nxt = stacked(wire_step(per_wire(x, k), th.T, per_wire(e, 2), Wp))
             if self.hard:
                 return nxt, ca.cos(th) * e[n:] - ca.sin(th) * e[:n]  # E_perp = 0
             if s.w_alignment > 0:
                 rates = physics.alignment_rate(
-                    th, ex, ey, model.kappa, model.eps_fluid, model.viscosity
+                    th, e[:n] * E_REF, e[n:] * E_REF, Wp[3, :].T, Wp[4, :].T, Wp[5, :].T
                 )
-                return nxt, rates * dt  # heading change in one step by the DC torque, rad
+                return nxt, rates * model.dt  # heading change in one step by the DC torque, rad
             return nxt, None
 
         wq = ca.vertcat(Wq, Wq)
         cost, g = 0, []
         x_prev = X0
         for j in range(N):
-            nxt, align = stage(x_prev, E[j], j)
+            nxt, align = stage(x_prev, E[j] if self.lift else field(x_prev, U[j]), j)
             g.append(X[j] - nxt)
-            g.append(E[j] - field(x_prev, U[j]))
+            if self.lift:
+                g.append(E[j] - field(x_prev, U[j]))
             if self.hard:
                 g.append(align)
             elif align is not None:
@@ -242,7 +331,8 @@ class MPCProblem:
             cost += s.r_voltage * ub * ub * ca.sumsqr(U[j])
             x_prev = X[j]
         w = ca.vertcat(*[v for j in range(N) for v in (U[j], E[j], X[j])])
-        p = ca.vertcat(X0, th0, T, Wq)
+        Gp = [ca.vec(Gk) for Gk in G]
+        p = ca.vertcat(X0, th0, T, Wq, ca.vec(Wp), *Gp)
         g = ca.vertcat(*g)
         self.nw, self.ng = w.shape[0], g.shape[0]
         self.lbx = np.full(self.nw, -np.inf)
@@ -251,40 +341,54 @@ class MPCProblem:
             o = j * (nu + nx)
             self.lbx[o : o + m] = -1.0
             self.ubx[o : o + m] = 1.0
+        self.wires = model.wire_parameter_matrix().ravel(order="F")
 
         # fields and states of a voltage plan, simulated from X_0: the warm start
-        Useq = ca.SX.sym("Useq", m, N)
+        Useq = ca.MX.sym("Useq", m, N)
         sim_e, sim_x, xk = [], [], X0
         for j in range(N):
             ek = field(xk, Useq[:, j])
             xk = stage(xk, ek, j)[0]
-            sim_e.append(ek)
+            sim_e.append(ek if self.lift else ca.MX(0, 1))
             sim_x.append(xk)
         self.simulate = ca.Function(
-            "simulate", [Useq, X0, th0], [ca.horzcat(*sim_e), ca.horzcat(*sim_x)]
-        )
+            "simulate", [Useq, X0, th0, ca.vec(Wp), ca.vertcat(*Gp)],
+            [ca.horzcat(*sim_e), ca.horzcat(*sim_x)],
+        ).expand()
 
-        nlp = {"x": w, "p": p, "f": cost, "g": g}
-        if s.solver == "fatrop":
+        nlp = {"x": w, "p": p, "f": s.cost_scale * cost, "g": g}
+        self.solver_name = s.solver if s.solver != "auto" else ("fatrop" if n <= FATROP_MAX_WIRES else "ipopt")
+        if self.solver_name == "fatrop":
             opts = {
                 "print_time": False,
-                "expand": True,
+                "expand": s.expand,
                 "structure_detection": "manual",
                 "N": N,
                 "nx": [0] + [nx] * N,
                 "nu": [nu] * N + [0],
-                "ng": [2 * n + (n if self.hard else 0)] * N + [0],
+                "ng": [ne + (n if self.hard else 0)] * N + [0],
                 "fatrop": {"print_level": 0, "max_iter": s.max_iter, "tol": s.tol,
-                           "mu_init": MU_INIT},
+                           "mu_init": MU_INIT, "bound_push": s.bound_push},
             }
         else:
             opts = {
                 "print_time": False,
                 "ipopt": {"print_level": 0, "sb": "yes", "max_iter": s.max_iter, "tol": s.tol,
                           "acceptable_tol": 10 * s.tol, "warm_start_init_point": "yes",
-                          "mu_init": MU_INIT, "max_wall_time": 0.5 * s.max_solve_time_s},
+                          "mu_init": MU_INIT, "warm_start_bound_push": s.bound_push,
+                          "warm_start_mult_bound_push": s.bound_push, "bound_push": s.bound_push,
+                          "max_wall_time": 0.5 * s.max_solve_time_s},
             }
-        self.solver = ca.nlpsol("mpc", s.solver, nlp, opts)
+        self.solver = ca.nlpsol("mpc", self.solver_name, nlp, opts)
+        self.compiled: str = "no (compile = false)"
+        if s.compile:
+            name = f"mpc_{self.solver_name}_{n}w_{model.rows}x{model.cols}"
+            try:
+                opts.pop("expand", None)
+                self.solver = compiled_nlpsol(name, self.solver_name, self.solver, opts)
+                self.compiled = "yes"
+            except CompileError as exc:  # the interpreted solver gives the same answers, slower
+                self.compiled = f"no: {exc}"
         self._child: _SolverChild | None = None
 
     # ---- vectors -------------------------------------------------------------------------------
@@ -294,9 +398,22 @@ class MPCProblem:
         blk = np.asarray(w, dtype=float).reshape(self.N, self.nu + self.nx)
         return blk[:, : self.m], blk[:, self.m : self.nu], blk[:, self.nu :]
 
-    def initial_guess(self, U, x0, theta0) -> np.ndarray:
+    def gain_parameters(self, positions) -> np.ndarray:
+        """The field model's parameters at the observed positions (n, 2) in m: [] when exact."""
+        if self.field_model == "exact":
+            return np.zeros(0)
+        n, m, ub = self.n, self.m, self.model.u_bound
+        blocks = self.model.gains_with_gradients(positions)[: 1 if self.field_model == "frozen" else 3]
+        out = []
+        for k, b in enumerate(blocks):  # (n, 2, m) -> [ex rows; ey rows], column-major
+            g = np.vstack([b[:, 0, :], b[:, 1, :]]) * (ub / E_REF) * (UM if k else 1.0)
+            out.append(g.ravel(order="F"))
+        return np.concatenate(out)
+
+    def initial_guess(self, U, x0, theta0, gains) -> np.ndarray:
         """Decision vector of the plan U (N, m), its fields and states simulated from x0."""
-        E, X = (np.asarray(v).T for v in self.simulate(np.asarray(U).T, x0, theta0))
+        E, X = (np.asarray(v).T for v in self.simulate(np.asarray(U).T, x0, theta0, self.wires, gains))
+        E = E.reshape(self.N, self.nu - self.m)
         return np.hstack([U, E, X]).ravel()
 
     # ---- solving -------------------------------------------------------------------------------
@@ -304,15 +421,15 @@ class MPCProblem:
     def solve(self, w0, p, lam=None) -> dict:
         """One NLP solve from w0; the result as numpy values and the solver's verdict."""
         kw = dict(x0=w0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
-        if lam is not None and self.s.solver == "ipopt":
+        if lam is not None and self.solver_name == "ipopt":
             kw.update(lam_x0=lam[0], lam_g0=lam[1])
         res, st = self._run(kw)
-        status = st.get("unified_return_status" if self.s.solver == "fatrop" else "return_status")
+        status = st.get("unified_return_status" if self.solver_name == "fatrop" else "return_status")
         return {
             "w": np.asarray(res["x"], dtype=float).ravel(),
             "lam": (np.asarray(res["lam_x"], dtype=float).ravel(),
                     np.asarray(res["lam_g"], dtype=float).ravel()),
-            "cost": float(res["f"]),
+            "cost": float(res["f"]) / self.s.cost_scale,
             "success": bool(st.get("success", False)),
             "status": str(status if status is not None else "unknown"),
             "iterations": int(st.get("iter_count", -1)),
@@ -333,7 +450,7 @@ class MPCProblem:
             return _solve_once(self.solver, kw)
         if self._child is None or not self._child.alive:
             self._child = _SolverChild(self.solver)
-        return self._child.solve(kw, self.s.max_solve_time_s, self.s.solver)
+        return self._child.solve(kw, self.s.max_solve_time_s, self.solver_name)
 
 
 _STATS = ("success", "unified_return_status", "return_status", "iter_count")
@@ -444,17 +561,21 @@ class MPCController(Controller):
             plan = np.zeros((pr.N, pr.m))
         else:  # the last plan, one step on
             plan = np.vstack([self._plan[1:], self._plan[-1:]])
-        extra: dict = {"solver": self.settings.solver}
+        extra: dict = {"solver": pr.solver_name, "compiled": pr.compiled == "yes"}
         u_scaled, cost = None, None
         try:
             theta = np.asarray(observation.theta_rad, dtype=float).reshape(pr.n)
             x0 = np.concatenate([observation.x_m, observation.y_m]).astype(float) / UM
             if pr.full:
                 x0 = np.concatenate([x0, theta])
-            p = np.concatenate([x0, theta, self._targets, self._weights])
+            pos = np.column_stack([observation.x_m, observation.y_m]).astype(float)
+            if not np.all(np.isfinite(x0)):
+                raise ValueError("the observation is not finite")
+            gains = pr.gain_parameters(pos)
+            p = np.concatenate([x0, theta, self._targets, self._weights, pr.wires, gains])
             if not np.all(np.isfinite(p)):
                 raise ValueError("the observation is not finite")
-            w0 = pr.initial_guess(plan, x0, theta)
+            w0 = pr.initial_guess(plan, x0, theta, gains)
             if not np.all(np.isfinite(w0)):  # NaN in fatrop's KKT system stalls it for good
                 raise ValueError("the initial guess is not finite")
             r = pr.solve(w0, p, self._lam)

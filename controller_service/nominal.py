@@ -19,6 +19,7 @@ Public API (SI throughout: m, rad, s, V)::
 
     model.gain(x, y)                     # 2 x m field per volt at one point (CasADi expression)
     model.gains(positions)               # (n, 2, m) numpy: B_i(p_i) of every wire
+    model.gains_with_gradients(positions)  # B_i, dB_i/dx, dB_i/dy: three (n, 2, m) numpy arrays
     model.predicted_headings(theta0, k)  # (k + 1, n) numpy: theta0 + heading_rate * j * dt
     model.fields(P, U)                   # (E_x, E_y) at every wire (CasADi n-vectors)
     model.velocities(P, theta, U)        # (v_x, v_y) of every wire (CasADi n-vectors)
@@ -57,7 +58,9 @@ import numpy as np
 from plant_fmu import physics
 from plant_fmu.model import rk4_step
 
-__all__ = ["NominalModel"]
+__all__ = ["NominalModel", "WIRE_PARAMETERS"]
+
+WIRE_PARAMETERS = ("zeta_par", "zeta_perp", "epsilon", "kappa", "eps_fluid", "viscosity", "omega_ac", "ac_scale")
 
 
 class NominalModel:
@@ -90,7 +93,13 @@ class NominalModel:
         )
         n, m = self.n_wires, self.n_electrodes
         x, y = ca.SX.sym("x"), ca.SX.sym("y")
-        self.gain_fn = ca.Function("B", [x, y], [self.gain(x, y)], ["x", "y"], ["B"])
+        B = self.gain(x, y)
+        self.gain_fn = ca.Function("B", [x, y], [B], ["x", "y"], ["B"])
+        m_ = self.n_electrodes
+        self._gain_grad_fn = ca.Function(
+            "dB", [x, y],
+            [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m_), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m_)],
+        ).map(self.n_wires)
         P, th, U = ca.SX.sym("P", 2 * n), ca.SX.sym("theta", n), ca.SX.sym("U", m)
         vx, vy = self.velocities(P, th, U)
         self.step_fn = ca.Function(
@@ -107,6 +116,15 @@ class NominalModel:
         """B_i(p_i) of every wire as a numpy array (n, 2, m); positions (n, 2) in m."""
         pos = np.asarray(positions, dtype=float).reshape(-1, 2)
         return np.stack([np.asarray(self.gain_fn(px, py)) for px, py in pos])
+
+    def gains_with_gradients(self, positions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """B_i(p_i), dB_i/dx and dB_i/dy (per m) of every wire: three numpy arrays (n, 2, m)."""
+        pos = np.asarray(positions, dtype=float).reshape(self.n_wires, 2)
+        n, m = self.n_wires, self.n_electrodes
+        return tuple(
+            np.asarray(v).reshape(2, n, m).transpose(1, 0, 2)
+            for v in self._gain_grad_fn(pos[:, 0], pos[:, 1])
+        )
 
     def fields(self, P, U):
         """(E_x, E_y) at every wire for stacked positions P and voltages U (CasADi n-vectors)."""
@@ -145,32 +163,39 @@ class NominalModel:
         n = self.n_wires
         return np.column_stack([out[:n], out[n:]])
 
-    def pose_rate(self, X, ex, ey):
+    def pose_rate(self, X, ex, ey, wires=None):
         """dX/dt of the poses X = [P, theta] in the field (E_x, E_y) at every wire.
 
         Velocity (physics.velocity) and rotation, AC plus DC alignment (physics.rotation_rate).
+        ``wires`` replaces the nominal parameters: (zeta_par, zeta_perp, epsilon, kappa,
+        eps_fluid, viscosity, omega_ac, ac_scale), e.g. symbols of one wire (``WIRE_PARAMETERS``).
         """
-        th = X[2 * self.n_wires :]
-        vx, vy = physics.velocity(
-            th, ex, ey, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity
-        )
-        om = physics.rotation_rate(
-            th, ex, ey, self.epsilon, self.kappa, self.omega_ac, self.ac_scale,
-            self.eps_fluid, self.viscosity,
-        )
+        zp, zq, ep, ka, ef, mu, om_ac, s_ac = self.wire_parameters() if wires is None else wires
+        th = X[2 * (X.shape[0] // 3) :]
+        vx, vy = physics.velocity(th, ex, ey, zp, zq, ef, mu)
+        om = physics.rotation_rate(th, ex, ey, ep, ka, om_ac, s_ac, ef, mu)
         return ca.vertcat(vx, vy, om)
 
-    def pose_step(self, X, ex, ey, substeps: int = 2, dt: float | None = None):
+    def wire_parameters(self) -> tuple:
+        """The nominal parameters in the order of ``WIRE_PARAMETERS`` (per-wire arrays, then scalars)."""
+        return (self.zeta_par, self.zeta_perp, self.epsilon, self.kappa,
+                self.eps_fluid, self.viscosity, self.omega_ac, self.ac_scale)
+
+    def wire_parameter_matrix(self) -> np.ndarray:
+        """``wire_parameters`` as a (len(WIRE_PARAMETERS), n) array, one column per wire."""
+        return np.vstack([np.broadcast_to(v, (self.n_wires,)) for v in self.wire_parameters()])
+
+    def pose_step(self, X, ex, ey, substeps: int = 2, dt: float | None = None, wires=None):
         """The poses X = [P, theta] after dt (default: the scenario's step) in a given field.
 
         The field (E_x, E_y) at each wire is held over the step, and the poses are integrated
-        with classic RK4, ``substeps`` per dt: the DC alignment relaxes a heading at up to
+        with classic RK4, ``substeps`` per dt (``wires`` as in ``pose_rate``): the DC alignment relaxes a heading at up to
         kappa (eps/mu) |E|^2 (``heading_stiffness``), a few tens per second at 200 V, so the
         headings are stiff while the positions are not.
         """
         h = (self.dt if dt is None else dt) / substeps
         for _ in range(substeps):
-            X = rk4_step(lambda x: self.pose_rate(x, ex, ey), X, h)
+            X = rk4_step(lambda x: self.pose_rate(x, ex, ey, wires), X, h)
         return X
 
     def full_step(self, X, U, substeps: int = 2, dt: float | None = None):

@@ -120,11 +120,11 @@ class PlantModel:
             return P[off : off + self.structure.n_wires]
         return P[off]
 
-    @cached_property
-    def wire(self) -> ca.Function:
+    def _wire(self, with_stiffness: bool) -> ca.Function:
         """One wire: (x, y, theta), its (zeta_par, zeta_perp, epsilon, kappa), the voltages and the
-        fluid and geometry -> (vx, vy, omega, Ex, Ey). Mapped over the wires, it makes the plant's
-        C a loop over wires rather than one unrolled expression per wire."""
+        fluid and geometry -> (vx, vy, omega, Ex, Ey[, stiffness]). Mapped over the wires, it makes
+        the plant's C a loop over wires rather than one unrolled expression per wire; common
+        subexpressions (the geometry's squares, shared by every electrode) are computed once."""
         s = self.structure
         xyt, wp = ca.SX.sym("xyt", 3), ca.SX.sym("wp", 4)
         U, g = ca.SX.sym("U", s.n_electrodes), ca.SX.sym("g", len(_WIRE_GLOBALS))
@@ -136,23 +136,34 @@ class PlantModel:
         mu = glob["viscosity"]
         vx, vy = physics.velocity(xyt[2], e[0], e[1], wp[0], wp[1], eps_f, mu)
         om = physics.rotation_rate(xyt[2], e[0], e[1], wp[2], wp[3], glob["omega_ac"], glob["s_ac"], eps_f, mu)
-        # how fast the heading relaxes (1/s): what an explicit step must resolve
-        stiffness = ca.fabs(ca.jacobian(om, xyt[2]))
-        return ca.Function("plant_wire", [xyt, wp, U, g], [ca.vertcat(vx, vy, om, e[0], e[1], stiffness)],
-                           ["xyt", "wp", "U", "g"], ["out"])  # fmt: skip
+        out = [vx, vy, om, e[0], e[1]]
+        if with_stiffness:  # how fast the heading relaxes (1/s): what an explicit step must resolve
+            out.append(ca.fabs(ca.jacobian(om, xyt[2])))
+        name = "plant_wire_stiffness" if with_stiffness else "plant_wire"
+        return ca.Function(name, [xyt, wp, U, g], [ca.vertcat(*out)], ["xyt", "wp", "U", "g"], ["out"],
+                           {"cse": True})  # fmt: skip
 
     @cached_property
-    def _wires(self) -> ca.Function:
-        # serial map: a loop in C; U and the globals are shared by every wire
-        return self.wire.map("plant_wires", "serial", self.structure.n_wires, [2, 3], [])
+    def wire(self) -> ca.Function:
+        """One wire's (vx, vy, omega, Ex, Ey, stiffness); see ``_wire``."""
+        return self._wire(True)
 
-    def _wire_outputs(self, X, U, s_ac, P):
-        """(6, n): vx, vy, omega, Ex, Ey and the heading's stiffness of every wire."""
+    def _wires(self, with_stiffness: bool = False) -> ca.Function:
+        # serial map: a loop in C; U and the globals are shared by every wire
+        f = self.wire if with_stiffness else self._wire_motion
+        return f.map(f.name() + "s", "serial", self.structure.n_wires, [2, 3], [])
+
+    @cached_property
+    def _wire_motion(self) -> ca.Function:
+        return self._wire(False)
+
+    def _wire_outputs(self, X, U, s_ac, P, with_stiffness: bool = False):
+        """(5 or 6, n): vx, vy, omega, Ex, Ey [and the heading's stiffness] of every wire."""
         n = self.structure.n_wires
         xyt = ca.reshape(X, n, 3).T
         wp = ca.vertcat(*[ca.reshape(self._param(k, P), 1, n) for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")])
         g = ca.vertcat(*[s_ac if k == "s_ac" else self._param(k, P) for k in _WIRE_GLOBALS])
-        return self._wires(xyt, wp, U, g)
+        return self._wires(with_stiffness)(xyt, wp, U, g)
 
     def _rhs_expr(self, X, U, s_ac, P):
         out = self._wire_outputs(X, U, s_ac, P)
@@ -181,7 +192,7 @@ class PlantModel:
     def stiffness(self) -> ca.Function:
         """The largest heading relaxation rate |d omega_i / d theta_i| over the wires, 1/s."""
         X, U, s_ac, P, _ = self._mx
-        out = self._wire_outputs(X, U, s_ac, P)
+        out = self._wire_outputs(X, U, s_ac, P, with_stiffness=True)
         return ca.Function("plant_stiffness", [X, U, s_ac, P], [ca.mmax(out[5, :])], ["X", "U", "s_ac", "P"],
                            ["rate"])  # fmt: skip
 
