@@ -3,7 +3,7 @@
 A controller never sees the plant's truth: it predicts with what the scenario's ``[nominal]`` table
 says (falling back to the wires' own values where the table is silent). This module assembles that
 prediction model once, from the physics functions, so every model-based controller uses the same
-equations (PHYSICS.md sections 1-3 and 5) and none re-writes them.
+equations (docs/physics.md sections 1-3 and 5) and none re-writes them.
 
 Public API (SI throughout: m, rad, s, V)::
 

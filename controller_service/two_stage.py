@@ -1,4 +1,4 @@
-"""Two-stage open-loop ensemble control (paper Section III-B, Eqs. 6-9; PHYSICS.md section 5).
+"""Two-stage open-loop ensemble control (paper Section III-B, Eqs. 6-9; docs/physics.md section 5).
 
 Stage 1 (planning, once per run). With the field held along every wire and the headings turning
 by the AC rotation alone, th_i(j) = th_i(0) + eps_i omega_ac (j + phase) dt, the wires move by

@@ -2,7 +2,7 @@
 
 Everything the plant FMU computes and everything the controllers predict comes from the functions
 in this module: the FMU's C code is generated from them (see ``plant_fmu.model``) and the
-controllers call them with their nominal parameters. Equations and their sources: PHYSICS.md.
+controllers call them with their nominal parameters. Equations and their sources: docs/physics.md.
 
 All quantities are SI. Functions accept CasADi SX/MX/DM or plain floats.
 """
@@ -38,7 +38,7 @@ def disk_terms(r2, z, a):
 def disk_potential(dx, dy, z, a):
     """Potential of one disk electrode of radius a at unit voltage, at offset (dx, dy) and height z.
 
-    phi = (2 / pi) asin(2 a / S) (PHYSICS.md section 1).
+    phi = (2 / pi) asin(2 a / S) (docs/physics.md section 1).
     """
     _, s2 = disk_terms(dx * dx + dy * dy, z, a)
     return (2.0 / math.pi) * ca.asin(2.0 * a / ca.sqrt(s2))
@@ -108,7 +108,7 @@ def alignment_rate(theta, ex, ey, kappa, eps_fluid, mu):
 
 
 def rotation_rate(theta, ex, ey, epsilon, kappa, omega_ac, ac_scale, eps_fluid, mu):
-    """d theta / dt = AC rotation + DC alignment (PHYSICS.md section 3)."""
+    """d theta / dt = AC rotation + DC alignment (docs/physics.md section 3)."""
     return ac_rotation_rate(epsilon, omega_ac, ac_scale) + alignment_rate(
         theta, ex, ey, kappa, eps_fluid, mu
     )
@@ -117,7 +117,7 @@ def rotation_rate(theta, ex, ey, epsilon, kappa, omega_ac, ac_scale, eps_fluid, 
 def brownian_coefficients(length, diameter, mu, temperature):
     """Translational and rotational diffusion (D_t in m^2/s, D_r in rad^2/s) of a slender rod.
 
-    Tirado and Garcia de la Torre, aspect ratio p = length / diameter (PHYSICS.md section 4).
+    Tirado and Garcia de la Torre, aspect ratio p = length / diameter (docs/physics.md section 4).
     """
     p = length / diameter
     lnp = ca.log(p)

@@ -84,7 +84,7 @@ UNITS = {  # SI base-unit exponents
 
 
 def default_start_values(s: Structure) -> dict[str, np.ndarray | float | bool | int]:
-    """Start values: PHYSICS.md defaults, wires 20 um apart near the middle of the array."""
+    """Start values: docs/physics.md defaults (section 6), wires 20 um apart near the middle of the array."""
     n = s.n_wires
     pitch = 300e-6
     offsets = (np.arange(n) - (n - 1) / 2.0) * 20e-6

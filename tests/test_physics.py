@@ -1,4 +1,4 @@
-"""Tests of the device physics written as CasADi expressions (PHYSICS.md sections 1-4).
+"""Tests of the device physics written as CasADi expressions (docs/physics.md sections 1-4).
 
 Derivatives are taken by CasADi's automatic differentiation on SX symbols; finite differences are
 used only as an independent cross-check. Every tolerance is set from the numerics of the check it
@@ -22,7 +22,7 @@ PITCH = 300e-6  # centre-to-centre pitch, m
 HEIGHT = 100e-6  # suspension height, m
 EPS_MACH = np.finfo(float).eps
 
-# Default oil (PHYSICS.md section 6).
+# Default oil (docs/physics.md section 6).
 MU_OIL = 0.217
 EPS_R_OIL = 2.17
 T_ROOM = 298.0
@@ -362,7 +362,7 @@ def test_superposition_and_linearity():
 # Rotation
 # --------------------------------------------------------------------------------------------
 
-E_MAG = 2e5  # V/m, the typical field of PHYSICS.md section 3
+E_MAG = 2e5  # V/m, the typical field of docs/physics.md section 3
 KAPPA = 1.0
 RATE_SCALE = KAPPA * EPS_OIL / (2 * MU_OIL) * E_MAG**2  # kappa (eps/2mu)|E|^2
 
@@ -377,7 +377,7 @@ def _align(theta, psi, mag=E_MAG):
 
 
 def test_typical_alignment_rate_magnitude():
-    # PHYSICS.md section 3: "about 1.8 rad/s" at 2e5 V/m in the default oil (two significant figures).
+    # docs/physics.md section 3: "about 1.8 rad/s" at 2e5 V/m in the default oil (two significant figures).
     assert RATE_SCALE == pytest.approx(1.8, rel=0.03), RATE_SCALE
 
 
@@ -457,7 +457,7 @@ def test_velocity_along_and_across_wire(theta):
         e_perp = sign * E_MAG * np.array([-s, c])
         v = np.array([float(v) for v in physics.velocity(theta, *e_perp, zp, zq, EPS_OIL, MU_OIL)])
         np.testing.assert_allclose(v, k * zq * e_perp, rtol=0, atol=1e-12 * k * zp * E_MAG)
-    # Typical speed: 2e5 V/m, zeta 0.1-0.3 V gives 1-10 um/s (PHYSICS.md sections 1 and 6).
+    # Typical speed: 2e5 V/m, zeta 0.1-0.3 V gives 1-10 um/s (docs/physics.md sections 1 and 6).
     assert 1e-6 <= k * 0.1 * E_MAG and k * 0.3 * E_MAG <= 10e-6
     # Headless body: theta + pi moves identically.
     e = (1.3e5, -0.4e5)
@@ -476,7 +476,7 @@ def test_brownian_scales_default_oil():
     st_um = math.sqrt(2 * d_t) * 1e6
     sr_deg = math.degrees(math.sqrt(2 * d_r))
     msg = f"sqrt(2 D_t) = {st_um:.4f} um/sqrt(s), sqrt(2 D_r) = {sr_deg:.4f} deg/sqrt(s)"
-    # PHYSICS.md quotes one significant figure (0.04 um, 0.6 deg): 30 % around those figures.
+    # docs/physics.md quotes one significant figure (0.04 um, 0.6 deg): 30 % around those figures.
     assert abs(st_um / 0.04 - 1) < 0.3, msg
     assert abs(sr_deg / 0.6 - 1) < 0.3, msg
     # The plant's noise scales are the same numbers.
@@ -488,7 +488,7 @@ def test_brownian_scales_default_oil():
 
 @pytest.mark.parametrize("length, diameter", [(10e-6, 200e-9), (5e-6, 100e-9), (20e-6, 1e-6)])
 def test_brownian_matches_documented_correlation(length, diameter):
-    """Tirado-Garcia de la Torre as written in PHYSICS.md section 4, evaluated independently.
+    """Tirado-Garcia de la Torre as written in docs/physics.md section 4, evaluated independently.
 
     The 30 % check above cannot see a wrong end correction (0.312 -> 1.312 moves sqrt(2 D_t) by
     only 11 %); this one can.
@@ -520,7 +520,7 @@ def test_brownian_inverse_in_viscosity():
 
 
 # --------------------------------------------------------------------------------------------
-# Typical field magnitude with bounded voltages (PHYSICS.md section 1)
+# Typical field magnitude with bounded voltages (docs/physics.md section 1)
 # --------------------------------------------------------------------------------------------
 
 U_BOUND = 200.0

@@ -12,7 +12,7 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     height_um                            # suspension height of the wires, > 0
     u_bound_V                            # electrode voltage bound, > 0
 
-    [fluid]                              # optional, default mineral oil (PHYSICS.md section 6)
+    [fluid]                              # optional, default mineral oil (docs/physics.md section 6)
     viscosity_Pa_s = 0.217, relative_permittivity = 2.17, temperature_K = 298.0
 
     [ac]                                 # optional
@@ -50,7 +50,7 @@ Extensions beyond the design's key list:
   ``dt_s``; a step takes more where the field makes the headings stiff.
 - ``[run] command_timeout_s`` (> 0, default 0.5): in realtime mode a command older than this gives
   way to the safe state (all electrodes at zero).
-- ``[[wires]] kappa`` (>= 0, default 1.0): the wire's DC alignment factor (PHYSICS.md section 3).
+- ``[[wires]] kappa`` (>= 0, default 1.0): the wire's DC alignment factor (docs/physics.md section 3).
 
 Loading validates every value and fails with ``ScenarioError`` naming the file, the dotted key
 (``device.rows``, ``wires[2].epsilon`` with wires counted from 0, ``nominal.epsilon[1]``) and the
