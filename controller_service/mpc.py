@@ -70,9 +70,9 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
   ``cost_scale`` (1e-3: thousands of um^2 at the start of a move) and the warm start is moved
   only ``bound_push`` (1e-5) off the voltage bounds: unscaled, with the solvers' default push
   (1e-2), fatrop took twice the iterations (median 10 for 6 wires, a quarter of the steps at the
-  iteration cap) to re-centre voltages that were at their bounds in the last plan. Median solve
-  for 6 wires on 2 x 3, from 14 ms to 3 ms; for 16 wires on 4 x 4, from 210 ms to 40 ms
-  (``bench/mpc_solve.py`` has every variant side by side). Tried and left: CasADi's sqpmethod
+  iteration cap) to re-centre voltages that were at their bounds in the last plan. Median / p95
+  solve for 6 wires on 2 x 3, from 12.1 / 28.6 ms to 3.7 / 10.0 ms; for 16 wires on 4 x 4, from
+  160 / 233 ms to 33 / 63 ms (``bench/mpc_solve.py`` has every variant side by side). Tried and left: CasADi's sqpmethod
   with HPIPM or qrqp, three iterations a step (as slow, and its first voltages up to a full
   bound apart from the interior-point solution), fatrop with its own functions JIT-compiled
   over the fully expanded problem (22 s to compile for 6 wires, 4 min for 16, and no faster
