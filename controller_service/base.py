@@ -58,6 +58,11 @@ class Controller(ABC):
     # be ended; only one whose step cannot block (no solver, no I/O) may run inline.
     isolate: ClassVar[bool] = True
 
+    @classmethod
+    def check_settings(cls, scenario) -> None:
+        """Raise ValueError naming the ``controller.<key>`` at fault if the scenario's [controller]
+        table is not valid for this controller; checked before a run starts (default: any)."""
+
     @abstractmethod
     def reset(self, scenario) -> None:
         """Prepare for a run of scenario; may be called again to start over or after a swap."""

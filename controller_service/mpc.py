@@ -538,10 +538,17 @@ class MPCController(Controller):
 
     name = "mpc"
 
-    def reset(self, scenario) -> None:
+    @classmethod
+    def check_settings(cls, scenario) -> None:
+        MPCSettings.from_controller(cls._own_settings(scenario))
+
+    @classmethod
+    def _own_settings(cls, scenario) -> dict:
         # A scenario written for another controller (this one swapped in) gives the defaults.
-        own = scenario.controller if scenario.controller.get("name") == self.name else {}
-        self.settings = MPCSettings.from_controller(own)
+        return scenario.controller if scenario.controller.get("name") == cls.name else {}
+
+    def reset(self, scenario) -> None:
+        self.settings = MPCSettings.from_controller(self._own_settings(scenario))
         self.model = NominalModel(scenario)
         self.problem = MPCProblem(self.model, self.settings)
         t = scenario.targets_m() / UM

@@ -95,6 +95,7 @@ import casadi as ca
 import numpy as np
 
 from controller_service.base import Command, Controller, Diagnostics, Observation
+from controller_service.quiet import native_stdout_silenced
 from plant_fmu import physics
 
 __all__ = [
@@ -109,7 +110,7 @@ SATURATION_MARGIN = 1e-9  # relative: a voltage this close to the bound counts a
 POSITION_MODES = ("predicted", "observed")
 
 # QP solvers by (wires, electrodes, plugin). The numbers are passed per call, so one solver serves
-# every run of the same structure (and qpOASES prints its banner once per process, not per run).
+# every run of the same structure.
 _QP_CACHE: dict[tuple[int, int, str], ca.Function] = {}
 
 
@@ -121,12 +122,13 @@ def _qp_solver(n: int, m: int, plugin: str) -> ca.Function:
             opts.update(printLevel="none", sparse=False)
         elif plugin == "osqp":
             opts["osqp"] = {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12, "polish": True}
-        _QP_CACHE[key] = ca.conic(
-            "two_stage_qp",
-            plugin,
-            {"h": ca.Sparsity.dense(m, m), "a": ca.Sparsity.dense(n, m)},
-            opts,
-        )
+        with native_stdout_silenced():  # qpOASES prints its banner whatever printLevel says
+            _QP_CACHE[key] = ca.conic(
+                "two_stage_qp",
+                plugin,
+                {"h": ca.Sparsity.dense(m, m), "a": ca.Sparsity.dense(n, m)},
+                opts,
+            )
     return _QP_CACHE[key]
 
 
@@ -358,6 +360,10 @@ class TwoStageController(Controller):
     """Stage 1 plans the field magnitudes, stage 2 turns them into voltages step by step."""
 
     name = "two-stage"
+
+    @classmethod
+    def check_settings(cls, scenario) -> None:
+        Settings.from_scenario(scenario)
 
     def reset(self, scenario) -> None:
         self.settings = Settings.from_scenario(scenario)

@@ -123,3 +123,31 @@ def test_build_fmu_writes_valid_fmi3_and_fmi2(tmp_path):
 
         md = read_model_description(str(out))
         assert md.fmiVersion == f"{fmi}.0" and md.coSimulation.modelIdentifier == "NanowirePlant_r2c3w1"
+
+
+@pytest.mark.parametrize("controller, key", [("two-stage", "estimator"), ("mpc", "horizn")])
+def test_a_bad_controller_setting_is_exit_2_naming_the_file_and_key(tmp_path, controller, key):
+    from twin.scenario import load_scenario
+
+    scenario = load_scenario("paper-two-stage-3-k800" if controller == "two-stage" else "paper-mpc-4")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(scenario.with_changes(controller={"name": controller, key: "x"}).to_toml())
+    for mode in (["--in-process"], ["--no-record"]):
+        res = _twin("run", str(bad), *mode)
+        assert res.returncode == 2, (mode, res.returncode, res.stderr[-2000:])
+        assert f"{bad}: controller.{key}" in res.stderr and "Traceback" not in res.stderr, res.stderr[-2000:]
+
+
+def test_json_output_is_nothing_but_json(tmp_path):
+    """qpOASES prints a licence banner from C when a solver is built: it must not reach stdout."""
+    res = _twin("run", "paper-two-stage-3-k800", "--in-process", "--json", "--max-steps", "5")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads(res.stdout)["controller"] == "two-stage", res.stdout[:500]
+    rec = tmp_path / "run.mcap"
+    res = _twin("run", "paper-two-stage-3-k800", "--json", "--max-steps", "5", "--record", str(rec))
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads(res.stdout)["steps"] == 5, res.stdout[:500]
+    for args in (("info", str(rec), "--json"), ("replay", str(rec), "--resimulate", "--json")):
+        res = _twin(*args)
+        assert res.returncode == 0, (args, res.stderr[-2000:])
+        json.loads(res.stdout)

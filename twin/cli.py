@@ -63,13 +63,20 @@ def _check_names(names: list[str]) -> None:
             raise UsageError(reason)
 
 
-def _check_controllers(names: list[str]) -> None:
-    from controller_service.registry import available
+def _check_controllers(names: list[str], scenario=None) -> None:
+    """Known controllers, and the scenario's [controller] settings valid for the one it names."""
+    from controller_service.registry import available, controller_class
 
     _check_names(names)
     for name in names:
         if name not in available():
             raise UsageError(f"unknown controller {name!r}; available: {', '.join(available())}")
+    own = scenario.controller.get("name") if scenario is not None else None
+    if own in names:
+        try:
+            controller_class(own).check_settings(scenario)
+        except ValueError as exc:
+            raise UsageError(f"{scenario.source}: {exc}") from None
 
 
 def cmd_run(args) -> int:
@@ -78,7 +85,7 @@ def cmd_run(args) -> int:
 
     scenario = _scenario(args.scenario)
     names = args.controller or [scenario.controller["name"]]
-    _check_controllers(names)
+    _check_controllers(names, scenario)
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be >= 0")
     progress = not args.json and sys.stderr.isatty()
