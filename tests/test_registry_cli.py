@@ -151,3 +151,24 @@ def test_json_output_is_nothing_but_json(tmp_path):
         res = _twin(*args)
         assert res.returncode == 0, (args, res.stderr[-2000:])
         json.loads(res.stdout)
+
+
+def test_record_refuses_an_existing_file_unless_forced(tmp_path):
+    rec = tmp_path / "run.mcap"
+    rec.write_bytes(b"an earlier run")
+    for cmd in (("run", "one-wire", "--controller", "independent", "--max-steps", "3"),
+                ("serve", "one-wire", "--max-steps", "3")):  # fmt: skip
+        res = _twin(*cmd, "--record", str(rec))
+        assert res.returncode == 2 and "pass --force" in res.stderr and str(rec) in res.stderr, res.stderr[-2000:]
+        assert rec.read_bytes() == b"an earlier run"
+    res = _twin("run", "one-wire", "--controller", "independent", "--max-steps", "3", "--record", str(rec), "--force")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert rec.read_bytes()[:8] == b"\x89MCAP0\r\n"
+
+
+def test_build_fmu_copies_the_cached_build(tmp_path):
+    first, second = tmp_path / "a.fmu", tmp_path / "b.fmu"
+    for out in (first, second):
+        res = _twin("build-fmu", "one-wire", "-o", str(out))
+        assert res.returncode == 0 and "from the cache" in res.stdout, res.stdout + res.stderr
+    assert first.read_bytes() == second.read_bytes()

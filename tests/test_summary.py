@@ -29,3 +29,18 @@ def test_equal_runs_report_equally():
         a.add(float(v))
         b.add(float(v))
     assert solve_stats_ms(a) == solve_stats_ms(b)
+
+
+def test_progress_expects_the_end_from_the_worst_wires_rate_of_approach():
+    from collections import deque
+
+    from twin.progress import expected_end
+
+    falling = deque([(100, 60.0), (200, 40.0)])  # 0.2 um a step, 35 um from a 5 um tolerance
+    assert expected_end(falling, 5.0, 10_000) == 375
+    assert expected_end(falling, 5.0, 300) == 300, "never beyond max_steps"
+    assert expected_end(deque([(100, 40.0), (200, 40.0)]), 5.0, 10_000) == 10_000, "not falling: max_steps"
+    assert expected_end(deque([(100, 20.0), (200, 41.0)]), 5.0, 10_000) == 10_000
+    assert expected_end(deque([(150, 9.0), (250, 4.0)]), 5.0, 10_000) == 250, "arrived: now"
+    assert expected_end(deque([(7, 30.0)]), 5.0, 10_000) == 10_000, "one point: no rate yet"
+    assert expected_end(deque([(199, 5.01), (200, 5.0)]), 5.0, 10_000) == 200

@@ -40,18 +40,33 @@ def cmd_scenarios(args) -> int:
 
 
 def cmd_build_fmu(args) -> int:
-    from plant_fmu.build import BuildError, build_fmu, model_identifier
+    import shutil
+
+    from plant_fmu.build import BuildError, build_fmu, cached_fmu, model_identifier
 
     scenario = _scenario(args.scenario)
     out = Path(args.output) if args.output else Path(f"{model_identifier(scenario.structure)}-fmi{args.fmi}.fmu")
     try:
-        build_fmu(scenario.structure, out, fmi=args.fmi, quiet=not args.verbose)
+        if args.verbose:  # a fresh build, to show the compiler's output
+            build_fmu(scenario.structure, out, fmi=args.fmi, quiet=False)
+            how = "built"
+        else:
+            cached = cached_fmu(scenario.structure, fmi=args.fmi)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(cached, out)
+            how = f"from the cache, {cached.parent}"
     except BuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     print(f"wrote {out} (FMI {args.fmi}.0 Co-Simulation, {scenario.device.rows} x {scenario.device.cols} "
-          f"electrodes, {scenario.n_wires} wires)")  # fmt: skip
+          f"electrodes, {scenario.n_wires} wires; {how})")  # fmt: skip
     return 0
+
+
+def _check_record_path(args) -> None:
+    """An existing recording is never overwritten by accident."""
+    if getattr(args, "record", None) and not args.no_record and Path(args.record).exists() and not args.force:
+        raise UsageError(f"{args.record} exists: pass --force to replace it, or choose another --record path")
 
 
 def _check_names(names: list[str]) -> None:
@@ -86,6 +101,7 @@ def cmd_run(args) -> int:
     scenario = _scenario(args.scenario)
     names = args.controller or [scenario.controller["name"]]
     _check_controllers(names, scenario)
+    _check_record_path(args)
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be >= 0")
     progress = not args.json and sys.stderr.isatty()
@@ -135,6 +151,7 @@ def cmd_serve(args) -> int:
     # expected controllers run elsewhere: they need not be registered in this process
     names = args.controller or [scenario.controller["name"]]
     _check_names(names)
+    _check_record_path(args)
     limits = _limits(args)
     secure = _use_secure(args, "twin")
     fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
@@ -447,7 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", nargs="?", help="scenario file or bundled name (default: paper-mpc-4)")
     s.add_argument("-o", "--output", help="FMU file to write (default: NanowirePlant_<config>-fmi<N>.fmu)")
     s.add_argument("--fmi", type=int, choices=(3, 2), default=3, help="FMI version (default 3)")
-    s.add_argument("-v", "--verbose", action="store_true", help="show the CMake and compiler output")
+    s.add_argument("-v", "--verbose", action="store_true",
+                   help="build afresh and show the CMake and compiler output (default: copy the cached build)")
     s.set_defaults(func=cmd_build_fmu)
 
     s = sub.add_parser("run", help="run a scenario: twin and controller processes over Zenoh, then a summary")
@@ -458,6 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--failover", action="store_true", help="fail over to a standby when the active controller dies")
     s.add_argument("--record", metavar="PATH", help="recording file (default recordings/<scenario>-<UTC>.mcap)")
     s.add_argument("--no-record", action="store_true", help="do not record")
+    s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--max-steps", type=int, help="override the scenario's max_steps")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.set_defaults(func=cmd_run)
@@ -476,6 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fmu", metavar="PATH", help="use this plant FMU instead of building one")
     s.add_argument("--record", metavar="PATH", help="recording file (default recordings/<scenario>-<UTC>.mcap)")
     s.add_argument("--no-record", action="store_true", help="do not record")
+    s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--max-command-bytes", type=int, metavar="N",
                    help="largest command payload accepted (default 65536); larger ones are rejected")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")

@@ -6,12 +6,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from controller_service import registry
 from controller_service.base import Controller, Observation
 from twin.messages import check_voltages
 from twin.plant import open_plant
+from twin.progress import RunProgress
 from twin.summary import RunSummary, all_within, position_errors_um
 
 
@@ -55,38 +55,39 @@ def run_in_process(
     voltages, solve_times, rejected = [], [], []
     safe = np.zeros(m)
     t0 = time.perf_counter()
-    with open_plant(scenario, fmu_path) as plant, tqdm(
-        total=limit, disable=not progress, unit="step", desc=scenario.name, leave=False
-    ) as bar:
-        out = plant.outputs
-        k = 0
-        while True:
-            errors = position_errors_um(out[0], out[1], targets)
-            success = all_within(errors, tol)
-            if (success and stop_on_success) or k >= limit:
-                break
-            if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
-                timed_out = True
-                break
-            obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
-            cmd = ctrl.step(obs)
-            solve_times.append(cmd.diagnostics.solve_time_s)
-            reason = check_voltages(cmd.u_V, m, scenario.device.u_bound_V)
-            u = safe if reason else np.asarray(cmd.u_V, dtype=float)
-            if reason:
-                rejected.append((k, reason))
+    k = 0
+    bar = RunProgress(scenario, limit, progress)
+    try:
+        with open_plant(scenario, fmu_path) as plant:
+            out = plant.outputs
+            while True:
+                errors = position_errors_um(out[0], out[1], targets)
+                success = all_within(errors, tol)
+                if (success and stop_on_success) or k >= limit:
+                    break
+                if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
+                    timed_out = True
+                    break
+                obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
+                cmd = ctrl.step(obs)
+                solve_times.append(cmd.diagnostics.solve_time_s)
+                reason = check_voltages(cmd.u_V, m, scenario.device.u_bound_V)
+                u = safe if reason else np.asarray(cmd.u_V, dtype=float)
+                if reason:
+                    rejected.append((k, reason))
+                if on_step is not None:
+                    on_step(k, plant.time, out, u)
+                out = plant.step(u, dt, cmd.ac_scale)
+                voltages.append(u.copy())
+                states.append(plant.state())
+                k += 1
+                bar.update(k, out[0], out[1])
+            sim_time = plant.time
             if on_step is not None:
-                on_step(k, plant.time, out, u)
-            out = plant.step(u, dt, cmd.ac_scale)
-            voltages.append(u.copy())
-            states.append(plant.state())
-            k += 1
-            if progress and k % 20 == 0:
-                bar.update(20)
-                bar.set_postfix(max_err_um=f"{errors.max():.1f}")
-        sim_time = plant.time
-        if on_step is not None:
-            on_step(k, plant.time, out, None)
+                on_step(k, plant.time, out, None)
+    finally:
+        bar.close(k)
+
     summary = RunSummary.build(
         scenario.name, ctrl.name, k, success, errors, sim_time, time.perf_counter() - t0, solve_times
     )

@@ -12,11 +12,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from tqdm import tqdm
 
 from twin import secure
 from twin.bus import Keys, free_port, loopback_endpoint, open_session
 from twin.messages import MessageRejected, decode_state
+from twin.progress import RunProgress
 from twin.summary import RunSummary
 
 
@@ -63,7 +63,7 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
     if no_record:
         serve.append("--no-record")
     elif record:
-        serve += ["--record", record]
+        serve += ["--record", record, "--force"]  # twin run has checked the path itself
     if max_steps is not None:
         serve += ["--max-steps", str(max_steps)]
     serve += extra_serve_args or []
@@ -76,18 +76,18 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
         for name, log in zip(controllers, logs)
     ]
     limit = max_steps if max_steps is not None else scenario.run.max_steps
-    bar = tqdm(total=limit, disable=not progress, unit="step", desc=scenario.name, leave=False)
+    bar = RunProgress(scenario, limit, progress)
     keys = Keys(twin_id)
     last = [0]
 
     def on_state(sample) -> None:
         try:
-            step = decode_state(sample.payload.to_bytes()).step
+            st = decode_state(sample.payload.to_bytes(), scenario.n_wires)
         except MessageRejected:
             return
-        if step > last[0]:
-            bar.update(step - last[0])
-            last[0] = step
+        if st.step > last[0]:
+            last[0] = st.step
+            bar.update(st.step, st.x_m, st.y_m)
 
     try:
         with open_session(config_file=secure.config_file(creds, "observer")) as session:
@@ -100,7 +100,7 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
         out, err = twin.communicate()
         failed = False
     finally:
-        bar.close()
+        bar.close(last[0])
         for p in procs:
             try:
                 p.wait(timeout=5)
