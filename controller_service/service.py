@@ -22,7 +22,7 @@ import numpy as np
 
 from controller_service.base import Command, Diagnostics, Observation
 from controller_service.worker import StepResult, SupervisedController, WorkerError
-from twin.bus import Keys
+from twin.bus import JSON, Keys
 from twin.ratelog import RateLimitedLog
 from twin.messages import (
     AC_SCALE_MAX, DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, check_voltages, decode_event, decode_json,
@@ -46,6 +46,7 @@ def query_json(session, key: str, payload: str | bytes | None = None, timeout_s:
     kwargs = {"timeout": timeout_s}
     if payload is not None:
         kwargs["payload"] = payload
+        kwargs["encoding"] = JSON
     for reply in session.get(key, **kwargs):
         if reply.ok is not None:
             try:
@@ -185,8 +186,8 @@ class ControllerService:
             budget = (REALTIME_BUDGET_FRACTION * scenario.run.dt_s if scenario.run.mode == "realtime"
                       else LOCKSTEP_BUDGET_S)  # fmt: skip
         self._drain_inbox()
-        pub_cmd = s.declare_publisher(keys.command_for(self.name))
-        pub_diag = s.declare_publisher(keys.diagnostics(self.name))
+        pub_cmd = s.declare_publisher(keys.command_for(self.name), encoding=JSON)
+        pub_diag = s.declare_publisher(keys.diagnostics(self.name), encoding=JSON)
         subs = [
             s.declare_subscriber(keys.state, self._on_state),
             s.declare_subscriber(keys.events, self._on_event),

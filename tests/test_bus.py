@@ -114,13 +114,17 @@ def test_plain_zenoh_client_reads_states_and_drives_the_twin(tmp_path):
                 for reply in session.get("nanowire/twin0/scenario", timeout=2):
                     if reply.ok is not None:
                         scenario = json.loads(reply.ok.payload.to_string())
+                        assert str(reply.ok.encoding) == "application/json", "generic tools must see JSON"
             assert scenario["name"] == "one-wire"
             n_el = scenario["device"]["rows"] * scenario["device"]["cols"]
             states = []
             pub = session.declare_publisher("nanowire/twin0/command/plain")
 
+            encodings = set()
+
             def on_state(sample):
                 st = json.loads(sample.payload.to_string())
+                encodings.add(str(sample.encoding))
                 states.append(st)
                 pub.put(json.dumps({"controller": "plain", "step": st["step"], "u_V": [150.0] + [0.0] * (n_el - 1),
                                     "ac_scale": 1.0}))  # fmt: skip
@@ -135,6 +139,7 @@ def test_plain_zenoh_client_reads_states_and_drives_the_twin(tmp_path):
         assert [s["step"] for s in states][:31] == list(range(31))
         assert states[-1]["x_m"] != states[0]["x_m"], "150 V on electrode 1 moves the wire"
         assert len(states[0]["field_V_per_m"]) == len(states[0]["x_m"]) == 1
+        assert encodings == {"application/json"}
     finally:
         stop_all(twin)
     assert {c["controller"] for c in read_recording(rec).commands()} == {"plain"}

@@ -16,6 +16,8 @@ from pathlib import Path
 import zenoh
 
 DEFAULT_TWIN_ID = "twin0"
+# Every payload on the bus is UTF-8 JSON and says so, so that generic Zenoh tools decode it.
+JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 class ConfigError(ValueError):

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.bus import JSON
 from twin.recording import read_recording
 
 # Channels that exist only in recordings: they are not published on replay unless asked for.
@@ -38,7 +39,7 @@ def replay(path, session, rate: float = 1.0, loop: bool = False, topics: list[st
         return 0
     t_first = items[0][0] + int(start_s * 1e9)
     items = [it for it in items if it[0] >= t_first]
-    pubs = {topic: session.declare_publisher(topic) for topic in chosen}
+    pubs = {topic: session.declare_publisher(topic, encoding=JSON) for topic in chosen}
     sent = 0
     while True:
         wall0 = time.monotonic()

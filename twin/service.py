@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.bus import Keys
+from twin.bus import JSON, Keys
 from twin.inbox import Inbox, Item
 from twin.messages import (
     DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
@@ -147,7 +147,7 @@ class TwinService:
     def _put_raw(self, key: str, payload: bytes, record: bool = True) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key)
+            pub = self._pubs[key] = self.session.declare_publisher(key, encoding=JSON)
         pub.put(payload)
         if record and self.recorder is not None:
             self.recorder.write_raw(key, payload)
@@ -219,18 +219,18 @@ class TwinService:
             log.exception("liveliness callback")
 
     def _on_scenario_query(self, query) -> None:
-        query.reply(self.keys.scenario, encode_json(self.scenario.to_dict()))
+        query.reply(self.keys.scenario, encode_json(self.scenario.to_dict()), encoding=JSON)
 
     def _on_control_query(self, query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
         reply = self.status() if not raw.strip() else {
             "ok": False, "error": f"{self.keys.control} answers status only (an empty query); "
                                   f"send {{\"select\": NAME}} to {self.keys.select}"}  # fmt: skip
-        query.reply(self.keys.control, encode_json(reply))
+        query.reply(self.keys.control, encode_json(reply), encoding=JSON)
 
     def _on_select_query(self, query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
-        query.reply(self.keys.select, encode_json(self._select_request(raw)))
+        query.reply(self.keys.select, encode_json(self._select_request(raw)), encoding=JSON)
 
     def status(self) -> dict:
         with self.arb.lock:
