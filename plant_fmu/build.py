@@ -26,6 +26,11 @@ LAYER = {3: "fmi3_layer.c", 2: "fmi2_layer.c"}
 HEADERS = ("plant.h",)
 
 
+# Only the FMI functions are exported: with one plant FMU loaded globally, a second of another
+# size must not bind to the first one's internal functions.
+CMAKE_OPTIONS = {"CMAKE_C_STANDARD_LIBRARIES:STRING": "-lm", "CMAKE_C_FLAGS:STRING": "-fvisibility=hidden"}
+
+
 class BuildError(RuntimeError):
     """The FMU could not be generated or compiled; the message says what and how to fix it."""
 
@@ -69,7 +74,12 @@ def write_sources(s: Structure, fmi: int, sources_dir: Path) -> str:
     digest = hashlib.sha256()
     # everything config.h is made of, besides the token that is made from this key
     digest.update(f"fmi{fmi}|{s}|{variables.VARIABLES}|{variables.default_start_values(s)}|"
-                  f"{STIFF_H_RATE}|{MAX_SUBSTEPS}".encode())  # fmt: skip
+                  f"{STIFF_H_RATE}|{MAX_SUBSTEPS}|{CMAKE_OPTIONS}".encode())  # fmt: skip
+    # the model description as built, but for the token (which is made from this key)
+    if fmi == 3:
+        digest.update(variables.model_description_fmi3(s, "", model_identifier(s)).encode())
+    else:
+        digest.update(variables.model_description_fmi2(s, "", model_identifier(s), _sources(2)).encode())
     for name in sorted(os.listdir(sources_dir)):
         digest.update(name.encode())
         digest.update((sources_dir / name).read_bytes())
@@ -121,7 +131,7 @@ def build_fmu(s: Structure, output: Path, fmi: int = 3, quiet: bool = True) -> P
                 lambda: build_platform_binary(
                     root,
                     build_dir,
-                    cmake_options={"CMAKE_C_STANDARD_LIBRARIES:STRING": "-lm"},
+                    cmake_options=CMAKE_OPTIONS,
                 ),
                 quiet,
             )

@@ -233,7 +233,9 @@ def model_description_fmi2(s: Structure, token: str, identifier: str, sources: l
     start = default_start_values(s)
     fmi2_type = {"Float64": "Real", "Boolean": "Boolean", "UInt64": "Integer", "Int32": "Integer"}
     out = _header(s, "2.0", token, identifier)
-    out.append(f'  <CoSimulation modelIdentifier="{identifier}" canHandleVariableCommunicationStepSize="true">')
+    # the FMU allocates its own memory (calloc), not through the importer's callbacks
+    out.append(f'  <CoSimulation modelIdentifier="{identifier}" canHandleVariableCommunicationStepSize="true" '
+               'canNotUseMemoryManagementFunctions="true">')
     out.append("    <SourceFiles>")
     out += [f'      <File name="{f}"/>' for f in sources]
     out.append("    </SourceFiles>")

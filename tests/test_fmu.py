@@ -241,3 +241,90 @@ def test_weak_fields_take_exactly_the_substeps_asked_for():
         for _ in range(substeps):
             x = as_array(rk4(x, u, 1.0, P, 0.1 / substeps))
     np.testing.assert_allclose(got, x, rtol=1e-12, atol=0)
+
+
+# ---- what any importer may do -------------------------------------------------------------------
+
+
+def _slave(path, fmi: int):
+    import shutil
+    import tempfile
+
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+
+    md = read_model_description(str(path))
+    unzipped = extract(str(path), unzipdir=tempfile.mkdtemp(prefix="nanowire-test-"))
+    cls = FMU3Slave if fmi == 3 else FMU2Slave
+    slave = cls(guid=md.guid, unzipDirectory=unzipped, modelIdentifier=md.coSimulation.modelIdentifier,
+                instanceName="test")
+    return slave, {v.name: v.valueReference for v in md.modelVariables}, lambda: shutil.rmtree(unzipped, True)
+
+
+def test_the_voltage_bound_applies_whatever_the_order_u_and_u_bound_are_set(fmu_2x3):
+    from plant_fmu.variables import BY_NAME
+
+    finals = []
+    for order in (("u", "u_bound"), ("u_bound", "u")):
+        slave, _, cleanup = _slave(fmu_2x3, 3)
+        try:
+            slave.instantiate()
+            slave.enterInitializationMode()
+            for name in order:
+                values = [150.0, -150.0, 0, 0, 0, 0] if name == "u" else [100.0]
+                slave.setFloat64([BY_NAME[name].vr], values)
+            slave.exitInitializationMode()
+            assert slave.getFloat64([BY_NAME["u"].vr], 6)[:2] == [100.0, -100.0], order
+            slave.doStep(0.0, 0.1)
+            finals.append(slave.getFloat64([BY_NAME["x"].vr], 2))
+            slave.terminate()
+            slave.freeInstance()
+        finally:
+            cleanup()
+    assert finals[0] == finals[1]
+
+
+def test_fmi2_checks_states_value_references_and_status_kinds(tmp_path):
+    from fmpy.fmi1 import FMICallException as FMIError
+    from fmpy.fmi2 import fmi2LastSuccessfulTime
+
+    path = cached_fmu(Structure(2, 3, 2), fmi=2)
+    slave, vrs, cleanup = _slave(path, 2)
+    try:
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
+        slave.doStep(0.0, 0.1)
+        with pytest.raises(FMIError):  # while stepping: it moved the time before
+            slave.setupExperiment(startTime=5.0)
+        assert slave.getRealStatus(fmi2LastSuccessfulTime) == pytest.approx(0.1)
+        with pytest.raises(FMIError, match="discard"):
+            slave.getRealStatus(0)  # fmi2DoStepStatus is not a Real status
+        with pytest.raises(FMIError):
+            slave.setInteger([vrs["substeps"] + 1], [5])  # no element 2 of a scalar
+        with pytest.raises(FMIError):
+            slave.getBoolean([vrs["noise"] + 7])
+        assert slave.getInteger([vrs["substeps"]]) == [10]
+        slave.doStep(0.1, 0.1)  # still stepping, from where it was
+        assert slave.getRealStatus(fmi2LastSuccessfulTime) == pytest.approx(0.2)
+        slave.terminate()
+        slave.freeInstance()
+    finally:
+        cleanup()
+
+
+@pytest.mark.parametrize("fmi", [3, 2])
+def test_only_the_fmi_functions_are_exported(fmi, tmp_path):
+    import shutil
+    import subprocess
+    import zipfile
+
+    if shutil.which("nm") is None:
+        pytest.fail("nm (binutils) is needed to list the binary's symbols")
+    zipfile.ZipFile(cached_fmu(Structure(2, 3, 2), fmi=fmi)).extractall(tmp_path)
+    (binary,) = tmp_path.glob("binaries/*/*.so")
+    out = subprocess.run(["nm", "-D", "--defined-only", str(binary)], capture_output=True, text=True, check=True)
+    names = [line.split()[-1] for line in out.stdout.splitlines() if line.strip()]
+    assert names and all(n.startswith(f"fmi{fmi}") for n in names), [n for n in names if not n.startswith("fmi")]

@@ -1,5 +1,6 @@
 /* FMI 2.0 Co-Simulation interface of the plant. Arrays become scalar variables u[1], x[1], ...
  * whose value reference is 1000 * (FMI 3 value reference) + element index (0-based). */
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -77,6 +78,15 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
                                fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
     (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
     CHECK_INSTANCE(c);
+    if (PLANT(c)->mode != PLANT_INSTANTIATED) {
+        plant_log(PLANT(c), PLANT_ERROR, "logStatusError",
+                  "fmi2SetupExperiment is allowed only after fmi2Instantiate (or fmi2Reset), before initialization");
+        return fmi2Error;
+    }
+    if (!isfinite(startTime)) {
+        plant_log(PLANT(c), PLANT_ERROR, "logStatusError", "startTime must be finite, got %g", startTime);
+        return fmi2Error;
+    }
     PLANT(c)->time = startTime;
     return fmi2OK;
 }
@@ -141,11 +151,19 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     return status;
 }
 
+/* Integer and Boolean variables are scalars: their value reference is 1000 * id exactly. */
+static int decode_scalar(fmi2Component c, fmi2ValueReference vr, unsigned *var) {
+    size_t index;
+    return decode(c, vr, var, &index);
+}
+
 fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
     CHECK_INSTANCE(c);
     for (size_t i = 0; i < nvr; i++) {
         int64_t v;
-        if (plant_get_integer(PLANT(c), vr[i] / VR_STRIDE, &v) != PLANT_OK) return fmi2Error;
+        unsigned var;
+        if (!decode_scalar(c, vr[i], &var)) return fmi2Error;
+        if (plant_get_integer(PLANT(c), var, &v) != PLANT_OK) return fmi2Error;
         value[i] = (fmi2Integer)v;
     }
     return fmi2OK;
@@ -154,7 +172,8 @@ fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
 fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
     CHECK_INSTANCE(c);
     for (size_t i = 0; i < nvr; i++) {
-        unsigned var = vr[i] / VR_STRIDE;
+        unsigned var;
+        if (!decode_scalar(c, vr[i], &var)) return fmi2Error;
         if (var == VR_SEED && value[i] < 0) {
             plant_log(PLANT(c), PLANT_ERROR, "logStatusError", "seed must be >= 0, got %d", value[i]);
             return fmi2Error;
@@ -168,7 +187,9 @@ fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t
     CHECK_INSTANCE(c);
     for (size_t i = 0; i < nvr; i++) {
         int v;
-        if (plant_get_boolean(PLANT(c), vr[i] / VR_STRIDE, &v) != PLANT_OK) return fmi2Error;
+        unsigned var;
+        if (!decode_scalar(c, vr[i], &var)) return fmi2Error;
+        if (plant_get_boolean(PLANT(c), var, &v) != PLANT_OK) return fmi2Error;
         value[i] = v ? fmi2True : fmi2False;
     }
     return fmi2OK;
@@ -176,8 +197,11 @@ fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t
 
 fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
     CHECK_INSTANCE(c);
-    for (size_t i = 0; i < nvr; i++)
-        if (plant_set_boolean(PLANT(c), vr[i] / VR_STRIDE, value[i]) != PLANT_OK) return fmi2Error;
+    for (size_t i = 0; i < nvr; i++) {
+        unsigned var;
+        if (!decode_scalar(c, vr[i], &var)) return fmi2Error;
+        if (plant_set_boolean(PLANT(c), var, value[i]) != PLANT_OK) return fmi2Error;
+    }
     return fmi2OK;
 }
 
@@ -287,8 +311,12 @@ fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *va
     return unsupported(c, "fmi2GetStatus");
 }
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    (void)s;
     CHECK_INSTANCE(c);
+    if (s != fmi2LastSuccessfulTime) {
+        plant_log(PLANT(c), PLANT_ERROR, "logStatusError",
+                  "fmi2GetRealStatus: only fmi2LastSuccessfulTime is available (asked for kind %d)", (int)s);
+        return fmi2Discard;
+    }
     *value = PLANT(c)->time;
     return fmi2OK;
 }

@@ -445,6 +445,18 @@ PlantStatus plant_set_float64(Plant *p, unsigned var, size_t first, size_t count
         }
         slot[first + k] = v;
     }
+    if (var == VR_U_BOUND) { /* the bound applies to voltages set before it, too */
+        for (size_t k = 0; k < N_ELECTRODES; k++) {
+            if (fabs(p->u[k]) > p->u_bound) {
+                double sat = p->u[k] > 0 ? p->u_bound : -p->u_bound;
+                plant_log(p, PLANT_WARNING, "logStatusWarning",
+                          "voltage %g V on electrode %zu exceeds the new amplifier bound %g V; saturated to %g V",
+                          p->u[k], k + 1, p->u_bound, sat);
+                p->u[k] = sat;
+                status = PLANT_WARNING;
+            }
+        }
+    }
     return status;
 }
 
