@@ -351,13 +351,18 @@ def cmd_recover(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from twin.plot import plot_recording
+    from twin.plot import RecordingError, animate_recording, plot_recording
 
+    if not args.output and not args.animate:
+        raise UsageError("give -o FILE.png for the figure and/or --animate FILE.gif|FILE.mp4 for a film")
+    path = _recording_path(args.recording)
     try:
-        out = plot_recording(_recording_path(args.recording), args.output, snapshot_step=args.step)
-    except ValueError as exc:
+        if args.output:
+            print(f"wrote {plot_recording(path, args.output, snapshot_step=args.step)}")
+        if args.animate:
+            print(f"wrote {animate_recording(path, args.animate, fps=args.fps)}")
+    except RecordingError as exc:
         raise UsageError(str(exc)) from None
-    print(f"wrote {out}")
     return 0
 
 
@@ -577,8 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("plot", help="plot a recording: layout and trajectories, errors, voltages, field")
     s.add_argument("recording")
-    s.add_argument("-o", "--output", required=True, metavar="FILE.png")
-    s.add_argument("--step", type=int, help="step of the field snapshot (default 4)")
+    s.add_argument("-o", "--output", metavar="FILE.png", help="the figure: layout, errors, voltages, field")
+    s.add_argument("--step", type=int, help="step of the field snapshot (default: mid-run)")
+    s.add_argument("--animate", metavar="FILE.gif|FILE.mp4", help="also a film of the run (MP4 needs imageio-ffmpeg)")
+    s.add_argument("--fps", type=int, default=20, help="frames per second of the film (default 20)")
     s.set_defaults(func=cmd_plot)
 
     s = sub.add_parser("replay", help="publish a recording on the bus with its timing, or re-simulate it")

@@ -1,7 +1,9 @@
-"""Plot a recording like the paper's Figs. 4-8: layout and trajectories, errors, voltages, field."""
+"""Plot a recording like the paper's Figs. 4-8: layout and trajectories, errors, voltages, field;
+and a film of the run (``animate_recording``)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -10,118 +12,239 @@ import numpy as np
 from plant_fmu import physics
 from twin.recording import read_recording
 
+FILM_FORMATS = (".gif", ".mp4")
+
+
+class RecordingError(ValueError):
+    """The recording cannot be plotted; the message names the recording and what is missing."""
+
+
+@dataclass
+class Run:
+    """What a plot reads from a recording, as arrays (um, rad, V)."""
+
+    scenario: object
+    summary: dict
+    steps: np.ndarray  # (k,) state steps
+    x: np.ndarray  # (k, n)
+    y: np.ndarray
+    theta: np.ndarray
+    command_steps: np.ndarray  # (c,)
+    u: np.ndarray  # (c, m)
+
+
+def load_run(path) -> Run:
+    """A recording's scenario, states and commands; RecordingError saying what is wrong with it."""
+    from twin.scenario import Scenario, ScenarioError
+
+    try:
+        rec = read_recording(path)
+    except Exception as exc:  # noqa: BLE001 - any reader failure is this recording's problem
+        raise RecordingError(f"{path}: cannot read the recording: {exc}") from None
+    hint = "" if rec.complete else " (the recording is truncated: 'twin recover' writes what it holds)"
+    if not rec.scenario:
+        raise RecordingError(f"{path}: the recording holds no scenario, so its device is unknown{hint}")
+    try:
+        scenario = Scenario.from_dict(rec.scenario, source=f"{path} (its scenario)")
+    except ScenarioError as exc:
+        raise RecordingError(f"{path}: the recording's scenario is not valid: {exc}{hint}") from None
+    states = sorted(rec.states(), key=lambda s: s["step"])
+    if not states:
+        raise RecordingError(f"{path}: no states recorded; nothing to plot{hint}")
+    commands = sorted(rec.commands(), key=lambda c: c["step"])
+    m = scenario.n_electrodes
+    return Run(
+        scenario=scenario,
+        summary=rec.summary or {},
+        steps=np.array([s["step"] for s in states]),
+        x=np.array([s["x_m"] for s in states]) * 1e6,
+        y=np.array([s["y_m"] for s in states]) * 1e6,
+        theta=np.array([s["theta_rad"] for s in states]),
+        command_steps=np.array([c["step"] for c in commands], dtype=int),
+        u=np.array([c["u_V"] for c in commands], dtype=float).reshape(-1, m),
+    )
+
 
 def _field_function(scenario) -> ca.Function:
-    """Array field per unit voltage at a point, from the physics (used for the snapshot panel)."""
+    """Array field per unit voltage at a point, from the physics (the snapshot panel)."""
     d = scenario.device
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
     gain = physics.field_gain(x, y, d.rows, d.cols, d.pitch_um * 1e-6, d.electrode_radius_um * 1e-6, d.height_um * 1e-6)
     return ca.Function("gain", [x, y], [gain])
 
 
+def _snapshot_step(run: Run, step: int | None) -> int:
+    """The field snapshot's step: mid-run by default; a given one must have a recorded command."""
+    if run.command_steps.size == 0:
+        raise RecordingError("the recording holds no commands: there is no field to show")
+    if step is None:
+        return int(run.command_steps[run.command_steps.size // 2])
+    if step not in set(run.command_steps.tolist()):
+        raise RecordingError(f"--step {step}: the recording has commands for steps "
+                             f"{run.command_steps[0]}..{run.command_steps[-1]}")  # fmt: skip
+    return step
+
+
+def _draw_chip(ax, scenario, dc_fill: bool = True) -> None:
+    from matplotlib.patches import Circle, Rectangle
+
+    d = scenario.device
+    for j, (cx, cy) in enumerate(d.electrode_centres_um()):
+        ax.add_patch(Circle((cx, cy), d.electrode_radius_um, facecolor="#f2d492" if dc_fill else "none",
+                            edgecolor="#b08930", alpha=0.6 if dc_fill else 1.0, zorder=0))  # fmt: skip
+        ax.annotate(f"{j + 1}", (cx, cy), ha="center", va="center", fontsize=7, color="#8a6a20", zorder=0)
+    for k, (x, y, w, h) in enumerate(d.ac_electrodes_um()):
+        ax.add_patch(Rectangle((x, y), w, h, facecolor="#c9d6ea", edgecolor="#5b7bb0", zorder=0))
+        ax.annotate(f"AC{k + 1}", (x + w / 2, y + h / 2), ha="center", va="center", fontsize=7, color="#2d4d80")
+    x0, y0, w, h = np.array(d.ac_electrodes_um()).T
+    ax.set_xlim(float(np.min(x0)) - 20, float(np.max(x0 + w)) + 20)
+    ax.set_ylim(float(np.min(y0)) - 20, float(np.max(y0 + h)) + 20)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (um)")
+    ax.set_ylabel("y (um)")
+
+
+def _title(run: Run) -> str:
+    s, sc = run.summary, run.scenario
+    if not s:
+        return f"{sc.name}: no summary recorded (the run did not finish), {int(run.steps[-1])} steps recorded"
+    result = "all wires within tolerance" if s.get("success") else "not reached"
+    return (f"{sc.name}, controller {s.get('controller', '?')}: {result} after {s.get('steps', '?')} steps, "
+            f"max final error {s.get('max_final_error_um', float('nan')):.2f} um")  # fmt: skip
+
+
 def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
+    """Layout and trajectories, position errors, voltages (electrode x step) and a field snapshot."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from twin.scenario import Scenario
-
-    rec = read_recording(path)
-    scenario = Scenario.from_dict(rec.scenario, source=str(path))
-    states = sorted(rec.states(), key=lambda s: s["step"])
-    commands = sorted(rec.commands(), key=lambda c: c["step"])
-    if not states:
-        raise ValueError(f"{path}: no states recorded; nothing to plot")
-    steps = np.array([s["step"] for s in states])
-    xs = np.array([s["x_m"] for s in states]) * 1e6
-    ys = np.array([s["y_m"] for s in states]) * 1e6
-    th = np.array([s["theta_rad"] for s in states])
+    run = load_run(path)
+    scenario, d = run.scenario, run.scenario.device
+    k = _snapshot_step(run, snapshot_step) if run.command_steps.size or snapshot_step is not None else None
     targets = scenario.targets_m() * 1e6
-    n = scenario.n_wires
+    n, ub = scenario.n_wires, d.u_bound_V
     colors = plt.cm.tab10(np.arange(n) % 10)
-    d = scenario.device
 
-    fig, axes = plt.subplots(2, 2, figsize=(13, 9))
+    fig, axes = plt.subplots(2, 2, figsize=(15, 10), gridspec_kw={"width_ratios": [1.15, 1]})
     ax = axes[0, 0]
-    for cx, cy in d.electrode_centres_um():
-        ax.add_patch(Circle((cx, cy), d.electrode_radius_um, facecolor="#f2d492", edgecolor="#b08930", alpha=0.6))
+    _draw_chip(ax, scenario)
     for i in range(n):
-        ax.plot(xs[:, i], ys[:, i], "-", color=colors[i], lw=1.2, label=f"wire {i + 1}")
-        ax.plot(xs[0, i], ys[0, i], "*", color=colors[i], ms=12)
+        ax.plot(run.x[:, i], run.y[:, i], "-", color=colors[i], lw=1.2, label=f"wire {i + 1}")
+        ax.plot(run.x[0, i], run.y[0, i], "*", color=colors[i], ms=12)
         ax.plot(targets[i, 0], targets[i, 1], "o", mfc="none", color=colors[i], ms=10, mew=1.5)
         ax.add_patch(Circle(tuple(targets[i]), scenario.run.tolerance_um, fill=False, ls=":", color=colors[i]))
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (um)")
-    ax.set_ylabel("y (um)")
-    ax.set_title(f"{scenario.name}: trajectories (* start, o target)")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("trajectories (* start, o target, dotted: tolerance); DC electrodes numbered, AC quadrupole")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
 
     ax = axes[0, 1]
-    err = np.hypot(xs - targets[:, 0], ys - targets[:, 1])
+    err = np.hypot(run.x - targets[:, 0], run.y - targets[:, 1])
     for i in range(n):
-        ax.plot(steps, err[:, i], color=colors[i], label=f"wire {i + 1}")
+        ax.plot(run.steps, err[:, i], color=colors[i], label=f"wire {i + 1}")
     ax.axhline(scenario.run.tolerance_um, color="k", ls="--", lw=0.8, label="tolerance")
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("distance to target (um)")
     ax.set_title("position error")
-    ax.legend(fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
 
     ax = axes[1, 0]
-    if commands:
-        u = np.array([c["u_V"] for c in commands])
-        csteps = np.array([c["step"] for c in commands])
-        for j in range(u.shape[1]):
-            ax.plot(csteps, u[:, j], lw=0.8, label=f"u{j + 1}")
-        ax.axhline(d.u_bound_V, color="k", ls="--", lw=0.8)
-        ax.axhline(-d.u_bound_V, color="k", ls="--", lw=0.8)
-        ax.legend(fontsize=8, ncol=3)
+    if run.u.size:
+        lo, hi = run.command_steps[0], run.command_steps[-1]
+        im = ax.imshow(run.u.T, aspect="auto", interpolation="nearest", cmap="RdBu_r", vmin=-ub, vmax=ub,
+                       extent=(lo - 0.5, hi + 0.5, run.u.shape[1] + 0.5, 0.5))  # fmt: skip
+        fig.colorbar(im, ax=ax, label="voltage (V)", pad=0.01)
+        ax.set_yticks(np.arange(1, run.u.shape[1] + 1))
+        if k is not None:
+            ax.axvline(k, color="k", lw=0.8, ls=":")
+        ax.set_title(f"electrode voltages (bound +-{ub:g} V); dotted: the field snapshot's step")
+    else:
+        ax.set_title("no commands recorded")
     ax.set_xlabel("step")
-    ax.set_ylabel("voltage (V)")
-    ax.set_title("electrode voltages")
+    ax.set_ylabel("DC electrode")
 
     ax = axes[1, 1]
-    k = snapshot_step if snapshot_step is not None else min(4, len(commands) - 1) if commands else 0
-    by_step = {c["step"]: c for c in commands}
-    if commands and k in by_step:
+    if k is not None:
         gain = _field_function(scenario)
-        u = np.asarray(by_step[k]["u_V"])
+        u = run.u[int(np.searchsorted(run.command_steps, k))]
         gx = np.linspace(-0.5 * d.pitch_um, (d.cols - 0.5) * d.pitch_um, 25)
         gy = np.linspace(-0.5 * d.pitch_um, (d.rows - 0.5) * d.pitch_um, 15)
-        ex = np.zeros((gy.size, gx.size))
-        ey = np.zeros_like(ex)
-        for a, yy in enumerate(gy):
-            for b, xx in enumerate(gx):
-                e = np.asarray(gain(xx * 1e-6, yy * 1e-6)) @ u
-                ex[a, b], ey[a, b] = e
-        mag = np.hypot(ex, ey) + 1e-30
-        ax.quiver(gx, gy, ex / mag, ey / mag, np.log10(mag), cmap="viridis", scale=40, width=0.003)
-        row = int(np.searchsorted(steps, k))
+        X, Y = np.meshgrid(gx, gy)
+        G = np.asarray(gain.map(X.size)(X.ravel() * 1e-6, Y.ravel() * 1e-6)).reshape(2, X.size, -1)
+        e = np.einsum("cpm,m->cp", G, u).reshape(2, *X.shape)
+        mag = np.hypot(e[0], e[1]) + 1e-30
+        q = ax.quiver(X, Y, e[0] / mag, e[1] / mag, np.log10(mag), cmap="viridis", scale=40, width=0.003)
+        fig.colorbar(q, ax=ax, label="log10 |E| (V/m)", pad=0.01)
+        row = min(int(np.searchsorted(run.steps, k)), run.steps.size - 1)
         for i in range(n):
-            cx, cy = xs[row, i], ys[row, i]
+            cx, cy, t = run.x[row, i], run.y[row, i], run.theta[row, i]
             L = 25.0
-            ax.plot([cx - L * np.cos(th[row, i]), cx + L * np.cos(th[row, i])],
-                    [cy - L * np.sin(th[row, i]), cy + L * np.sin(th[row, i])], color=colors[i], lw=3)  # fmt: skip
-        for cx, cy in d.electrode_centres_um():
-            ax.add_patch(Circle((cx, cy), d.electrode_radius_um, fill=False, edgecolor="#b08930"))
+            ax.plot([cx - L * np.cos(t), cx + L * np.cos(t)], [cy - L * np.sin(t), cy + L * np.sin(t)],
+                    color=colors[i], lw=3)  # fmt: skip
+        _draw_chip(ax, scenario, dc_fill=False)
         ax.set_title(f"field direction at step {k} (arrows) and wire headings (bars)")
     else:
         ax.set_title("no command to show the field of")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (um)")
-    ax.set_ylabel("y (um)")
 
-    summary = rec.summary or {}
-    fig.suptitle(
-        f"{scenario.name} - controller {summary.get('controller', '?')}, {summary.get('steps', len(commands))} steps, "
-        f"{'success' if summary.get('success') else 'not reached'}, max final error "
-        f"{summary.get('max_final_error_um', float('nan')):.2f} um"
-    )
+    fig.suptitle(_title(run))
     fig.tight_layout()
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=110)
+    plt.close(fig)
+    return output
+
+
+def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_steps: int = 200) -> Path:
+    """A film of the run over the chip: wires as rods with fading trails, targets with their
+    tolerance; GIF (Pillow) or MP4 (ffmpeg, from imageio-ffmpeg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+    from matplotlib.patches import Circle
+
+    output = Path(output)
+    if output.suffix.lower() not in FILM_FORMATS:
+        raise RecordingError(f"{output}: a film is written as {' or '.join(FILM_FORMATS)}")
+    if output.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg
+        except ImportError:
+            raise RecordingError("an MP4 needs ffmpeg: pip install imageio-ffmpeg (or write a .gif)") from None
+        matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+    run = load_run(path)
+    scenario = run.scenario
+    n = scenario.n_wires
+    targets = scenario.targets_m() * 1e6
+    colors = plt.cm.tab10(np.arange(n) % 10)
+    frames = np.unique(np.linspace(0, run.steps.size - 1, min(max_frames, run.steps.size)).astype(int))
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    _draw_chip(ax, scenario)
+    for i in range(n):
+        ax.add_patch(Circle(tuple(targets[i]), scenario.run.tolerance_um, fill=False, ls=":", color=colors[i]))
+        ax.plot(targets[i, 0], targets[i, 1], "o", mfc="none", color=colors[i], ms=8)
+    trails = [ax.plot([], [], "-", color=colors[i], lw=1, alpha=0.5)[0] for i in range(n)]
+    rods = [ax.plot([], [], "-", color=colors[i], lw=4, solid_capstyle="round")[0] for i in range(n)]
+    label = ax.set_title("")
+    L = 25.0
+
+    def draw(f):
+        lo = max(0, f - trail_steps)
+        for i in range(n):
+            trails[i].set_data(run.x[lo : f + 1, i], run.y[lo : f + 1, i])
+            c, s = np.cos(run.theta[f, i]), np.sin(run.theta[f, i])
+            rods[i].set_data([run.x[f, i] - L * c, run.x[f, i] + L * c], [run.y[f, i] - L * s, run.y[f, i] + L * s])
+        label.set_text(f"{scenario.name}: step {int(run.steps[f])}, t = {run.steps[f] * scenario.run.dt_s:.1f} s")
+        return [*trails, *rods, label]
+
+    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+    writer = PillowWriter(fps=fps) if output.suffix.lower() == ".gif" else FFMpegWriter(fps=fps)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(str(output), writer=writer, dpi=80)
     plt.close(fig)
     return output

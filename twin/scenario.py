@@ -144,6 +144,22 @@ class Device:
             [(c * p, r * p) for r in range(self.rows) for c in range(self.cols)], dtype=float
         )
 
+    def ac_electrodes_um(self) -> list[tuple[float, float, float, float]]:
+        """The four quadrupole electrodes as (x, y, width, height) rectangles, um, for drawing:
+        west, south, east and north of the array, beyond the region starts and targets may use.
+
+        Schematic: the model takes the quadrupole's rotating field as a rotation rate of each wire
+        (no geometry enters the physics), so their size and place here only show where they are.
+        """
+        x0, x1, y0, y1 = self.bounds_um()
+        gap = t = 0.25 * self.pitch_um
+        return [
+            (x0 - gap - t, y0, t, y1 - y0),  # west
+            (x0, y0 - gap - t, x1 - x0, t),  # south
+            (x1 + gap, y0, t, y1 - y0),  # east
+            (x0, y1 + gap, x1 - x0, t),  # north
+        ]
+
     def bounds_um(self) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) allowed for starts and targets: the array plus one pitch."""
         p = self.pitch_um
