@@ -25,14 +25,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from twin.bus import free_port, loopback_endpoint, open_session  # noqa: E402
+from nanowire_core.bus import free_port, loopback_endpoint, open_session  # noqa: E402
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 CLI = [sys.executable, "-m", "twin.cli"]
 
 PONG = """
 import sys, time
-from twin.bus import open_session
+from nanowire_core.bus import open_session
 with open_session(connect=[sys.argv[1]]) as s:
     pub = s.declare_publisher("bench/pong")
     sub = s.declare_subscriber("bench/ping", lambda sample: pub.put(sample.payload))
@@ -74,7 +74,7 @@ def ping_pong_us(n: int) -> float:
 
 def in_process_rate(steps: int) -> float:
     from twin.inprocess import run_in_process
-    from twin.scenario import load_scenario
+    from nanowire_core.scenario import load_scenario
 
     scenario = load_scenario("one-wire")
     t = time.perf_counter()
@@ -125,7 +125,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     args = ap.parse_args()
     from plant_fmu.build import cached_fmu
-    from twin.scenario import load_scenario
+    from nanowire_core.scenario import load_scenario
 
     cached_fmu(load_scenario("one-wire").structure)
     rtt, inproc, bus, bus_rec, bus_sec = [], [], [], [], []

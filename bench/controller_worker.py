@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from controller_service import registry  # noqa: E402
 from controller_service.base import Observation  # noqa: E402
 from controller_service.worker import SupervisedController  # noqa: E402
-from twin.scenario import load_scenario  # noqa: E402
+from nanowire_core.scenario import load_scenario  # noqa: E402
 
 
 def per_step_us(step, steps: int, x: np.ndarray) -> float:

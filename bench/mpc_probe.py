@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controller_service.base import Observation  # noqa: E402
 from controller_service.mpc import MPCController  # noqa: E402
 from twin.plant import open_plant  # noqa: E402
-from twin.scenario import load_scenario  # noqa: E402
+from nanowire_core.scenario import load_scenario  # noqa: E402
 
 UM = 1e-6
 

@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 
 from controller_service import registry  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
-from twin.scenario import Scenario  # noqa: E402
+from nanowire_core.scenario import Scenario  # noqa: E402
 from twin.sweep import Family, family_scenario  # noqa: E402
 
 DEFAULT_SIZES = "2x3:4,2x3:6,3x3:9,4x4:16"

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from twin.floor import physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
-from twin.scenario import bundled_scenarios  # noqa: E402
+from nanowire_core.scenario import bundled_scenarios  # noqa: E402
 
 PAPER = {
     "paper-two-stage-3-k800": "max error 16.7 um",

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controller_service.base import Observation  # noqa: E402
 from controller_service.two_stage import TwoStageController  # noqa: E402
 from twin.plant import open_plant  # noqa: E402
-from twin.scenario import load_scenario  # noqa: E402
+from nanowire_core.scenario import load_scenario  # noqa: E402
 
 UM = 1e-6
 

@@ -22,9 +22,9 @@ import numpy as np
 
 from controller_service.base import Command, Diagnostics, Observation
 from controller_service.worker import StepResult, SupervisedController, WorkerError
-from twin.bus import JSON, Keys
-from twin.ratelog import RateLimitedLog
-from twin.messages import (
+from nanowire_core.bus import JSON, Keys
+from nanowire_core.ratelog import RateLimitedLog
+from nanowire_core.messages import (
     AC_SCALE_MAX, DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, check_voltages, decode_event, decode_json,
     decode_state, encode_command, encode_json, voltages_ok,
 )  # fmt: skip
@@ -152,7 +152,7 @@ class ControllerService:
         return False
 
     def _scenario(self):
-        from twin.scenario import Scenario
+        from nanowire_core.scenario import Scenario
 
         d = None
         for _ in range(5):

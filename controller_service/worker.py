@@ -24,7 +24,7 @@ import numpy as np
 from controller_service import registry
 from controller_service.base import Command, Diagnostics, Observation
 from controller_service.childproc import become_child
-from twin.ratelog import RateLimitedLog
+from nanowire_core.ratelog import RateLimitedLog
 
 log = logging.getLogger("controller_service.worker")
 
@@ -41,7 +41,7 @@ class WorkerError(RuntimeError):
 def _worker_main(conn, name: str, parent_pid: int) -> None:
     if not become_child(parent_pid):
         return
-    from twin.scenario import Scenario
+    from nanowire_core.scenario import Scenario
 
     controller = registry.create(name)
     while True:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -75,11 +76,12 @@ def write_sources(s: Structure, fmi: int, sources_dir: Path) -> str:
     # everything config.h is made of, besides the token that is made from this key
     digest.update(f"fmi{fmi}|{s}|{variables.VARIABLES}|{variables.default_start_values(s)}|"
                   f"{STIFF_H_RATE}|{MAX_SUBSTEPS}|{CMAKE_OPTIONS}".encode())  # fmt: skip
-    # the model description as built, but for the token (which is made from this key)
+    # the model description as built, but for the token (made from this key) and the build's time
     if fmi == 3:
-        digest.update(variables.model_description_fmi3(s, "", model_identifier(s)).encode())
+        description = variables.model_description_fmi3(s, "", model_identifier(s))
     else:
-        digest.update(variables.model_description_fmi2(s, "", model_identifier(s), _sources(2)).encode())
+        description = variables.model_description_fmi2(s, "", model_identifier(s), _sources(2))
+    digest.update(re.sub(r'generationDateAndTime="[^"]*"', "", description).encode())
     for name in sorted(os.listdir(sources_dir)):
         digest.update(name.encode())
         digest.update((sources_dir / name).read_bytes())

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import zenoh
 
-from twin.bus import free_port, loopback_endpoint
-from twin.messages import MessageRejected, decode_state
+from nanowire_core.bus import free_port, loopback_endpoint
+from nanowire_core.messages import MessageRejected, decode_state
 
 
 def cli(*args: str) -> list[str]:
@@ -54,7 +54,7 @@ def start_controller(name: str, endpoint: str) -> subprocess.Popen:
 
 
 def client_session(endpoint: str) -> zenoh.Session:
-    from twin.bus import open_session
+    from nanowire_core.bus import open_session
 
     return open_session(connect=[endpoint])
 

@@ -14,7 +14,7 @@ from busutil import (
     StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all, summary_of, ENV,
 )  # fmt: skip
 from twin.recording import read_recording
-from twin.scenario import load_scenario
+from nanowire_core.scenario import load_scenario
 
 
 def write_scenario(tmp_path: Path, base: str, **changes) -> Path:
@@ -195,7 +195,7 @@ def test_replay_publishes_recorded_states_with_their_timing(tmp_path):
     proc = subprocess.run(cli("run", "one-wire", "--controller", "zero", "--max-steps", "40", "--record", str(rec),
                               "--json"), capture_output=True, text=True, timeout=120, env=ENV)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    from twin.bus import free_port, loopback_endpoint
+    from nanowire_core.bus import free_port, loopback_endpoint
 
     ep = loopback_endpoint(free_port())
     player = subprocess.Popen(cli("replay", str(rec), "--listen", ep, "--topics", "state", "--rate", "0.5",
@@ -249,7 +249,7 @@ def test_realtime_holds_the_last_command_then_goes_safe_when_it_is_stale(tmp_pat
 
 
 def test_zenoh_config_file_sets_the_endpoints(tmp_path):
-    from twin.bus import free_port
+    from nanowire_core.bus import free_port
 
     port = free_port()
     conf = tmp_path / "twin.json5"

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from busutil import (
     ENV, cli, client_session, finish, start_controller, start_twin, StateWatcher, stop_all, stop_twin,
 )  # fmt: skip
-from twin.messages import (
+from nanowire_core.messages import (
     MessageRejected, bounded_payload, decode_diagnostics, decode_event, decode_select, decode_state,
     parse_command,
 )  # fmt: skip

@@ -13,7 +13,7 @@ from controller_service.mpc import MPCController, MPCSettings
 from controller_service.nominal import NominalModel
 from controller_service.registry import create
 from twin.plant import open_plant
-from twin.scenario import load_scenario
+from nanowire_core.scenario import load_scenario
 
 UM = 1e-6
 

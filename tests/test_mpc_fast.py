@@ -10,7 +10,7 @@ import pytest
 from controller_service.base import Observation
 from controller_service.mpc import MPCController
 from controller_service.nominal import NominalModel
-from twin.scenario import load_scenario
+from nanowire_core.scenario import load_scenario
 
 UM = 1e-6
 

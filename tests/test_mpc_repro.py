@@ -28,7 +28,7 @@ import json, sys, time
 import numpy as np
 from controller_service.base import Observation
 from controller_service.mpc import MPCController
-from twin.scenario import load_scenario
+from nanowire_core.scenario import load_scenario
 
 data = json.load(open(sys.argv[1]))
 scenario = load_scenario(data["scenario"])

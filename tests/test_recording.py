@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import jsonschema
-from twin.messages import bounded_payload
+from nanowire_core.messages import bounded_payload
 import pytest
 from mcap.reader import make_reader
 

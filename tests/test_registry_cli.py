@@ -87,7 +87,7 @@ def test_in_process_json_summary_has_the_documented_keys():
 
 def test_bad_scenario_and_arguments_exit_with_2(tmp_path):
     broken = tmp_path / "broken.toml"
-    from twin.scenario import SCENARIO_DIR
+    from nanowire_core.scenario import SCENARIO_DIR
 
     text = (SCENARIO_DIR / "one-wire.toml").read_text()
     assert "rows = 2" in text
@@ -103,7 +103,7 @@ def test_bad_scenario_and_arguments_exit_with_2(tmp_path):
 
 
 def test_scenarios_lists_every_bundled_scenario():
-    from twin.scenario import bundled_names
+    from nanowire_core.scenario import bundled_names
 
     res = _twin("scenarios")
     assert res.returncode == 0
@@ -127,7 +127,7 @@ def test_build_fmu_writes_valid_fmi3_and_fmi2(tmp_path):
 
 @pytest.mark.parametrize("controller, key", [("two-stage", "estimator"), ("mpc", "horizn")])
 def test_a_bad_controller_setting_is_exit_2_naming_the_file_and_key(tmp_path, controller, key):
-    from twin.scenario import load_scenario
+    from nanowire_core.scenario import load_scenario
 
     scenario = load_scenario("paper-two-stage-3-k800" if controller == "two-stage" else "paper-mpc-4")
     bad = tmp_path / "bad.toml"

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twin.scenario import (
+from nanowire_core.scenario import (
     DEFAULT_SCENARIO,
     SCENARIO_DIR,
     Scenario,

@@ -12,7 +12,7 @@ import time
 import zenoh
 
 from busutil import ENV, cli, finish, StateWatcher, stop_all, stop_twin, summary_of, wait_listening
-from twin.bus import free_port, loopback_endpoint, open_session
+from nanowire_core.bus import free_port, loopback_endpoint, open_session
 from twin.recording import read_recording
 from twin.secure import config_file, init
 

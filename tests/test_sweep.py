@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from busutil import ENV
-from twin.bus import free_port
-from twin.scenario import Scenario
+from nanowire_core.bus import free_port
+from nanowire_core.scenario import Scenario
 from twin.sweep import SpecError, expand, load_spec, run_sweep, summarise, wilson
 
 SPEC = """
@@ -66,7 +66,7 @@ def test_expansion_is_deterministic_valid_and_every_case_reruns_from_its_toml(tm
     assert len(a) == 3 * 2, "(one scenario + two of the family) x two controllers"
     other = expand(load_spec(_spec(tmp_path, SPEC.replace("seed = 3", "seed = 4"))))
     assert [c.scenario["wires"] for c in other] != [c.scenario["wires"] for c in a], "the seed changes the draw"
-    from twin.scenario import dict_to_toml
+    from nanowire_core.scenario import dict_to_toml
 
     for c in a:
         s = Scenario.from_dict(tomllib.loads(dict_to_toml(c.scenario)))

@@ -17,7 +17,7 @@ from controller_service.registry import create
 from controller_service.two_stage import TwoStageController
 from plant_fmu import physics
 from twin.plant import open_plant
-from twin.scenario import load_scenario
+from nanowire_core.scenario import load_scenario
 
 UM = 1e-6
 TWO_STAGE = [

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from twin.bus import ConfigError, add_bus_arguments
+from nanowire_core.bus import ConfigError, add_bus_arguments
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2  # bad scenario or arguments
@@ -20,7 +20,7 @@ class UsageError(Exception):
 
 
 def _scenario(name_or_path: str | None):
-    from twin.scenario import DEFAULT_SCENARIO, ScenarioError, load_scenario
+    from nanowire_core.scenario import DEFAULT_SCENARIO, ScenarioError, load_scenario
 
     try:
         return load_scenario(name_or_path or DEFAULT_SCENARIO)
@@ -32,7 +32,7 @@ def _scenario(name_or_path: str | None):
 
 
 def cmd_scenarios(args) -> int:
-    from twin.scenario import bundled_scenarios
+    from nanowire_core.scenario import bundled_scenarios
 
     for s in bundled_scenarios():
         print(s.summary_line())
@@ -70,7 +70,7 @@ def _check_record_path(args) -> None:
 
 
 def _check_names(names: list[str]) -> None:
-    from twin.messages import check_name
+    from nanowire_core.messages import check_name
 
     for name in names:
         reason = check_name(name)
@@ -136,7 +136,7 @@ def cmd_serve(args) -> int:
     import logging
 
     from plant_fmu.build import cached_fmu
-    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, make_config, open_session
+    from nanowire_core.bus import DEFAULT_PORT, Keys, loopback_endpoint, make_config, open_session
     from twin.service import TwinService, TwinStartError
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="twin: %(message)s")
@@ -196,7 +196,7 @@ def cmd_controller(args) -> int:
     import logging
 
     from controller_service.service import ControllerService, ServiceError
-    from twin.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
+    from nanowire_core.bus import DEFAULT_PORT, Keys, loopback_endpoint, open_session
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="controller: %(message)s")
     _check_controllers([args.controller])
@@ -253,7 +253,7 @@ def _open_listen(endpoints: list[str]) -> list[str]:
 
 
 def _limits(args):
-    from twin.messages import Limits
+    from nanowire_core.messages import Limits
 
     try:
         return Limits(command_bytes=args.max_command_bytes) if getattr(args, "max_command_bytes", None) else Limits()
@@ -268,7 +268,7 @@ def _client_listen(args) -> list[str]:
 
 def _query_twin(args, key: str, payload: str | None):
     from controller_service.service import query_json
-    from twin.bus import DEFAULT_PORT, loopback_endpoint, open_session
+    from nanowire_core.bus import DEFAULT_PORT, loopback_endpoint, open_session
 
     connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
     with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
@@ -280,7 +280,7 @@ def _query_twin(args, key: str, payload: str | None):
 
 
 def cmd_switch(args) -> int:
-    from twin.bus import Keys
+    from nanowire_core.bus import Keys
 
     _check_names([args.name])
     _use_secure(args, "operator", args.as_name)
@@ -297,7 +297,7 @@ def cmd_switch(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from twin.bus import Keys
+    from nanowire_core.bus import Keys
 
     _use_secure(args, "reader", args.as_name)
     st = _query_twin(args, Keys(args.twin_id).control, None)
@@ -367,7 +367,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from twin.bus import DEFAULT_PORT, loopback_endpoint, open_session
+    from nanowire_core.bus import DEFAULT_PORT, loopback_endpoint, open_session
     from twin.replay import replay, resimulate
 
     path = _recording_path(args.recording)

@@ -9,7 +9,7 @@ import numpy as np
 
 from controller_service import registry
 from controller_service.base import Controller, Observation
-from twin.messages import check_voltages
+from nanowire_core.messages import check_voltages
 from twin.plant import open_plant
 from twin.progress import RunProgress
 from twin.summary import RunSummary, all_within, position_errors_um

@@ -14,8 +14,8 @@ from pathlib import Path
 
 
 from twin import secure
-from twin.bus import Keys, free_port, loopback_endpoint, open_session
-from twin.messages import MessageRejected, decode_state
+from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
+from nanowire_core.messages import MessageRejected, decode_state
 from twin.progress import RunProgress
 from twin.summary import RunSummary
 
@@ -148,7 +148,7 @@ def wait_until(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:
 
 def scenario_argument(name_or_path: str | None) -> str:
     """What to pass to child processes: a bundled name as is, a file as an absolute path."""
-    from twin.scenario import DEFAULT_SCENARIO
+    from nanowire_core.scenario import DEFAULT_SCENARIO
 
     arg = name_or_path or DEFAULT_SCENARIO
     p = Path(arg)

@@ -35,7 +35,7 @@ class Run:
 
 def load_run(path) -> Run:
     """A recording's scenario, states and commands; RecordingError saying what is wrong with it."""
-    from twin.scenario import Scenario, ScenarioError
+    from nanowire_core.scenario import Scenario, ScenarioError
 
     try:
         rec = read_recording(path)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.bus import JSON
+from nanowire_core.bus import JSON
 from twin.recording import read_recording
 
 # Channels that exist only in recordings: they are not published on replay unless asked for.
@@ -83,7 +83,7 @@ class Resimulation:
 def resimulate(path) -> Resimulation:
     """Drive the recording's own FMU with its recorded commands; compare with its recorded states."""
     from twin.plant import PlantRunner, scenario_parameters
-    from twin.scenario import Scenario
+    from nanowire_core.scenario import Scenario
 
     rec = read_recording(path)
     if not rec.scenario:

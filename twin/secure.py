@@ -28,8 +28,8 @@ import os
 import secrets
 from pathlib import Path
 
-from twin.bus import DEFAULT_TWIN_ID, Keys, new_zid
-from twin.messages import check_name
+from nanowire_core.bus import DEFAULT_TWIN_ID, Keys, new_zid
+from nanowire_core.messages import check_name
 
 USERS_FILE = "users.txt"
 TWIN_USER = "twin"

@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.bus import JSON, Keys
+from nanowire_core.bus import JSON, Keys
 from twin.inbox import Inbox, Item
-from twin.messages import (
+from nanowire_core.messages import (
     DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
     decode_select, encode_command, encode_json, encode_state,
 )  # fmt: skip

@@ -247,7 +247,7 @@ def _draw_points(rng, n: int, region, near: list | None, move) -> list[tuple[flo
 
 def family_scenario(fam: Family, index: int, seed: int) -> dict:
     """The index-th scenario of a family, drawn from its own seeded generator."""
-    from twin.scenario import load_scenario
+    from nanowire_core.scenario import load_scenario
 
     rng = np.random.default_rng([seed, int.from_bytes(hashlib.sha256(fam.name.encode()).digest()[:4], "big"), index])
     base = load_scenario(fam.base).to_dict()
@@ -286,7 +286,7 @@ def _with_controller(scenario: dict, ctrl: ControllerSpec) -> dict:
 
 def expand(spec: Spec) -> list[Case]:
     """Every case of the spec, in a fixed order; the same spec gives the same cases."""
-    from twin.scenario import Scenario, load_scenario
+    from nanowire_core.scenario import Scenario, load_scenario
 
     cases: list[Case] = []
     bases = []
@@ -354,7 +354,7 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
     try:
         from twin.floor import physical_floor
         from twin.inprocess import run_in_process
-        from twin.scenario import Scenario
+        from nanowire_core.scenario import Scenario
 
         scenario = Scenario.from_dict(case.scenario, source=case.id)
         fmu = _shipped_fmu(fmu_blob, fmu_name) if fmu_blob is not None else None
@@ -383,8 +383,8 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
 
 
 def _case_recorder(path: Path, scenario, fmu):
-    from twin.bus import Keys
-    from twin.messages import encode_command, encode_state
+    from nanowire_core.bus import Keys
+    from nanowire_core.messages import encode_command, encode_state
     from twin.recording import Recorder
 
     keys = Keys()
@@ -460,7 +460,7 @@ def format_summary(summary: list[dict]) -> str:
 
 
 def write_cases(cases: list[Case], out_dir: Path) -> None:
-    from twin.scenario import dict_to_toml
+    from nanowire_core.scenario import dict_to_toml
 
     d = out_dir / "cases"
     d.mkdir(parents=True, exist_ok=True)
@@ -478,7 +478,7 @@ def run_sweep(spec_path: Path | str, out_dir: Path | str, *, scheduler: str | No
     from tqdm import tqdm
 
     from plant_fmu.build import cached_fmu
-    from twin.scenario import Scenario
+    from nanowire_core.scenario import Scenario
 
     spec = load_spec(spec_path)
     out = Path(out_dir)

@@ -23,7 +23,7 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 class ConfigError(ValueError):
     """A Zenoh configuration file that cannot be used; the message says why."""
 DEFAULT_PORT = 7447
-MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # above every payload limit of twin.messages
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # above every payload limit of nanowire_core.messages
 
 
 @dataclass(frozen=True)
