@@ -328,3 +328,59 @@ def test_only_the_fmi_functions_are_exported(fmi, tmp_path):
     out = subprocess.run(["nm", "-D", "--defined-only", str(binary)], capture_output=True, text=True, check=True)
     names = [line.split()[-1] for line in out.stdout.splitlines() if line.strip()]
     assert names and all(n.startswith(f"fmi{fmi}") for n in names), [n for n in names if not n.startswith("fmi")]
+
+
+@pytest.mark.parametrize("fmi", [3, 2])
+def test_fmu_state_get_set_and_serialise_round_trip(fmi):
+    """With noise on: the state includes the random generator, so a restored run repeats exactly."""
+    from fmpy.fmi1 import FMICallException
+
+    path = cached_fmu(Structure(2, 3, 2), fmi=fmi)
+    slave, vrs, cleanup = _slave(path, fmi)
+    x = [vrs["x[1]"], vrs["x[2]"]] if fmi == 2 else [vrs["x"]]
+    noise = vrs["noise"]
+    get = (lambda: slave.getReal(x)) if fmi == 2 else (lambda: slave.getFloat64(x, 2))
+    get_state, set_state, free_state, ser, deser = (
+        (slave.getFMUstate, slave.setFMUstate, slave.freeFMUstate, slave.serializeFMUstate, slave.deSerializeFMUstate)
+        if fmi == 2 else
+        (slave.getFMUState, slave.setFMUState, slave.freeFMUState, slave.serializeFMUState, slave.deserializeFMUState)
+    )  # fmt: skip
+    try:
+        slave.instantiate()
+        if fmi == 2:
+            slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        (slave.setBoolean if fmi == 2 else slave.setBoolean)([noise], [True])
+        slave.exitInitializationMode()
+        t = 0.0
+        for _ in range(5):
+            slave.doStep(t, 0.1)
+            t += 0.1
+        state = get_state()
+        blob = bytes(ser(state))
+        for _ in range(5):
+            slave.doStep(t, 0.1)
+            t += 0.1
+        after = get()
+        set_state(state)
+        for k in range(5):
+            slave.doStep(0.5 + 0.1 * k, 0.1)
+        assert get() == after, "restored: the same noisy steps again"
+        free_state(state)
+        restored = deser(blob)
+        set_state(restored)
+        for k in range(5):
+            slave.doStep(0.5 + 0.1 * k, 0.1)
+        assert get() == after, "deserialised: the same again"
+        free_state(restored)
+        with pytest.raises(FMICallException):
+            deser(blob[:-1])
+        broken = bytearray(blob)
+        broken[0] ^= 0xFF
+        with pytest.raises(FMICallException):
+            deser(bytes(broken))
+        slave.doStep(1.0, 0.1)  # the instance is fine after refused states
+        slave.terminate()
+        slave.freeInstance()
+    finally:
+        cleanup()

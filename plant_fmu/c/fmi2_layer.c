@@ -218,29 +218,43 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 }
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    (void)FMUstate;
-    return unsupported(c, "fmi2GetFMUstate");
+    CHECK_INSTANCE(c);
+    if (!FMUstate) return unsupported(c, "fmi2GetFMUstate with a NULL pointer");
+    Plant *copy = plant_state_copy(PLANT(c), (Plant *)*FMUstate);
+    if (!copy) return fmi2Error;
+    *FMUstate = copy;
+    return fmi2OK;
 }
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
-    (void)FMUstate;
-    return unsupported(c, "fmi2SetFMUstate");
+    CHECK_INSTANCE(c);
+    if (!FMUstate) return unsupported(c, "fmi2SetFMUstate with a NULL state");
+    plant_state_restore(PLANT(c), (const Plant *)FMUstate);
+    return fmi2OK;
 }
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    (void)FMUstate;
-    return unsupported(c, "fmi2FreeFMUstate");
+    (void)c;
+    if (FMUstate && *FMUstate) {
+        free(*FMUstate);
+        *FMUstate = NULL;
+    }
+    return fmi2OK;
 }
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
-    (void)FMUstate; (void)size;
-    return unsupported(c, "fmi2SerializedFMUstateSize");
+    CHECK_INSTANCE(c);
+    (void)FMUstate;
+    if (!size) return fmi2Error;
+    *size = plant_serialized_size();
+    return fmi2OK;
 }
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
-    (void)FMUstate; (void)serializedState; (void)size;
-    return unsupported(c, "fmi2SerializeFMUstate");
+    CHECK_INSTANCE(c);
+    return (fmi2Status)plant_serialize(PLANT(c), (const Plant *)FMUstate, (unsigned char *)serializedState, size);
 }
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
                                    fmi2FMUstate *FMUstate) {
-    (void)serializedState; (void)size; (void)FMUstate;
-    return unsupported(c, "fmi2DeSerializeFMUstate");
+    CHECK_INSTANCE(c);
+    if (!FMUstate) return fmi2Error;
+    return (fmi2Status)plant_deserialize(PLANT(c), (const unsigned char *)serializedState, size, (Plant **)FMUstate);
 }
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
                                         const fmi2ValueReference vKnown_ref[], size_t nKnown, const fmi2Real dvKnown[],

@@ -308,10 +308,9 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference
 
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
     CHECK_INSTANCE(instance);
-    Plant *src = PLANT(instance);
-    Plant *copy = *FMUState ? (Plant *)*FMUState : (Plant *)malloc(sizeof(Plant));
+    if (!FMUState) return unsupported(instance, "fmi3GetFMUState with a NULL pointer");
+    Plant *copy = plant_state_copy(PLANT(instance), (Plant *)*FMUState);
     if (!copy) return fmi3Error;
-    memcpy(copy, src, sizeof(Plant));
     *FMUState = copy;
     return fmi3OK;
 }
@@ -319,19 +318,7 @@ fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
     CHECK_INSTANCE(instance);
     if (!FMUState) return unsupported(instance, "fmi3SetFMUState with a NULL state");
-    Plant *dst = PLANT(instance);
-    const Plant *src = (const Plant *)FMUState;
-    /* Keep this instance's identity and work memory; take everything else. */
-    Plant keep = *dst;
-    memcpy(dst, src, sizeof(Plant));
-    memcpy(dst->name, keep.name, sizeof keep.name);
-    dst->env = keep.env;
-    dst->logger = keep.logger;
-    dst->logging_on = keep.logging_on;
-    dst->arg = keep.arg;
-    dst->res = keep.res;
-    dst->iw = keep.iw;
-    dst->w = keep.w;
+    plant_state_restore(PLANT(instance), (const Plant *)FMUState);
     return fmi3OK;
 }
 
@@ -345,19 +332,23 @@ fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
 }
 
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState, size_t *size) {
-    (void)FMUState; (void)size;
-    return unsupported(instance, "fmi3SerializedFMUStateSize");
+    CHECK_INSTANCE(instance);
+    (void)FMUState;
+    if (!size) return fmi3Error;
+    *size = plant_serialized_size();
+    return fmi3OK;
 }
 
 fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState, fmi3Byte serializedState[], size_t size) {
-    (void)FMUState; (void)serializedState; (void)size;
-    return unsupported(instance, "fmi3SerializeFMUState");
+    CHECK_INSTANCE(instance);
+    return (fmi3Status)plant_serialize(PLANT(instance), (const Plant *)FMUState, serializedState, size);
 }
 
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[], size_t size,
                                    fmi3FMUState *FMUState) {
-    (void)serializedState; (void)size; (void)FMUState;
-    return unsupported(instance, "fmi3DeserializeFMUState");
+    CHECK_INSTANCE(instance);
+    if (!FMUState) return fmi3Error;
+    return (fmi3Status)plant_deserialize(PLANT(instance), serializedState, size, (Plant **)FMUState);
 }
 
 fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[], size_t nUnknowns,

@@ -522,3 +522,98 @@ PlantStatus plant_get_boolean(Plant *p, unsigned var, int *value) {
     *value = p->noise;
     return PLANT_OK;
 }
+
+/* ---- FMU state: snapshots and their serialised form ------------------------------------------ */
+
+/* A snapshot is a Plant whose identity and work memory are not used: the plant holds no other
+ * pointers, so a copy is the whole state (time, states, inputs, parameters, mode, RNG). */
+Plant *plant_state_copy(const Plant *p, Plant *into) {
+    Plant *copy = into ? into : (Plant *)malloc(sizeof(Plant));
+    if (!copy) return NULL;
+    memcpy(copy, p, sizeof(Plant));
+    copy->env = NULL;
+    copy->logger = NULL;
+    copy->arg = NULL;
+    copy->res = NULL;
+    copy->iw = NULL;
+    copy->w = NULL;
+    return copy;
+}
+
+void plant_state_restore(Plant *dst, const Plant *state) {
+    Plant keep = *dst; /* this instance's identity and work memory stay */
+    memcpy(dst, state, sizeof(Plant));
+    memcpy(dst->name, keep.name, sizeof keep.name);
+    dst->env = keep.env;
+    dst->logger = keep.logger;
+    dst->logging_on = keep.logging_on;
+    dst->arg = keep.arg;
+    dst->res = keep.res;
+    dst->iw = keep.iw;
+    dst->w = keep.w;
+}
+
+/* Serialised: magic, format version, this build's instantiation token (a state fits only the
+ * binary it came from: same structure, same layout), then the snapshot's bytes. */
+#define STATE_MAGIC "NWPLANT"
+#define STATE_VERSION 1u
+#define STATE_TOKEN_BYTES 64
+
+typedef struct {
+    char magic[8];
+    uint32_t version;
+    uint32_t plant_bytes;
+    char token[STATE_TOKEN_BYTES];
+} StateHeader;
+
+size_t plant_serialized_size(void) { return sizeof(StateHeader) + sizeof(Plant); }
+
+PlantStatus plant_serialize(Plant *log_to, const Plant *state, unsigned char *buffer, size_t size) {
+    if (!state || !buffer || size < plant_serialized_size()) {
+        plant_log(log_to, PLANT_ERROR, "logStatusError", "serialise: a state and a buffer of %zu bytes are needed",
+                  plant_serialized_size());
+        return PLANT_ERROR;
+    }
+    StateHeader h;
+    memset(&h, 0, sizeof h);
+    memcpy(h.magic, STATE_MAGIC, sizeof STATE_MAGIC);
+    h.version = STATE_VERSION;
+    h.plant_bytes = (uint32_t)sizeof(Plant);
+    snprintf(h.token, sizeof h.token, "%s", INSTANTIATION_TOKEN);
+    Plant clean;
+    plant_state_copy(state, &clean); /* no pointers in the bytes */
+    memcpy(buffer, &h, sizeof h);
+    memcpy(buffer + sizeof h, &clean, sizeof clean);
+    return PLANT_OK;
+}
+
+PlantStatus plant_deserialize(Plant *log_to, const unsigned char *buffer, size_t size, Plant **state) {
+    StateHeader h;
+    if (!buffer || !state || size != plant_serialized_size()) {
+        plant_log(log_to, PLANT_ERROR, "logStatusError",
+                  "deserialise: expected %zu bytes of a serialised plant state, got %zu", plant_serialized_size(), size);
+        return PLANT_ERROR;
+    }
+    memcpy(&h, buffer, sizeof h);
+    h.token[STATE_TOKEN_BYTES - 1] = '\0';
+    if (memcmp(h.magic, STATE_MAGIC, sizeof STATE_MAGIC) != 0 || h.version != STATE_VERSION ||
+        h.plant_bytes != sizeof(Plant)) {
+        plant_log(log_to, PLANT_ERROR, "logStatusError", "deserialise: not a serialised state of this plant FMU");
+        return PLANT_ERROR;
+    }
+    if (strcmp(h.token, INSTANTIATION_TOKEN) != 0) {
+        plant_log(log_to, PLANT_ERROR, "logStatusError",
+                  "deserialise: the state comes from another build (%s), this is %s", h.token, INSTANTIATION_TOKEN);
+        return PLANT_ERROR;
+    }
+    Plant *s = *state ? *state : (Plant *)malloc(sizeof(Plant));
+    if (!s) return PLANT_ERROR;
+    memcpy(s, buffer + sizeof h, sizeof(Plant));
+    if (s->mode < PLANT_INSTANTIATED || s->mode > PLANT_TERMINATED || s->substeps < 1) {
+        if (!*state) free(s);
+        plant_log(log_to, PLANT_ERROR, "logStatusError", "deserialise: the state's mode or substeps are not valid");
+        return PLANT_ERROR;
+    }
+    *state = s;
+    return PLANT_OK;
+}

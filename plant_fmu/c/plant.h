@@ -72,4 +72,12 @@ PlantStatus plant_get_integer(Plant *p, unsigned var, int64_t *value);
 PlantStatus plant_set_boolean(Plant *p, unsigned var, int value);
 PlantStatus plant_get_boolean(Plant *p, unsigned var, int *value);
 
+/* FMU state: a snapshot (a Plant without identity or work memory), restored into an instance;
+ * serialised with a header that ties it to this build. */
+Plant *plant_state_copy(const Plant *p, Plant *into);
+void plant_state_restore(Plant *dst, const Plant *state);
+size_t plant_serialized_size(void);
+PlantStatus plant_serialize(Plant *log_to, const Plant *state, unsigned char *buffer, size_t size);
+PlantStatus plant_deserialize(Plant *log_to, const unsigned char *buffer, size_t size, Plant **state);
+
 #endif
