@@ -215,8 +215,19 @@ class PlantModel:
             "plant_noise", [self.P], [ca.sqrt(2.0 * d_t), ca.sqrt(2.0 * d_r)], ["P"], ["st", "sr"]
         )
 
+    @cached_property
+    def fields_jvp(self) -> ca.Function:
+        """d(Ex, Ey) for a change dU of the voltages at the current poses: the FMU's directional
+        derivative of its field outputs with respect to its input u (linear in U: exact)."""
+        X, U, _, P, _ = self._mx
+        dU = ca.MX.sym("dU", self.structure.n_electrodes)
+        out = self._wire_outputs(X, U, ca.MX(1.0), P)
+        ex, ey = out[3, :].T, out[4, :].T
+        return ca.Function("plant_fields_jvp", [X, U, P, dU], [ca.jtimes(ex, U, dU), ca.jtimes(ey, U, dU)],
+                           ["X", "U", "P", "dU"], ["dEx", "dEy"])  # fmt: skip
+
     def functions(self) -> list[ca.Function]:
-        return [self.rk4, self.fields, self.noise_scales, self.stiffness]
+        return [self.rk4, self.fields, self.fields_jvp, self.noise_scales, self.stiffness]
 
 
 def integrate_reference(

@@ -181,7 +181,8 @@ def model_description_fmi3(s: Structure, token: str, identifier: str) -> str:
     out = _header(s, "3.0", token, identifier)
     out.append(
         f'  <CoSimulation modelIdentifier="{identifier}" canHandleVariableCommunicationStepSize="true"'
-        ' canGetAndSetFMUState="true" canSerializeFMUState="true" hasEventMode="false"'
+        ' canGetAndSetFMUState="true" canSerializeFMUState="true" providesDirectionalDerivatives="true"'
+        ' hasEventMode="false"'
         ' providesIntermediateUpdate="false"/>'
     )
     out.append(_unit_definitions())
@@ -236,7 +237,8 @@ def model_description_fmi2(s: Structure, token: str, identifier: str, sources: l
     out = _header(s, "2.0", token, identifier)
     # the FMU allocates its own memory (calloc), not through the importer's callbacks
     out.append(f'  <CoSimulation modelIdentifier="{identifier}" canHandleVariableCommunicationStepSize="true" '
-               'canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" canSerializeFMUstate="true">')
+               'canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
+               'providesDirectionalDerivative="true">')
     out.append("    <SourceFiles>")
     out += [f'      <File name="{f}"/>' for f in sources]
     out.append("    </SourceFiles>")

@@ -384,3 +384,61 @@ def test_fmu_state_get_set_and_serialise_round_trip(fmi):
         slave.freeInstance()
     finally:
         cleanup()
+
+
+@pytest.mark.parametrize("fmi", [3, 2])
+def test_directional_derivatives_match_finite_differences(fmi):
+    """d(Ex, Ey)/du along a random seed, from CasADi's forward mode in the C, against central
+    differences of the field outputs themselves (they feed through from u)."""
+    s = Structure(2, 3, 2)
+    n, m = s.n_wires, s.n_electrodes
+    slave, vrs, cleanup = _slave(cached_fmu(s, fmi=fmi), fmi)
+    rng = np.random.default_rng(4)
+    if fmi == 3:
+        u_vr, outs = [vrs["u"]], [vrs["Ex"], vrs["Ey"], vrs["x"]]
+
+        def set_u(u):
+            slave.setFloat64(u_vr, list(u))
+
+        def fields():
+            return np.array(slave.getFloat64([vrs["Ex"], vrs["Ey"]], 2 * n))
+
+        def derivative(seed):
+            return np.array(slave.getDirectionalDerivative(outs, u_vr, list(seed), 3 * n))
+    else:
+        u_vr = [vrs[f"u[{j + 1}]"] for j in range(m)]
+        outs = [vrs[f"{k}[{i + 1}]"] for k in ("Ex", "Ey", "x") for i in range(n)]
+
+        def set_u(u):
+            slave.setReal(u_vr, list(u))
+
+        def fields():
+            return np.array(slave.getReal(outs[: 2 * n]))
+
+        def derivative(seed):
+            return np.array(slave.getDirectionalDerivative(outs, u_vr, list(seed)))
+    try:
+        slave.instantiate()
+        if fmi == 2:
+            slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.exitInitializationMode()
+        u = rng.uniform(-150, 150, m)
+        set_u(u)
+        slave.doStep(0.0, 0.1)  # the wires away from their start
+        for _ in range(3):
+            seed = rng.normal(size=m)
+            set_u(u)
+            d = derivative(seed)
+            h = 1.0  # V: the field is linear in u, so the differences are exact but for rounding
+            set_u(u + h * seed)
+            plus = fields()
+            set_u(u - h * seed)
+            minus = fields()
+            fd = (plus - minus) / (2 * h)
+            assert np.allclose(d[: 2 * n], fd, rtol=1e-9, atol=1e-9 * np.abs(fd).max()), (d, fd)
+            assert np.all(d[2 * n :] == 0.0), "positions do not move within an instant"
+        slave.terminate()
+        slave.freeInstance()
+    finally:
+        cleanup()

@@ -259,8 +259,32 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
                                         const fmi2ValueReference vKnown_ref[], size_t nKnown, const fmi2Real dvKnown[],
                                         fmi2Real dvUnknown[]) {
-    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
-    return unsupported(c, "fmi2GetDirectionalDerivative");
+    CHECK_INSTANCE(c);
+    enum { MAX_VARS = 4096 };
+    static const size_t one = 1;
+    if (nUnknown > MAX_VARS || nKnown > MAX_VARS)
+        return unsupported(c, "fmi2GetDirectionalDerivative with more than 4096 variables at once");
+    unsigned *uvar = (unsigned *)malloc((nUnknown + nKnown + 1) * sizeof(unsigned));
+    size_t *idx = (size_t *)malloc((nUnknown + nKnown + 1) * 2 * sizeof(size_t));
+    if (!uvar || !idx) {
+        free(uvar);
+        free(idx);
+        return fmi2Error;
+    }
+    unsigned *kvar = uvar + nUnknown;
+    size_t *ufirst = idx, *kfirst = idx + nUnknown, *counts = idx + nUnknown + nKnown;
+    fmi2Status status = fmi2OK;
+    for (size_t i = 0; i < nUnknown && status == fmi2OK; i++)
+        if (!decode(c, vUnknown_ref[i], &uvar[i], &ufirst[i])) status = fmi2Error;
+    for (size_t i = 0; i < nKnown && status == fmi2OK; i++)
+        if (!decode(c, vKnown_ref[i], &kvar[i], &kfirst[i])) status = fmi2Error;
+    for (size_t i = 0; i < nUnknown + nKnown; i++) counts[i] = one;
+    if (status == fmi2OK)
+        status = (fmi2Status)plant_directional_derivative(PLANT(c), nUnknown, uvar, ufirst, counts, nKnown, kvar, kfirst,
+                                                          counts, dvKnown, dvUnknown);
+    free(uvar);
+    free(idx);
+    return status;
 }
 
 /* Model Exchange functions: not part of this Co-Simulation FMU. */

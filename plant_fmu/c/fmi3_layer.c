@@ -354,9 +354,31 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
 fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[], size_t nUnknowns,
                                         const fmi3ValueReference knowns[], size_t nKnowns, const fmi3Float64 seed[],
                                         size_t nSeed, fmi3Float64 sensitivity[], size_t nSensitivity) {
-    (void)unknowns; (void)nUnknowns; (void)knowns; (void)nKnowns; (void)seed; (void)nSeed; (void)sensitivity;
-    (void)nSensitivity;
-    return unsupported(instance, "fmi3GetDirectionalDerivative");
+    CHECK_INSTANCE(instance);
+    enum { MAX_VARS = 64 };
+    unsigned uvar[MAX_VARS], kvar[MAX_VARS];
+    size_t ufirst[MAX_VARS] = {0}, kfirst[MAX_VARS] = {0}, ucount[MAX_VARS], kcount[MAX_VARS];
+    size_t nu_total = 0, nk_total = 0;
+    if (nUnknowns > MAX_VARS || nKnowns > MAX_VARS)
+        return unsupported(instance, "fmi3GetDirectionalDerivative with more than 64 variables at once");
+    for (size_t i = 0; i < nUnknowns; i++) {
+        uvar[i] = unknowns[i];
+        ucount[i] = plant_var_length(unknowns[i]);
+        nu_total += ucount[i];
+    }
+    for (size_t i = 0; i < nKnowns; i++) {
+        kvar[i] = knowns[i];
+        kcount[i] = plant_var_length(knowns[i]);
+        nk_total += kcount[i];
+    }
+    if (nSeed != nk_total || nSensitivity != nu_total) {
+        plant_log(PLANT(instance), PLANT_ERROR, "logStatusError",
+                  "fmi3GetDirectionalDerivative: %zu seed and %zu sensitivity values given, the variables have %zu and %zu",
+                  nSeed, nSensitivity, nk_total, nu_total);
+        return fmi3Error;
+    }
+    return (fmi3Status)plant_directional_derivative(PLANT(instance), nUnknowns, uvar, ufirst, ucount, nKnowns, kvar,
+                                                    kfirst, kcount, seed, sensitivity);
 }
 
 fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[], size_t nUnknowns,

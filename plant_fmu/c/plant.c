@@ -94,6 +94,8 @@ Plant *plant_new(const char *name, void *env, PlantLogger logger, int logging_on
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     plant_fields_work(&a, &r, &i, &w);
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
+    plant_fields_jvp_work(&a, &r, &i, &w);
+    n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     plant_noise_work(&a, &r, &i, &w);
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     plant_stiffness_work(&a, &r, &i, &w);
@@ -184,6 +186,7 @@ static void compute_fields(Plant *p) {
     p->res[0] = p->Ex;
     p->res[1] = p->Ey;
     plant_fields(p->arg, p->res, p->iw, p->w, 0);
+    p->fields_stale = 0;
 }
 
 PlantStatus plant_enter_initialization(Plant *p, double start_time) {
@@ -445,6 +448,7 @@ PlantStatus plant_set_float64(Plant *p, unsigned var, size_t first, size_t count
         }
         slot[first + k] = v;
     }
+    if (var == VR_U) p->fields_stale = 1;
     if (var == VR_U_BOUND) { /* the bound applies to voltages set before it, too */
         for (size_t k = 0; k < N_ELECTRODES; k++) {
             if (fabs(p->u[k]) > p->u_bound) {
@@ -463,6 +467,8 @@ PlantStatus plant_set_float64(Plant *p, unsigned var, size_t first, size_t count
 PlantStatus plant_get_float64(Plant *p, unsigned var, size_t first, size_t count, double *values) {
     size_t len;
     VarKind kind;
+    /* Ex, Ey feed through from u: after a new u, before the next step, they are the new u's */
+    if ((var == VR_EX || var == VR_EY) && p->fields_stale && p->mode != PLANT_INSTANTIATED) compute_fields(p);
     double *slot = float64_slot(p, var, &len, &kind);
     if (!slot) {
         plant_log(p, PLANT_ERROR, "logStatusError", "unknown Float64 value reference %u", var);
@@ -615,5 +621,44 @@ PlantStatus plant_deserialize(Plant *log_to, const unsigned char *buffer, size_t
         return PLANT_ERROR;
     }
     *state = s;
+    return PLANT_OK;
+}
+
+/* ---- directional derivatives ------------------------------------------------------------------ */
+
+PlantStatus plant_directional_derivative(Plant *p, size_t n_unknown, const unsigned *uvar, const size_t *ufirst,
+                                         const size_t *ucount, size_t n_known, const unsigned *kvar,
+                                         const size_t *kfirst, const size_t *kcount, const double *seed,
+                                         double *sensitivity) {
+    double dU[N_ELECTRODES] = {0};
+    double dEx[N_WIRES], dEy[N_WIRES];
+    size_t s = 0;
+    for (size_t i = 0; i < n_known; i++) {
+        if (kvar[i] != VR_U && kvar[i] != VR_AC_SCALE) {
+            plant_log(p, PLANT_ERROR, "logStatusError",
+                      "directional derivatives are with respect to the inputs u and ac_scale, not variable %u", kvar[i]);
+            return PLANT_ERROR;
+        }
+        for (size_t c = 0; c < kcount[i]; c++, s++)
+            if (kvar[i] == VR_U) dU[kfirst[i] + c] += seed[s]; /* ac_scale: no output depends on it at once */
+    }
+    p->arg[0] = p->X;
+    p->arg[1] = p->u;
+    p->arg[2] = p->P;
+    p->arg[3] = dU;
+    p->res[0] = dEx;
+    p->res[1] = dEy;
+    plant_fields_jvp(p->arg, p->res, p->iw, p->w, 0);
+    s = 0;
+    for (size_t i = 0; i < n_unknown; i++) {
+        const double *src = uvar[i] == VR_EX ? dEx : uvar[i] == VR_EY ? dEy : NULL;
+        if (!src && uvar[i] != VR_X && uvar[i] != VR_Y && uvar[i] != VR_THETA) {
+            plant_log(p, PLANT_ERROR, "logStatusError",
+                      "directional derivatives are of the outputs x, y, theta, Ex and Ey, not variable %u", uvar[i]);
+            return PLANT_ERROR;
+        }
+        for (size_t c = 0; c < ucount[i]; c++, s++)
+            sensitivity[s] = src ? src[ufirst[i] + c] : 0.0; /* states do not move within an instant */
+    }
     return PLANT_OK;
 }

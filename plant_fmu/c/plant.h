@@ -32,6 +32,7 @@ typedef struct {
     double ac_scale;
     double X[N_STATES];      /* x[n], y[n], theta[n] */
     double Ex[N_WIRES], Ey[N_WIRES];
+    int fields_stale;        /* u changed since Ex, Ey were computed */
     double P[N_PARAMS];      /* physics parameters in the layout of plant_fmu/model.py */
     double x0[N_WIRES], y0[N_WIRES], theta0[N_WIRES];
     double u_bound;
@@ -71,6 +72,13 @@ PlantStatus plant_set_integer(Plant *p, unsigned var, int64_t value);
 PlantStatus plant_get_integer(Plant *p, unsigned var, int64_t *value);
 PlantStatus plant_set_boolean(Plant *p, unsigned var, int value);
 PlantStatus plant_get_boolean(Plant *p, unsigned var, int *value);
+
+/* Directional derivative of outputs (x, y, theta: 0; Ex, Ey) with respect to the inputs (u;
+ * ac_scale: 0), for lists of variables with element ranges; seed and sensitivity in that order. */
+PlantStatus plant_directional_derivative(Plant *p, size_t n_unknown, const unsigned *uvar, const size_t *ufirst,
+                                         const size_t *ucount, size_t n_known, const unsigned *kvar,
+                                         const size_t *kfirst, const size_t *kcount, const double *seed,
+                                         double *sensitivity);
 
 /* FMU state: a snapshot (a Plant without identity or work memory), restored into an instance;
  * serialised with a header that ties it to this build. */
