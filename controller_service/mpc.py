@@ -279,6 +279,9 @@ class MPCProblem:
         wire_step = _wire_step(model, self.full, self.substeps).map(n)
         wire_field = _wire_field(model).map(n) if s.field_model == "exact" else None
 
+        def wire(name):  # one nominal parameter of every wire, an n-vector
+            return Wp[WIRE_PARAMETERS.index(name), :].T
+
         def per_wire(v, rows):  # [a_1..a_n, b_1..b_n, ...] -> rows x n, one column per wire
             return ca.reshape(v, n, rows).T
 
@@ -302,14 +305,14 @@ class MPCProblem:
                 th = x[2 * n :]
                 nxt = stacked(wire_step(per_wire(x, k), per_wire(e, 2), Wp))
             else:  # the paper's Eq. 7 headings, Eq. 9 positions
-                rate = physics.ac_rotation_rate(Wp[2, :].T, Wp[6, :].T, Wp[7, :].T)
+                rate = physics.ac_rotation_rate(wire("epsilon"), wire("omega_ac"), wire("ac_scale"))
                 th = th0 + rate * (j * model.dt)
                 nxt = stacked(wire_step(per_wire(x, k), th.T, per_wire(e, 2), Wp))
             if self.hard:
                 return nxt, ca.cos(th) * e[n:] - ca.sin(th) * e[:n]  # E_perp = 0
             if s.w_alignment > 0:
                 rates = physics.alignment_rate(
-                    th, e[:n] * E_REF, e[n:] * E_REF, Wp[3, :].T, Wp[4, :].T, Wp[5, :].T
+                    th, e[:n] * E_REF, e[n:] * E_REF, wire("kappa"), wire("eps_fluid"), wire("viscosity")
                 )
                 return nxt, rates * model.dt  # heading change in one step by the DC torque, rad
             return nxt, None
