@@ -25,23 +25,11 @@ class IndependentController(Controller):
         self.regularisation = float(scenario.controller.get("r_voltage", 1e-6)) if scenario.controller.get(
             "name") == self.name else 1e-6  # fmt: skip
 
-    def _velocity_matrix(self, positions: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """A with v = A u: mobility (zeta_par p p^T + zeta_perp (I - p p^T)) B_i(p_i), stacked."""
-        m = self.model
-        gains = m.gains(positions)  # (n, 2, m)
-        rows = []
-        for i in range(m.n_wires):
-            p = np.array([np.cos(theta[i]), np.sin(theta[i])])
-            pp = np.outer(p, p)
-            mob = m.mobility * (m.zeta_par[i] * pp + m.zeta_perp[i] * (np.eye(2) - pp))
-            rows.append(mob @ gains[i])
-        return np.vstack(rows)
-
     def step(self, observation: Observation) -> Command:
         t0 = time.perf_counter()
         m = self.model
         pos = observation.positions
-        a = self._velocity_matrix(pos, observation.theta_rad)
+        a = m.velocity_gains(pos, observation.theta_rad).reshape(-1, m.n_electrodes)  # rows vx_1, vy_1, ...
         v_des = ((m.targets - pos) / m.dt).ravel()
         # scale rows to um/s and voltages to u_bound so the problem is well conditioned
         scale = m.u_bound

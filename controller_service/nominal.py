@@ -20,6 +20,7 @@ Public API (SI throughout: m, rad, s, V)::
     model.gain(x, y)                     # 2 x m field per volt at one point (CasADi expression)
     model.gains(positions)               # (n, 2, m) numpy: B_i(p_i) of every wire
     model.gains_with_gradients(positions)  # B_i, dB_i/dx, dB_i/dy: three (n, 2, m) numpy arrays
+    model.velocity_gains(positions, theta)  # (n, 2, m) numpy: v_i = A_i u at the headings
     model.predicted_headings(theta0, k)  # (k + 1, n) numpy: theta0 + heading_rate * j * dt
     model.fields(P, U)                   # (E_x, E_y) at every wire (CasADi n-vectors)
     model.velocities(P, theta, U)        # (v_x, v_y) of every wire (CasADi n-vectors)
@@ -101,6 +102,11 @@ class NominalModel:
             [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m_), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m_)],
         ).map(self.n_wires)
         P, th, U = ca.SX.sym("P", 2 * n), ca.SX.sym("theta", n), ca.SX.sym("U", m)
+        # velocity per unit field along x and along y: the mobility tensor of every wire, n x 4
+        one, zero = ca.DM.ones(n), ca.DM.zeros(n)
+        vxx, vyx = physics.velocity(th, one, zero, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity)
+        vxy, vyy = physics.velocity(th, zero, one, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity)
+        self._mobility_fn = ca.Function("mobility", [th], [ca.horzcat(vxx, vxy, vyx, vyy)])
         vx, vy = self.velocities(P, th, U)
         self.step_fn = ca.Function(
             "F", [P, th, U], [P + self.dt * ca.vertcat(vx, vy)], ["P", "theta", "U"], ["P_next"]
@@ -125,6 +131,12 @@ class NominalModel:
             np.asarray(v).reshape(2, n, m).transpose(1, 0, 2)
             for v in self._gain_grad_fn(pos[:, 0], pos[:, 1])
         )
+
+    def velocity_gains(self, positions, theta) -> np.ndarray:
+        """A_i with v_i = A_i u for every wire (n, 2, m): the mobility tensor at its heading times
+        B_i(p_i), numpy; positions (n, 2) in m, theta (n,) in rad."""
+        mob = np.asarray(self._mobility_fn(np.asarray(theta, dtype=float))).reshape(self.n_wires, 2, 2)
+        return np.einsum("nij,njm->nim", mob, self.gains(positions))
 
     def fields(self, P, U):
         """(E_x, E_y) at every wire for stacked positions P and voltages U (CasADi n-vectors)."""

@@ -107,3 +107,16 @@ def test_without_a_compiler_the_interpreted_solver_steps(tmp_path, monkeypatch):
     cmd = ctrl.step(first_observation(s))
     assert cmd.diagnostics.status == "ok" and np.all(np.isfinite(cmd.u_V))
     assert not list((tmp_path / "nlp").glob("*.so"))
+
+
+def test_velocity_gains_give_the_models_velocities():
+    model = NominalModel(load_scenario("paper-mpc-6"))
+    rng = np.random.default_rng(8)
+    n, m = model.n_wires, model.n_electrodes
+    pos = random_positions(model, rng, n)
+    theta = rng.uniform(-np.pi, np.pi, n)
+    u = rng.uniform(-1, 1, m) * model.u_bound
+    v = model.velocity_gains(pos, theta) @ u  # (n, 2)
+    vx, vy = model.velocities(np.concatenate([pos[:, 0], pos[:, 1]]), theta, u)
+    expected = np.column_stack([np.asarray(vx).ravel(), np.asarray(vy).ravel()])
+    assert np.allclose(v, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
