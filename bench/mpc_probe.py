@@ -25,12 +25,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller_service.base import Observation  # noqa: E402
 from controller_service.mpc import MPCController  # noqa: E402
-from twin.plant import open_plant  # noqa: E402
+from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import load_scenario  # noqa: E402
 
-UM = 1e-6
 
 
 def _value(text: str):
@@ -43,54 +41,24 @@ def _value(text: str):
 def run(scenario, max_steps: int | None = None, progress: bool = True, controller=None) -> dict:
     """Closed loop of scenario: steps, arrival, final errors (um), solve times (ms), statuses."""
     ctrl = controller or MPCController()
-    ctrl.reset(scenario)
-    n = scenario.n_wires
-    targets = scenario.targets_m()
-    tol = scenario.run.tolerance_um * UM
-    dt = scenario.run.dt_s
-    max_steps = max_steps or scenario.run.max_steps
-    x0 = scenario.initial_state()
-    x, y, th = x0[:n].copy(), x0[n : 2 * n].copy(), x0[2 * n :].copy()
-    times, statuses, u_max = [], Counter(), 0.0
-    bar = None
-    if progress:
-        try:
-            from tqdm import tqdm
+    statuses, u_max = Counter(), [0.0]
 
-            bar = tqdm(total=max_steps, unit="step", leave=False)
-        except ImportError:
-            bar = None
-    err = np.hypot(x - targets[:, 0], y - targets[:, 1])
-    steps = 0
+    def seen(k, outputs, cmd) -> None:
+        statuses[cmd.diagnostics.status] += 1
+        u_max[0] = max(u_max[0], float(np.max(np.abs(cmd.u_V))))
+
     t_wall = time.perf_counter()
-    with open_plant(scenario) as plant:
-        for k in range(max_steps):
-            if np.all(err <= tol):
-                break
-            cmd = ctrl.step(Observation(k, k * dt, x.copy(), y.copy(), th.copy()))
-            times.append(cmd.diagnostics.solve_time_s)
-            statuses[cmd.diagnostics.status] += 1
-            u_max = max(u_max, float(np.max(np.abs(cmd.u_V))))
-            out = plant.step(cmd.u_V, dt, cmd.ac_scale)
-            x, y, th = out[0].copy(), out[1].copy(), out[2].copy()
-            err = np.hypot(x - targets[:, 0], y - targets[:, 1])
-            steps = k + 1
-            if bar is not None:
-                bar.update(1)
-                if k % 20 == 0:
-                    bar.set_postfix(max_err_um=f"{err.max() / UM:.1f}")
-    if bar is not None:
-        bar.close()
-    t = np.asarray(times) if times else np.zeros(1)
+    r = run_in_process(scenario, ctrl, progress=progress, max_steps=max_steps, on_command=seen)
+    s = r.summary
     return {
         "scenario": scenario.name,
-        "steps": steps,
-        "arrived": bool(np.all(err <= tol)),
-        "final_error_um": (err / UM).tolist(),
-        "solve_ms_median": float(np.median(t) * 1e3),
-        "solve_ms_p95": float(np.percentile(t, 95) * 1e3),
-        "solve_ms_max": float(np.max(t) * 1e3),
-        "u_max_V": u_max,
+        "steps": s.steps,
+        "arrived": bool(s.success),
+        "final_error_um": list(s.final_error_um),
+        "solve_ms_median": s.solve_ms["median"],
+        "solve_ms_p95": s.solve_ms["p95"],
+        "solve_ms_max": s.solve_ms["max"],
+        "u_max_V": u_max[0],
         "statuses": dict(statuses),
         "wall_s": time.perf_counter() - t_wall,
     }

@@ -24,9 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller_service.base import Observation  # noqa: E402
 from controller_service.two_stage import TwoStageController  # noqa: E402
-from twin.plant import open_plant  # noqa: E402
+from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import load_scenario  # noqa: E402
 
 UM = 1e-6
@@ -68,51 +67,43 @@ class ProbeResult:
         return out
 
 
-def observation(step: int, t: float, out: np.ndarray) -> Observation:
-    return Observation(step, t, out[0].copy(), out[1].copy(), out[2].copy())
-
-
 def run(scenario, full: bool = False, controller: TwoStageController | None = None) -> ProbeResult:
     """Co-simulate scenario with the two-stage controller; see the module docstring."""
     ctrl = controller or TwoStageController()
-    ctrl.reset(scenario)
-    plan_time = ctrl.plan.solve_time_s
-    dt = scenario.run.dt_s
     targets = scenario.targets_m()
     tol = scenario.tolerance_m
     times, statuses = [], {}
-    plan_end = None
-    max_dev = 0.0
-    first_arrival = None
-    with open_plant(scenario) as plant:
-        out = plant.outputs.copy()
-        steps = 0
-        for step in range(scenario.run.max_steps):
-            err = np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1])
-            if np.all(err <= tol):
-                if first_arrival is None:
-                    first_arrival = step
-                if not full:
-                    break
-            cmd = ctrl.step(observation(step, step * dt, out))
-            d = cmd.diagnostics
-            statuses[d.status] = statuses.get(d.status, 0) + 1
-            if d.extra.get("stage") == "track":
-                times.append(d.solve_time_s)
-            plan = ctrl.plan
-            j = step - plan.start
-            if 0 <= j <= plan.steps:
-                dev = np.hypot(out[0] - plan.trajectory[j][:, 0], out[1] - plan.trajectory[j][:, 1])
-                max_dev = max(max_dev, float(dev.max()))
-            if step == plan.start + plan.steps:
-                plan_end = err.copy()
-            out = plant.step(cmd.u_V, dt, cmd.ac_scale).copy()
-            steps = step + 1
-        err = np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1])
-        if first_arrival is None and np.all(err <= tol):
-            first_arrival = steps
-        if plan_end is None and steps == ctrl.plan.start + ctrl.plan.steps:
-            plan_end = err.copy()
+    track = {"plan_end": None, "max_dev": 0.0, "first_arrival": None}
+
+    def errors(x, y):
+        return np.hypot(x - targets[:, 0], y - targets[:, 1])
+
+    def seen(step, out, cmd) -> None:  # out: the poses this command answers
+        track.setdefault("plan_time", ctrl.plan.solve_time_s)  # the first stage-1 plan's
+        err = errors(out[0], out[1])
+        if track["first_arrival"] is None and np.all(err <= tol):
+            track["first_arrival"] = step
+        d = cmd.diagnostics
+        statuses[d.status] = statuses.get(d.status, 0) + 1
+        if d.extra.get("stage") == "track":
+            times.append(d.solve_time_s)
+        plan = ctrl.plan
+        j = step - plan.start
+        if 0 <= j <= plan.steps:
+            dev = np.hypot(out[0] - plan.trajectory[j][:, 0], out[1] - plan.trajectory[j][:, 1])
+            track["max_dev"] = max(track["max_dev"], float(dev.max()))
+        if step == plan.start + plan.steps:
+            track["plan_end"] = err.copy()
+
+    r = run_in_process(scenario, ctrl, stop_on_success=not full, on_command=seen)
+    plan_time = track.get("plan_time", ctrl.plan.solve_time_s)
+    steps, n = r.summary.steps, scenario.n_wires
+    err = errors(r.states[-1, :n], r.states[-1, n : 2 * n])
+    first_arrival, plan_end, max_dev = track["first_arrival"], track["plan_end"], track["max_dev"]
+    if first_arrival is None and np.all(err <= tol):
+        first_arrival = steps
+    if plan_end is None and steps == ctrl.plan.start + ctrl.plan.steps:
+        plan_end = err.copy()
     return ProbeResult(
         scenario.name,
         steps,

@@ -12,48 +12,38 @@ from controller_service.base import Observation
 from controller_service.mpc import MPCController, MPCSettings
 from controller_service.nominal import NominalModel
 from controller_service.registry import create
-from twin.plant import open_plant
+from twin.inprocess import run_in_process
 from nanowire_core.scenario import load_scenario
 
 UM = 1e-6
 
 
 def closed_loop(scenario, max_steps: int | None = None) -> dict:
-    """Plant FMU and MPC until every wire is within tolerance at one step (or max_steps).
+    """Plant FMU and MPC (``run_in_process``) until every wire is within tolerance at one step.
 
-    Every command of every step is checked here: finite, one voltage per electrode, within
+    Every command of every step is checked as it comes: finite, one voltage per electrode, within
     +-u_bound; a violation fails the calling test at that step.
     """
-    ctrl = MPCController()
-    ctrl.reset(scenario)
-    n, m = scenario.n_wires, scenario.n_electrodes
-    ub = scenario.device.u_bound_V
-    tol = scenario.run.tolerance_um
-    targets = scenario.targets_m()
-    limit = max_steps or scenario.run.max_steps
+    m, ub = scenario.n_electrodes, scenario.device.u_bound_V
     statuses: dict[str, int] = {}
-    u_max = 0.0
-    with open_plant(scenario) as plant:
-        out = plant.outputs.copy()
-        k = 0
-        while True:
-            err = np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1]) / UM
-            if np.all(err <= tol) or k >= limit:
-                break
-            cmd = ctrl.step(Observation(k, k * scenario.run.dt_s, out[0], out[1], out[2]))
-            u = np.asarray(cmd.u_V, dtype=float)
-            assert u.shape == (m,), f"step {k}: {u.shape} voltages for {m} electrodes"
-            assert np.all(np.isfinite(u)), f"step {k}: non-finite command {u}"
-            assert np.max(np.abs(u)) <= ub, f"step {k}: |u| = {np.max(np.abs(u))} V > {ub} V"
-            u_max = max(u_max, float(np.max(np.abs(u))))
-            statuses[cmd.diagnostics.status] = statuses.get(cmd.diagnostics.status, 0) + 1
-            out = plant.step(u, scenario.run.dt_s, cmd.ac_scale).copy()
-            k += 1
+    u_max = [0.0]
+
+    def check(k, outputs, cmd) -> None:
+        u = np.asarray(cmd.u_V, dtype=float)
+        assert u.shape == (m,), f"step {k}: {u.shape} voltages for {m} electrodes"
+        assert np.all(np.isfinite(u)), f"step {k}: non-finite command {u}"
+        assert np.max(np.abs(u)) <= ub, f"step {k}: |u| = {np.max(np.abs(u))} V > {ub} V"
+        u_max[0] = max(u_max[0], float(np.max(np.abs(u))))
+        statuses[cmd.diagnostics.status] = statuses.get(cmd.diagnostics.status, 0) + 1
+
+    r = run_in_process(scenario, MPCController(), max_steps=max_steps, on_command=check)
+    assert not r.rejected, r.rejected[:3]
+    err = np.asarray(r.summary.final_error_um)
     return {
-        "steps": k,
-        "arrived": bool(np.all(err <= tol)),
+        "steps": r.summary.steps,
+        "arrived": bool(r.summary.success),
         "errors_um": np.round(err, 2).tolist(),
-        "u_max": u_max,
+        "u_max": u_max[0],
         "statuses": statuses,
     }
 

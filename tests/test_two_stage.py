@@ -16,7 +16,7 @@ from controller_service.base import Observation
 from controller_service.registry import create
 from controller_service.two_stage import TwoStageController
 from plant_fmu import physics
-from twin.plant import open_plant
+from twin.inprocess import run_in_process
 from nanowire_core.scenario import load_scenario
 
 UM = 1e-6
@@ -80,24 +80,20 @@ def cosimulate(scenario) -> dict:
     Returns the error history (steps + 1, n) in m, the commands, and the diagnostics.
     """
     ctrl = create("two-stage")
-    ctrl.reset(scenario)
-    targets = scenario.targets_m()
-    dt = scenario.run.dt_s
-    errors, commands, extras, statuses = [], [], [], []
-    with open_plant(scenario) as plant:
-        out = plant.outputs.copy()
-        for step in range(scenario.run.max_steps):
-            errors.append(np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1]))
-            obs = Observation(step, step * dt, out[0].copy(), out[1].copy(), out[2].copy())
-            cmd = ctrl.step(obs)
-            commands.append(np.array(cmd.u_V, dtype=float))
-            extras.append(cmd.diagnostics.extra)
-            statuses.append(cmd.diagnostics.status)
-            out = plant.step(cmd.u_V, dt, cmd.ac_scale).copy()
-        errors.append(np.hypot(out[0] - targets[:, 0], out[1] - targets[:, 1]))
+    commands, extras, statuses = [], [], []
+
+    def seen(k, outputs, cmd) -> None:
+        commands.append(np.array(cmd.u_V, dtype=float))
+        extras.append(cmd.diagnostics.extra)
+        statuses.append(cmd.diagnostics.status)
+
+    r = run_in_process(scenario, ctrl, stop_on_success=False, on_command=seen)
+    assert not r.rejected, r.rejected[:3]
+    n, targets = scenario.n_wires, scenario.targets_m()
+    errors = np.hypot(r.states[:, :n] - targets[:, 0], r.states[:, n : 2 * n] - targets[:, 1])
     return {
         "k": ctrl.settings.k,
-        "errors": np.array(errors),
+        "errors": errors,
         "commands": np.array(commands),
         "extras": extras,
         "statuses": statuses,

@@ -33,6 +33,7 @@ def run_in_process(
     stop_on_success: bool = True,
     time_limit_s: float | None = None,
     on_step=None,
+    on_command=None,
 ) -> RunResult:
     """Step plant and controller until every wire is within tolerance at one step, or max_steps.
 
@@ -41,7 +42,8 @@ def run_in_process(
     stop_on_success False the run goes on to max_steps (an open-loop plan's error at its end).
     With time_limit_s the run stops after that much wall time, the reset included
     (``RunResult.timed_out``). ``on_step(k, t_s, outputs, u)`` sees the plant's outputs before
-    each step (and u None after the last).
+    each step (and u None after the last); ``on_command(k, outputs, command)`` sees each command
+    as the controller returned it, before it is checked.
     """
     t_start = time.perf_counter()
     ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
@@ -70,6 +72,8 @@ def run_in_process(
                     break
                 obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
                 cmd = ctrl.step(obs)
+                if on_command is not None:
+                    on_command(k, out, cmd)
                 solve_times.append(cmd.diagnostics.solve_time_s)
                 reason = check_voltages(cmd.u_V, m, scenario.device.u_bound_V)
                 u = safe if reason else np.asarray(cmd.u_V, dtype=float)
