@@ -119,9 +119,12 @@ class NominalModel:
         return physics.field_gain(x, y, self.rows, self.cols, self.pitch, self.radius, self.height)
 
     def gains(self, positions) -> np.ndarray:
-        """B_i(p_i) of every wire as a numpy array (n, 2, m); positions (n, 2) in m."""
-        pos = np.asarray(positions, dtype=float).reshape(-1, 2)
-        return np.stack([np.asarray(self.gain_fn(px, py)) for px, py in pos])
+        """B(p) at positions (..., 2) in m, e.g. every wire's (n, 2): numpy (..., 2, m)."""
+        pos = np.asarray(positions, dtype=float)
+        flat = pos.reshape(-1, 2)
+        g = np.asarray(self.gain_fn.map(flat.shape[0])(flat[:, 0], flat[:, 1]))  # 2 x (points m)
+        g = g.reshape(2, flat.shape[0], self.n_electrodes).transpose(1, 0, 2)
+        return g.reshape(*pos.shape[:-1], 2, self.n_electrodes)
 
     def gains_with_gradients(self, positions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """B_i(p_i), dB_i/dx and dB_i/dy (per m) of every wire: three numpy arrays (n, 2, m)."""
@@ -135,8 +138,7 @@ class NominalModel:
     def velocity_gains(self, positions, theta) -> np.ndarray:
         """A_i with v_i = A_i u for every wire (n, 2, m): the mobility tensor at its heading times
         B_i(p_i), numpy; positions (n, 2) in m, theta (n,) in rad."""
-        mob = np.asarray(self._mobility_fn(np.asarray(theta, dtype=float))).reshape(self.n_wires, 2, 2)
-        return np.einsum("nij,njm->nim", mob, self.gains(positions))
+        return np.einsum("nij,njm->nim", self.mobility_tensors(theta), self.gains(positions))
 
     def fields(self, P, U):
         """(E_x, E_y) at every wire for stacked positions P and voltages U (CasADi n-vectors)."""
@@ -150,10 +152,30 @@ class NominalModel:
 
     # ---- motion --------------------------------------------------------------------------------
 
-    def predicted_headings(self, theta0, steps: int) -> np.ndarray:
-        """Headings under the AC rotation alone (paper Eq. 7): row j is theta0 + rate * j * dt."""
-        j = np.arange(steps + 1)[:, None]
+    def predicted_headings(self, theta0, steps: int, phase: float = 0.0) -> np.ndarray:
+        """Headings under the AC rotation alone (paper Eq. 7), (steps, n): row j is
+        theta0 + rate * (j + phase) * dt."""
+        j = np.arange(steps, dtype=float)[:, None] + phase
         return np.asarray(theta0, dtype=float)[None, :] + self.heading_rate[None, :] * j * self.dt
+
+    def mobility_tensors(self, theta) -> np.ndarray:
+        """v = M_i E for a wire with heading theta_i, (..., n, 2, 2) for theta (..., n)."""
+        th = np.asarray(theta, dtype=float)
+        flat = th.reshape(-1, self.n_wires)
+        mob = np.asarray(self._mobility_fn.map(flat.shape[0])(flat.T))  # n x (4 rows)
+        mob = mob.reshape(self.n_wires, flat.shape[0], 2, 2).transpose(1, 0, 2, 3)
+        return mob.reshape(*th.shape, 2, 2)
+
+    def velocity_in_field(self, theta, ex, ey) -> np.ndarray:
+        """Velocities (n, 2), m/s, of the wires with headings theta in fields (ex, ey), numpy."""
+        return np.einsum("nij,nj->ni", self.mobility_tensors(theta), np.column_stack([ex, ey]))
+
+    def step_columns(self, headings) -> np.ndarray:
+        """B^_i(j) of the paper's stage 1, (K, n, 2) m per V/m: a wire's displacement in one
+        step per unit field along its heading j, for headings (K, n)."""
+        th = np.asarray(headings, dtype=float)
+        along = np.stack([np.cos(th), np.sin(th)], axis=-1)  # (K, n, 2)
+        return np.einsum("knij,knj->kni", self.mobility_tensors(th), along) * self.dt
 
     def velocities(self, P, theta, U):
         """Electrophoretic velocity (v_x, v_y) of every wire (physics.velocity, nominal zetas)."""

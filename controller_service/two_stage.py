@@ -6,8 +6,9 @@ p_i(j+1) = p_i(j) + B^_i(j) E0(j), B^_i(j) = (eps/mu) zeta_par,i [cos th_i(j), s
 one scalar field magnitude E0(j) per step drives all of them. Stacking k steps gives the k-step
 controllability matrix C_k = [B^(0) ... B^(k-1)] (2n x k); the plan is the Moore-Penrose solution
 E0 = C_k^+ (p_target - p_0), and the desired trajectory p_f(j) is the accumulated B^(j) E0(j). The
-eps/mu mobility factor is part of B^, so E0 is a field in V/m. B^ comes from ``physics.velocity``
-with a unit field along the heading, the heading rates from ``physics.ac_rotation_rate``.
+eps/mu mobility factor is part of B^, so E0 is a field in V/m. The model is ``NominalModel``, the
+one every model-based controller predicts with: B^ is its ``step_columns`` (``physics.velocity``
+with a unit field along the heading), the headings its ``predicted_headings``.
 
 Stage 2 (tracking, every step j < k). Electrode voltages u, |u| <= u_bound, whose field at each
 wire points exactly along its predicted heading h_i(j) and has the wanted magnitude e_i(j) along
@@ -17,10 +18,9 @@ it. One small QP per step (CasADi ``conic``, qpOASES by default), its structure 
     s.t.    h_i^perp . B_i u = 0           i = 1..n   (direction conditions, linear in u)
             -u_bound <= u <= u_bound
 
-B_i is ``physics.field_gain`` at the wire's position (a CasADi Function built once, evaluated
-numerically). The direction conditions are equality constraints rather than penalties: a field
-along the wire gives no DC alignment torque and no sideways motion, which is what stage 1 assumes.
-The magnitudes are a least-squares fit: after the n directions rows*cols - n voltage directions
+B_i is ``NominalModel.gains`` (``physics.field_gain``) at the wire's position. The direction
+conditions are equality constraints rather than penalties: a field along the wire gives no DC
+alignment torque and no sideways motion, which is what stage 1 assumes. The magnitudes are a least-squares fit: after the n directions rows*cols - n voltage directions
 are left (3 for 3 wires on the 2 x 3 array, enough to meet three magnitudes while the bounds allow;
 2 for 4 wires, a compromise every step). w_i = zeta_par,i^2 (normalised) makes the objective the
 squared displacement error of the step, as Eq. 9 measures the distance to p_f. r is a tiny
@@ -29,7 +29,7 @@ given. The QP is scaled (u / u_bound, field / 1e5 V/m). u = 0 satisfies directio
 the QP is always feasible; if the solver still fails the command is all zeros and says so.
 
 Wanted magnitude. As in Eq. 9, stage 2 follows p_f with the model's own positions: the controller
-integrates its nominal model p(j+1) = p(j) + v(th(j), B(p(j)) u(j)) dt (``physics.velocity``) with
+integrates its nominal model p(j+1) = p(j) + v(th(j), B(p(j)) u(j)) dt (``velocity_in_field``) with
 the voltages it applies and asks for the field that puts the model's wire on p_f(j+1):
 e_i = E0(j) + g B^_i(j).(p_f,i(j) - p_i(j)) / |B^_i(j)|^2, the planned field plus the model's lag
 along the heading (g = ``tracking_gain``; while the model is on p_f this is E0(j) for any g).
@@ -95,11 +95,11 @@ import casadi as ca
 import numpy as np
 
 from controller_service.base import Command, Controller, Diagnostics, Observation
+from controller_service.nominal import NominalModel
 from controller_service.quiet import native_stdout_silenced
-from plant_fmu import physics
 
 __all__ = [
-    "Plan", "Settings", "StageModel", "TwoStageController", "plan_stage1", "stage2_rows",
+    "Plan", "Settings", "TwoStageController", "plan_stage1", "stage2_rows",
     "unit_field_voltages",
 ]  # fmt: skip
 
@@ -203,75 +203,6 @@ class Settings:
 
 
 # --------------------------------------------------------------------------------------------
-# The controller's model, from plant_fmu.physics with the nominal parameters
-# --------------------------------------------------------------------------------------------
-
-
-class StageModel:
-    """What both stages predict with: the physics and the scenario's nominal parameters.
-
-    ``gain`` / ``gains_at`` give B_i = ``physics.field_gain`` at the wires, ``velocity`` the
-    electrophoretic velocity (``physics.velocity``), ``rates`` the AC rotation rate of every wire
-    (``physics.ac_rotation_rate``, s_ac = 1), ``step_columns`` the stage-1 columns B^_i(j).
-    """
-
-    def __init__(self, scenario) -> None:
-        p = scenario.plant_parameters(nominal=True)
-        d = scenario.device
-        self.n = scenario.n_wires
-        self.m = d.rows * d.cols
-        self.dt = float(scenario.run.dt_s)
-        self.u_bound = float(d.u_bound_V)
-        self.zeta_par = np.asarray(p["zeta_par"], dtype=float)
-
-        x, y = ca.SX.sym("x"), ca.SX.sym("y")
-        gain = physics.field_gain(
-            x, y, d.rows, d.cols, p["pitch"], p["electrode_radius"], p["height"]
-        )
-        self._gain_point = ca.Function("field_gain", [x, y], [gain])
-        self._gain = self._gain_point.map(self.n)
-
-        th, ex, ey = (ca.SX.sym(name, self.n) for name in ("theta", "ex", "ey"))
-        eps_fluid = physics.permittivity(p["relative_permittivity"])
-        vx, vy = physics.velocity(
-            th, ex, ey, ca.DM(p["zeta_par"]), ca.DM(p["zeta_perp"]), eps_fluid, p["viscosity"]
-        )
-        self._velocity = ca.Function("velocity", [th, ex, ey], [ca.horzcat(vx, vy)])
-        self.rates = physics.as_array(
-            physics.ac_rotation_rate(ca.DM(p["epsilon"]), p["omega_ac"], 1.0)
-        )
-
-    def gain(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """B_i(x_i, y_i) of every wire: (n, 2, m), V/m per V."""
-        g = np.asarray(self._gain(x, y))  # 2 x (n m), one block per wire
-        return g.reshape(2, self.n, self.m).transpose(1, 0, 2)
-
-    def gains_at(self, positions: np.ndarray) -> np.ndarray:
-        """B at many positions (..., 2) at once: (..., 2, m)."""
-        pos = np.asarray(positions, dtype=float)
-        flat = pos.reshape(-1, 2)
-        g = np.asarray(self._gain_point.map(flat.shape[0])(flat[:, 0], flat[:, 1]))
-        g = g.reshape(2, flat.shape[0], self.m).transpose(1, 0, 2)
-        return g.reshape(*pos.shape[:-1], 2, self.m)
-
-    def velocity(self, theta: np.ndarray, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
-        """Velocities (n, 2), m/s, of wires with headings theta in fields (ex, ey)."""
-        return np.asarray(self._velocity(theta, ex, ey))
-
-    def headings(self, theta0: np.ndarray, steps: int, phase: float = 0.0) -> np.ndarray:
-        """Predicted headings (steps, n): th_i(j) = th_i(0) + rate_i (j + phase) dt."""
-        j = np.arange(steps, dtype=float)[:, None] + phase
-        return np.asarray(theta0, dtype=float)[None, :] + self.rates[None, :] * j * self.dt
-
-    def step_columns(self, headings: np.ndarray) -> np.ndarray:
-        """B^_i(j): displacement per V/m of field along the heading in one step, (K, n, 2), m."""
-        steps = headings.shape[0]
-        th = headings.T  # (n, K)
-        v = np.asarray(self._velocity.map(steps)(th, np.cos(th), np.sin(th)))  # (n, 2K)
-        return v.reshape(self.n, steps, 2).transpose(1, 0, 2) * self.dt
-
-
-# --------------------------------------------------------------------------------------------
 # Stage 1
 # --------------------------------------------------------------------------------------------
 
@@ -294,7 +225,7 @@ class Plan:
         return self.columns.reshape(self.steps, -1).T
 
 
-def plan_stage1(model: StageModel, p0: np.ndarray, theta0: np.ndarray, targets: np.ndarray,
+def plan_stage1(model: NominalModel, p0: np.ndarray, theta0: np.ndarray, targets: np.ndarray,
                 steps: int, start: int = 0, phase: float = 0.0,
                 step_cost: np.ndarray | None = None) -> Plan:  # fmt: skip
     """Solve C_k E0 = p_target - p_0 with the Moore-Penrose pseudoinverse (paper Eqs. 7-8).
@@ -303,7 +234,7 @@ def plan_stage1(model: StageModel, p0: np.ndarray, theta0: np.ndarray, targets: 
     s (K,) > 0 it is the solution of least sum_j (s_j E0(j))^2: E0 = S^-1 (C_k S^-1)^+ dp.
     """
     p0 = np.asarray(p0, dtype=float)
-    headings = model.headings(theta0, steps, phase)
+    headings = model.predicted_headings(theta0, steps, phase)
     cols = model.step_columns(headings)
     c_k = cols.reshape(steps, -1).T
     dp = (np.asarray(targets, dtype=float) - p0).ravel()
@@ -311,7 +242,7 @@ def plan_stage1(model: StageModel, p0: np.ndarray, theta0: np.ndarray, targets: 
         e0 = np.linalg.pinv(c_k) @ dp
     else:
         e0 = (np.linalg.pinv(c_k / step_cost[None, :]) @ dp) / step_cost
-    traj = np.empty((steps + 1, model.n, 2))
+    traj = np.empty((steps + 1, model.n_wires, 2))
     traj[0] = p0
     traj[1:] = p0 + np.cumsum(cols * e0[:, None, None], axis=0)
     return Plan(start, steps, headings, cols, e0, traj)
@@ -367,8 +298,8 @@ class TwoStageController(Controller):
 
     def reset(self, scenario) -> None:
         self.settings = Settings.from_scenario(scenario)
-        self.model = StageModel(scenario)
-        n, m = self.model.n, self.model.m
+        self.model = NominalModel(scenario)
+        n, m = self.model.n_wires, self.model.n_electrodes
         self._targets = scenario.targets_m()
         x0 = scenario.initial_state()
         self._start_pos = np.column_stack([x0[:n], x0[n : 2 * n]])
@@ -389,13 +320,13 @@ class TwoStageController(Controller):
         st, model = self.settings, self.model
         steps = st.k - start
         if steps <= 0:
-            n = model.n
+            n = model.n_wires
             return Plan(start, 0, np.zeros((0, n)), np.zeros((0, n, 2)), np.zeros(0),
                         np.asarray(p0, dtype=float)[None].copy())  # fmt: skip
         plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
         if st.voltage_weighting > 0.0:
             for _ in range(st.plan_iterations):
-                gain = model.gains_at(plan.trajectory[:-1])  # (K, n, 2, m)
+                gain = model.gains(plan.trajectory[:-1])  # (K, n, 2, m)
                 a_par, a_perp = stage2_rows(gain, plan.headings, model.u_bound)
                 z = unit_field_voltages(a_par, a_perp, self._weights, st.regularization)
                 volts = np.max(np.abs(z), axis=1)
@@ -425,7 +356,7 @@ class TwoStageController(Controller):
         """Field along each heading (V/m) that takes each wire from pos onto p_f(j+1)."""
         plan = self.plan
         if self.settings.tracking_gain == 0.0:
-            return np.full(self.model.n, plan.e0[j])
+            return np.full(self.model.n_wires, plan.e0[j])
         cols = plan.columns[j]  # (n, 2)
         lag = plan.trajectory[j] - pos
         along = np.einsum("ij,ij->i", lag, cols) / np.einsum("ij,ij->i", cols, cols)
@@ -434,13 +365,13 @@ class TwoStageController(Controller):
     def solve_stage2(self, headings: np.ndarray, pos: np.ndarray, wanted: np.ndarray):
         """Voltages for one step (the QP of the module docstring): (u, gain, status, cost)."""
         model = self.model
-        gain = model.gain(pos[:, 0], pos[:, 1])  # (n, 2, m)
+        gain = model.gains(pos)  # (n, 2, m)
         a_par, a_perp = stage2_rows(gain, headings, model.u_bound)
         t = wanted / FIELD_SCALE
         w = self._weights
         hess = a_par.T @ (w[:, None] * a_par)
-        reg = self.settings.regularization * max(np.trace(hess) / model.m, 1e-30)
-        hess = 2.0 * (hess + reg * np.eye(model.m))
+        reg = self.settings.regularization * max(np.trace(hess) / model.n_electrodes, 1e-30)
+        hess = 2.0 * (hess + reg * np.eye(model.n_electrodes))
         grad = -2.0 * a_par.T @ (w * t)
         res = self._qp(h=hess, g=grad, a=a_perp, lba=0.0, uba=0.0, lbx=-1.0, ubx=1.0)
         z = np.asarray(res["x"]).ravel()
@@ -479,7 +410,7 @@ class TwoStageController(Controller):
         wanted = self._wanted_fields(j, pos)
         u, gain, status, cost = self.solve_stage2(th, pos, wanted)
         field = np.einsum("inm,m->in", gain, u)  # (n, 2) V/m, in the model
-        self._model_pos = pos + self.model.velocity(th, field[:, 0], field[:, 1]) * self.model.dt
+        self._model_pos = pos + self.model.velocity_in_field(th, field[:, 0], field[:, 1]) * self.model.dt
         elapsed = time.perf_counter() - t0
 
         c, s = np.cos(th), np.sin(th)
