@@ -18,7 +18,7 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
   optimal control problem (model and controller kept apart, as in do-mpc).
 - ``heading_model = "full"`` (default): the headings are states and follow the full rotation
   model, each wire's AC rotation plus the DC alignment torque of the field the MPC applies
-  (``NominalModel.full_step``). The paper predicts the headings by the AC rotation alone (Eq. 7)
+  (``NominalModel.pose_step``). The paper predicts the headings by the AC rotation alone (Eq. 7)
   and must therefore keep the field along every wire, so that no DC torque spoils that
   prediction. On 2 x 3 electrodes this leaves 6 - n free voltage directions: two for four wires,
   one for five, none at all for six (only u = 0 satisfies it). In the bundled four-wire scenario
@@ -405,7 +405,7 @@ class MPCProblem:
         """The field model's parameters at the observed positions (n, 2) in m: [] when exact."""
         if self.field_model == "exact":
             return np.zeros(0)
-        n, m, ub = self.n, self.m, self.model.u_bound
+        ub = self.model.u_bound
         blocks = self.model.gains_with_gradients(positions)[: 1 if self.field_model == "frozen" else 3]
         out = []
         for k, b in enumerate(blocks):  # (n, 2, m) -> [ex rows; ey rows], column-major

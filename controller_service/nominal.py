@@ -18,18 +18,17 @@ Public API (SI throughout: m, rad, s, V)::
     model.heading_rate                   # (n,) AC rotation rate eps_i omega_ac s_ac^2, rad/s
 
     model.gain(x, y)                     # 2 x m field per volt at one point (CasADi expression)
-    model.gains(positions)               # (n, 2, m) numpy: B_i(p_i) of every wire
+    model.gains(positions)               # (..., 2, m) numpy: B(p) at positions (..., 2)
     model.gains_with_gradients(positions)  # B_i, dB_i/dx, dB_i/dy: three (n, 2, m) numpy arrays
     model.velocity_gains(positions, theta)  # (n, 2, m) numpy: v_i = A_i u at the headings
-    model.predicted_headings(theta0, k)  # (k + 1, n) numpy: theta0 + heading_rate * j * dt
+    model.mobility_tensors(theta)        # (..., n, 2, 2) numpy: v_i = M_i E
+    model.velocity_in_field(theta, ex, ey)  # (n, 2) numpy velocities in given fields
+    model.predicted_headings(theta0, k, phase)  # (k, n) numpy: theta0 + rate * (j + phase) * dt
+    model.step_columns(headings)         # (K, n, 2) numpy: the paper's B^_i(j), stage 1
     model.fields(P, U)                   # (E_x, E_y) at every wire (CasADi n-vectors)
     model.velocities(P, theta, U)        # (v_x, v_y) of every wire (CasADi n-vectors)
-    model.alignment_rates(P, theta, U)   # DC alignment rate of every wire, rad/s (CasADi)
-    model.step_fn                        # ca.Function F(P, theta, U) -> P_next (paper's Eq. 9)
-    model.step(positions, theta, u)      # numpy wrapper of step_fn, (n, 2) -> (n, 2)
     model.pose_rate(X, ex, ey)           # dX/dt of the poses in a given field (CasADi)
     model.pose_step(X, ex, ey, substeps, dt)  # X_next in a given field, AC + DC rotation
-    model.full_step(X, U, substeps, dt)  # the same with the field B(p) U (CasADi)
     model.max_field()                    # largest |E| the bounded voltages make in the region, V/m
     model.heading_stiffness()            # largest DC relaxation rate of a heading, 1/s
 
@@ -37,18 +36,18 @@ Public API (SI throughout: m, rad, s, V)::
 poses (the plant's state order), ``theta`` the n headings and ``U`` the m electrode voltages
 (row-major). The CasADi methods take SX, MX or DM arguments.
 
-Two discrete models, both with the field B(p(j)) u(j) evaluated at the step's start positions and
-held over the step:
+The controllers' discrete models, the field B(p(j)) u(j) held over each step:
 
-- ``step_fn``: the paper's Eq. 9, p(j+1) = p(j) + Z B(p(j)) u(j) dt, with the full electrophoretic
-  velocity of ``physics.velocity`` (along and across the wire) and the heading given: the
-  heading comes from the AC rotation alone (``predicted_headings``, the paper's Eq. 7), which is
-  exact while the field is kept along every wire. Explicit Euler is accurate here: a wire moves
-  at most about 1 um per 0.1 s step while the field varies over tens of micrometres.
-- ``full_step`` (``pose_step`` in a given field): positions and headings together under the full
-  rotation model, AC rotation plus the DC alignment torque (``physics.rotation_rate``),
-  integrated with RK4 substeps because the alignment makes the headings stiff; choose the
-  substeps with ``heading_stiffness`` (RK4 is stable for stiffness * dt / substeps < 2.78).
+- the paper's Eq. 9, p(j+1) = p(j) + v(theta(j), B(p(j)) u(j)) dt with the full electrophoretic
+  velocity (``physics.velocity``, along and across the wire) and the headings given by the AC
+  rotation alone (``predicted_headings``, Eq. 7), exact while the field is kept along every
+  wire: the two-stage controller (``step_columns``, ``velocity_in_field``) and the MPC's
+  ``heading_model = "ac"``. Explicit Euler is accurate here: a wire moves at most about 1 um per
+  0.1 s step while the field varies over tens of micrometres.
+- ``pose_step``: positions and headings together under the full rotation model, AC rotation
+  plus the DC alignment torque (``physics.rotation_rate``), integrated with RK4 substeps because
+  the alignment makes the headings stiff; choose the substeps with ``heading_stiffness`` (RK4 is
+  stable for stiffness * dt / substeps < 2.78). The MPC's default.
 """
 
 from __future__ import annotations
@@ -96,21 +95,16 @@ class NominalModel:
         x, y = ca.SX.sym("x"), ca.SX.sym("y")
         B = self.gain(x, y)
         self.gain_fn = ca.Function("B", [x, y], [B], ["x", "y"], ["B"])
-        m_ = self.n_electrodes
         self._gain_grad_fn = ca.Function(
             "dB", [x, y],
-            [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m_), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m_)],
+            [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m)],
         ).map(self.n_wires)
-        P, th, U = ca.SX.sym("P", 2 * n), ca.SX.sym("theta", n), ca.SX.sym("U", m)
+        th = ca.SX.sym("theta", n)
         # velocity per unit field along x and along y: the mobility tensor of every wire, n x 4
         one, zero = ca.DM.ones(n), ca.DM.zeros(n)
         vxx, vyx = physics.velocity(th, one, zero, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity)
         vxy, vyy = physics.velocity(th, zero, one, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity)
         self._mobility_fn = ca.Function("mobility", [th], [ca.horzcat(vxx, vxy, vyx, vyy)])
-        vx, vy = self.velocities(P, th, U)
-        self.step_fn = ca.Function(
-            "F", [P, th, U], [P + self.dt * ca.vertcat(vx, vy)], ["P", "theta", "U"], ["P_next"]
-        )
 
     # ---- field ---------------------------------------------------------------------------------
 
@@ -184,19 +178,6 @@ class NominalModel:
             theta, ex, ey, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity
         )
 
-    def alignment_rates(self, P, theta, U):
-        """DC alignment rate of every wire (physics.alignment_rate): zero when E is along p."""
-        ex, ey = self.fields(P, U)
-        return physics.alignment_rate(theta, ex, ey, self.kappa, self.eps_fluid, self.viscosity)
-
-    def step(self, positions, theta, u) -> np.ndarray:
-        """One step of ``step_fn`` on numpy arrays: positions (n, 2) -> (n, 2), headings held."""
-        pos = np.asarray(positions, dtype=float).reshape(-1, 2)
-        P = np.concatenate([pos[:, 0], pos[:, 1]])
-        out = physics.as_array(self.step_fn(P, theta, u))
-        n = self.n_wires
-        return np.column_stack([out[:n], out[n:]])
-
     def pose_rate(self, X, ex, ey, wires=None):
         """dX/dt of the poses X = [P, theta] in the field (E_x, E_y) at every wire.
 
@@ -223,23 +204,14 @@ class NominalModel:
         """The poses X = [P, theta] after dt (default: the scenario's step) in a given field.
 
         The field (E_x, E_y) at each wire is held over the step, and the poses are integrated
-        with classic RK4, ``substeps`` per dt (``wires`` as in ``pose_rate``): the DC alignment relaxes a heading at up to
-        kappa (eps/mu) |E|^2 (``heading_stiffness``), a few tens per second at 200 V, so the
-        headings are stiff while the positions are not.
+        with classic RK4, ``substeps`` per dt (``wires`` as in ``pose_rate``): the DC alignment
+        relaxes a heading at up to kappa (eps/mu) |E|^2 (``heading_stiffness``), a few tens per
+        second at 200 V, so the headings are stiff while the positions are not.
         """
         h = (self.dt if dt is None else dt) / substeps
         for _ in range(substeps):
             X = rk4_step(lambda x: self.pose_rate(x, ex, ey, wires), X, h)
         return X
-
-    def full_step(self, X, U, substeps: int = 2, dt: float | None = None):
-        """The poses one step later under the full rotation model (AC rotation + DC torque).
-
-        The field is evaluated once, at the step's start positions (B(p(j)) over the step, as in
-        the paper's Eq. 9), then ``pose_step``.
-        """
-        ex, ey = self.fields(X[: 2 * self.n_wires], U)
-        return self.pose_step(X, ex, ey, substeps, dt)
 
     # ---- magnitudes ----------------------------------------------------------------------------
 
