@@ -309,7 +309,7 @@ class MPCProblem:
                 th = th0 + rate * (j * model.dt)
                 nxt = stacked(wire_step(per_wire(x, k), th.T, per_wire(e, 2), Wp))
             if self.hard:
-                return nxt, ca.cos(th) * e[n:] - ca.sin(th) * e[:n]  # E_perp = 0
+                return nxt, physics.field_along_across(th, e[:n], e[n:])[1]  # E_perp = 0
             if s.w_alignment > 0:
                 rates = physics.alignment_rate(
                     th, e[:n] * E_REF, e[n:] * E_REF, wire("kappa"), wire("eps_fluid"), wire("viscosity")

@@ -78,13 +78,19 @@ def permittivity(relative_permittivity):
     return relative_permittivity * EPS0
 
 
+def field_along_across(theta, ex, ey):
+    """The field's components along a wire with heading theta and across it (90 degrees on)."""
+    c, s = ca.cos(theta), ca.sin(theta)
+    return c * ex + s * ey, c * ey - s * ex
+
+
 def velocity(theta, ex, ey, zeta_par, zeta_perp, eps_fluid, mu):
     """Electrophoretic velocity (v_x, v_y) of a wire with heading theta in field (ex, ey).
 
     v = (eps/mu) (zeta_par (p.E) p + zeta_perp (E - (p.E) p)), p = (cos theta, sin theta).
     """
     c, s = ca.cos(theta), ca.sin(theta)
-    e_par = c * ex + s * ey
+    e_par, _ = field_along_across(theta, ex, ey)
     k = eps_fluid / mu
     vx = k * (zeta_par * e_par * c + zeta_perp * (ex - e_par * c))
     vy = k * (zeta_par * e_par * s + zeta_perp * (ey - e_par * s))
@@ -101,9 +107,7 @@ def alignment_rate(theta, ex, ey, kappa, eps_fluid, mu):
 
     |E|^2 sin(2 (psi - theta)) = 2 (E x p_perp)(E . p) is used so no atan2 is needed.
     """
-    c, s = ca.cos(theta), ca.sin(theta)
-    e_par = c * ex + s * ey
-    e_perp = c * ey - s * ex
+    e_par, e_perp = field_along_across(theta, ex, ey)
     return kappa * (eps_fluid / (2.0 * mu)) * 2.0 * e_perp * e_par
 
 
