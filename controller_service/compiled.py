@@ -26,6 +26,7 @@ from pathlib import Path
 import casadi as ca
 
 from plant_fmu.build import cache_dir as fmu_cache_dir
+from plant_fmu.build import in_directory
 
 __all__ = ["CompileError", "cache_dir", "compiled_nlpsol"]
 
@@ -53,34 +54,37 @@ def compiled_nlpsol(name: str, plugin: str, solver: ca.Function, opts: dict) -> 
     cc = _compiler()
     if cc is None:
         raise CompileError("no C compiler found (set CC or install gcc)")
-    with tempfile.TemporaryDirectory(prefix="nanowire-nlp-") as tmp:
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            solver.generate_dependencies("nlp.c")
-        finally:
-            os.chdir(cwd)
-        source = Path(tmp, "nlp.c").read_bytes()
-        key = hashlib.sha256(source + " ".join((cc, *FLAGS, ca.__version__)).encode()).hexdigest()
-        directory = cache_dir()
-        directory.mkdir(parents=True, exist_ok=True)
-        path = directory / f"{name}-{key[:16]}.so"
-        if not path.exists():
-            with open(directory / ".lock", "w") as lock:
-                fcntl.flock(lock, fcntl.LOCK_EX)  # one build per key, whatever the processes
-                if not path.exists():
-                    _build(cc, Path(tmp, "nlp.c"), path)
-    return ca.nlpsol(name, plugin, str(path), opts)
+    try:
+        with tempfile.TemporaryDirectory(prefix="nanowire-nlp-") as tmp:
+            with in_directory(tmp):
+                solver.generate_dependencies("nlp.c")
+            source = Path(tmp, "nlp.c").read_bytes()
+            key = hashlib.sha256(source + " ".join((cc, *FLAGS, ca.__version__)).encode()).hexdigest()
+            directory = cache_dir()
+            directory.mkdir(parents=True, exist_ok=True)
+            path = directory / f"{name}-{key[:16]}.so"
+            if not path.exists():
+                with open(directory / ".lock", "w") as lock:
+                    fcntl.flock(lock, fcntl.LOCK_EX)  # one build per key, whatever the processes
+                    if not path.exists():
+                        _build(cc, Path(tmp, "nlp.c"), path)
+        return ca.nlpsol(name, plugin, str(path), opts)
+    except (OSError, RuntimeError) as exc:  # cache not writable, generation or loading failed
+        if isinstance(exc, CompileError):
+            raise
+        raise CompileError(f"the NLP could not be compiled or loaded: {exc}") from None
 
 
 def _build(cc: str, source: Path, path: Path) -> None:
     partial = path.with_suffix(f".{os.getpid()}.tmp")
     try:
-        r = subprocess.run([cc, *FLAGS, str(source), "-o", str(partial), "-lm"],
-                           capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        raise CompileError(f"{cc} could not compile the NLP: {exc}") from None
-    if r.returncode != 0:
+        try:
+            r = subprocess.run([cc, *FLAGS, str(source), "-o", str(partial), "-lm"],
+                               capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise CompileError(f"{cc} could not compile the NLP: {exc}") from None
+        if r.returncode != 0:
+            raise CompileError(f"{cc} failed on the NLP ({r.returncode}): {r.stderr.strip()[-500:]}")
+        os.replace(partial, path)  # atomic: a reader sees the whole library or none
+    finally:
         partial.unlink(missing_ok=True)
-        raise CompileError(f"{cc} failed on the NLP ({r.returncode}): {r.stderr.strip()[-500:]}")
-    os.replace(partial, path)  # atomic: a reader sees the whole library or none

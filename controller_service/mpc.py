@@ -195,6 +195,16 @@ class MPCSettings:
             raise ValueError("controller.max_solve_time_s: must be > 0")
         return s
 
+    def check_structure(self, n_wires: int, n_electrodes: int) -> None:
+        """Settings that cannot hold together for this many wires and electrodes: ValueError."""
+        if self.alignment == "hard" and self.heading_model == "full":
+            raise ValueError('controller.alignment: "hard" needs heading_model = "ac"')
+        if self.alignment == "hard" and n_wires >= n_electrodes:
+            raise ValueError(
+                f'controller.alignment: "hard" with {n_wires} wires on {n_electrodes} electrodes '
+                'leaves only zero voltages; use "soft"'
+            )
+
 
 def _wire_step(model: NominalModel, full: bool, substeps: int) -> ca.Function:
     """One wire's state one step on in a given field, in decision units (um, rad, E_REF).
@@ -245,13 +255,7 @@ class MPCProblem:
         n, m, N = model.n_wires, model.n_electrodes, s.horizon
         self.n, self.m, self.N = n, m, N
         self.full = s.heading_model == "full"
-        if s.alignment == "hard" and self.full:
-            raise ValueError('controller.alignment: "hard" needs heading_model = "ac"')
-        if s.alignment == "hard" and n >= m:
-            raise ValueError(
-                f'controller.alignment: "hard" with {n} wires on {m} electrodes leaves only '
-                'zero voltages; use "soft"'
-            )
+        s.check_structure(n, m)
         self.hard = s.alignment == "hard" or (s.alignment == "auto" and not self.full and n < m)
         dt = model.dt
         self.substeps = s.substeps  # of the full model's RK4, chosen for stability if 0
@@ -543,7 +547,9 @@ class MPCController(Controller):
 
     @classmethod
     def check_settings(cls, scenario) -> None:
-        MPCSettings.from_controller(cls._own_settings(scenario))
+        MPCSettings.from_controller(cls._own_settings(scenario)).check_structure(
+            scenario.n_wires, scenario.n_electrodes
+        )
 
     @classmethod
     def _own_settings(cls, scenario) -> dict:

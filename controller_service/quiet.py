@@ -20,16 +20,24 @@ _LOCK = threading.Lock()  # fd 1 is the process's: one redirection at a time
 def native_stdout_silenced():
     """Within the block, whatever native code writes to fd 1 is discarded (Python's own too)."""
     with _LOCK:
-        sys.stdout.flush()
-        saved = os.dup(1)
+        try:
+            if sys.stdout is not None:
+                sys.stdout.flush()
+            saved = os.dup(1)
+        except (OSError, ValueError):  # no usable stdout: nothing to protect
+            saved = None
+        if saved is None:
+            yield
+            return
         try:
             with open(os.devnull, "w") as null:
                 os.dup2(null.fileno(), 1)
             yield
         finally:
             try:
-                sys.stdout.flush()
-            except Exception:  # noqa: BLE001 - writes made in the block go nowhere anyway
+                if sys.stdout is not None:
+                    sys.stdout.flush()
+            except (OSError, ValueError):  # writes made in the block go nowhere anyway
                 pass
             os.dup2(saved, 1)
             os.close(saved)

@@ -14,6 +14,8 @@ import re
 import shutil
 import subprocess
 import tempfile
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import casadi as ca
@@ -43,6 +45,22 @@ def cache_dir() -> Path:
     return Path(root) / "fmu"
 
 
+_CWD_LOCK = threading.Lock()
+
+
+@contextmanager
+def in_directory(path):
+    """Run the block in path: CasADi's code generators write only to the working directory,
+    which is the process's, so one block at a time."""
+    with _CWD_LOCK:
+        cwd = os.getcwd()
+        os.chdir(path)
+        try:
+            yield
+        finally:
+            os.chdir(cwd)
+
+
 def model_identifier(s: Structure) -> str:
     return f"NanowirePlant_{s.tag}"
 
@@ -52,12 +70,8 @@ def generate_physics_c(s: Structure, out_dir: Path) -> None:
     cg = ca.CodeGenerator("physics_gen.c", {"with_header": True, "casadi_real": "double", "casadi_int": "long long"})
     for f in PlantModel(s).functions():
         cg.add(f)
-    cwd = os.getcwd()
-    try:
-        os.chdir(out_dir)
+    with in_directory(out_dir):
         cg.generate()
-    finally:
-        os.chdir(cwd)
 
 
 def _sources(fmi: int) -> list[str]:
@@ -139,7 +153,7 @@ def build_fmu(s: Structure, output: Path, fmi: int = 3, quiet: bool = True) -> P
             )
         except subprocess.CalledProcessError as exc:
             raise BuildError(
-                f"compiling the {identifier} FMU failed ({exc}); run 'twin build-fmu' to see the compiler output"
+                f"compiling the {identifier} FMU failed ({exc}); run 'twin build-fmu --verbose' to see the compiler output"
             ) from exc
         output.parent.mkdir(parents=True, exist_ok=True)
         _zip_dir(root, output)

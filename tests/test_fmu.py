@@ -379,6 +379,12 @@ def test_fmu_state_get_set_and_serialise_round_trip(fmi):
         broken[0] ^= 0xFF
         with pytest.raises(FMICallException):
             deser(bytes(broken))
+        header = 8 + 4 + 4 + 64  # magic, version, size, token: the body is the state itself
+        garbage = blob[:header] + b"\xff" * (len(blob) - header)  # NaN everywhere, mode -1
+        with pytest.raises(FMICallException):
+            deser(garbage)
+        with pytest.raises(FMICallException):  # a bound that is not positive is refused when set
+            (slave.setReal if fmi == 2 else slave.setFloat64)([vrs["u_bound"]], [-5.0])
         slave.doStep(1.0, 0.1)  # the instance is fine after refused states
         slave.terminate()
         slave.freeInstance()

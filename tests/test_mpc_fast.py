@@ -120,3 +120,24 @@ def test_velocity_gains_give_the_models_velocities():
     vx, vy = model.velocities(np.concatenate([pos[:, 0], pos[:, 1]]), theta, u)
     expected = np.column_stack([np.asarray(vx).ravel(), np.asarray(vy).ravel()])
     assert np.allclose(v, expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+
+def test_an_unusable_cache_falls_back_to_the_interpreted_solver(tmp_path, monkeypatch):
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("")
+    monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(blocker / "cache"))
+    s = load_scenario("paper-mpc-4")
+    ctrl = MPCController()
+    ctrl.reset(s)
+    assert ctrl.problem.compiled.startswith("no: "), ctrl.problem.compiled
+    assert ctrl.step(first_observation(s)).diagnostics.status == "ok"
+
+
+def test_settings_that_cannot_hold_together_are_found_before_a_run():
+    s = load_scenario("paper-mpc-4")
+    with pytest.raises(ValueError, match="needs heading_model"):
+        MPCController.check_settings(s.with_changes(controller={"alignment": "hard"}))
+    MPCController.check_settings(s.with_changes(controller={"alignment": "hard", "heading_model": "ac"}))
+    six = load_scenario("paper-mpc-6")
+    with pytest.raises(ValueError, match="only zero voltages"):
+        MPCController.check_settings(six.with_changes(controller={"alignment": "hard", "heading_model": "ac"}))

@@ -53,7 +53,8 @@ def cmd_build_fmu(args) -> int:
         else:
             cached = cached_fmu(scenario.structure, fmi=args.fmi)
             out.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(cached, out)
+            if not (out.exists() and out.samefile(cached)):
+                shutil.copyfile(cached, out)
             how = f"from the cache, {cached.parent}"
     except BuildError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -48,21 +48,28 @@ def load_run(path) -> Run:
         scenario = Scenario.from_dict(rec.scenario, source=f"{path} (its scenario)")
     except ScenarioError as exc:
         raise RecordingError(f"{path}: the recording's scenario is not valid: {exc}{hint}") from None
-    states = sorted(rec.states(), key=lambda s: s["step"])
-    if not states:
-        raise RecordingError(f"{path}: no states recorded; nothing to plot{hint}")
-    commands = sorted(rec.commands(), key=lambda c: c["step"])
-    m = scenario.n_electrodes
-    return Run(
-        scenario=scenario,
-        summary=rec.summary or {},
-        steps=np.array([s["step"] for s in states]),
-        x=np.array([s["x_m"] for s in states]) * 1e6,
-        y=np.array([s["y_m"] for s in states]) * 1e6,
-        theta=np.array([s["theta_rad"] for s in states]),
-        command_steps=np.array([c["step"] for c in commands], dtype=int),
-        u=np.array([c["u_V"] for c in commands], dtype=float).reshape(-1, m),
-    )
+    n, m = scenario.n_wires, scenario.n_electrodes
+    try:
+        states = sorted(rec.states(), key=lambda s: s["step"])
+        if not states:
+            raise RecordingError(f"{path}: no states recorded; nothing to plot{hint}")
+        commands = sorted(rec.commands(), key=lambda c: c["step"])
+        run = Run(
+            scenario=scenario,
+            summary=rec.summary or {},
+            steps=np.array([s["step"] for s in states], dtype=int),
+            x=np.array([s["x_m"] for s in states], dtype=float).reshape(-1, n) * 1e6,
+            y=np.array([s["y_m"] for s in states], dtype=float).reshape(-1, n) * 1e6,
+            theta=np.array([s["theta_rad"] for s in states], dtype=float).reshape(-1, n),
+            command_steps=np.array([c["step"] for c in commands], dtype=int),
+            u=np.array([c["u_V"] for c in commands], dtype=float).reshape(-1, m),
+        )
+    except RecordingError:
+        raise
+    except (ValueError, KeyError, IndexError, TypeError) as exc:  # messages that do not fit its scenario
+        raise RecordingError(f"{path}: the recording's states or commands do not fit its scenario "
+                             f"({n} wires, {m} electrodes): {exc}") from None  # fmt: skip
+    return run
 
 
 def _field_function(scenario) -> ca.Function:

@@ -424,6 +424,10 @@ PlantStatus plant_check_float64(Plant *p, unsigned var, size_t first, size_t cou
             return PLANT_ERROR;
         }
     }
+    if (var == VR_U_BOUND && !(values[0] > 0.0)) {
+        plant_log(p, PLANT_ERROR, "logStatusError", "u_bound must be > 0, got %g; nothing was set", values[0]);
+        return PLANT_ERROR;
+    }
     if (var == VR_AC_SCALE && values[0] < 0.0) {
         plant_log(p, PLANT_ERROR, "logStatusError", "ac_scale must be >= 0, got %g; nothing was set", values[0]);
         return PLANT_ERROR;
@@ -612,14 +616,34 @@ PlantStatus plant_deserialize(Plant *log_to, const unsigned char *buffer, size_t
                   "deserialise: the state comes from another build (%s), this is %s", h.token, INSTANTIATION_TOKEN);
         return PLANT_ERROR;
     }
-    Plant *s = *state ? *state : (Plant *)malloc(sizeof(Plant));
-    if (!s) return PLANT_ERROR;
-    memcpy(s, buffer + sizeof h, sizeof(Plant));
-    if (s->mode < PLANT_INSTANTIATED || s->mode > PLANT_TERMINATED || s->substeps < 1) {
-        if (!*state) free(s);
-        plant_log(log_to, PLANT_ERROR, "logStatusError", "deserialise: the state's mode or substeps are not valid");
-        return PLANT_ERROR;
+    /* Checked as a whole before anything is kept: a refused buffer changes no state. */
+    Plant *tmp = (Plant *)malloc(sizeof(Plant));
+    if (!tmp) return PLANT_ERROR;
+    memcpy(tmp, buffer + sizeof h, sizeof(Plant));
+    memcpy(tmp->name, log_to->name, sizeof tmp->name);
+    tmp->env = log_to->env;
+    tmp->logger = log_to->logger;
+    tmp->logging_on = log_to->logging_on;
+    PlantStatus status = PLANT_OK;
+    if (tmp->mode < PLANT_INSTANTIATED || tmp->mode > PLANT_TERMINATED) {
+        plant_log(log_to, PLANT_ERROR, "logStatusError", "deserialise: the state's mode %d is not valid", (int)tmp->mode);
+        status = PLANT_ERROR;
+    } else if (check_parameters(tmp) != PLANT_OK) { /* logged, through this instance */
+        status = PLANT_ERROR;
+    } else {
+        int finite = isfinite(tmp->time) && isfinite(tmp->ac_scale) && tmp->ac_scale >= 0.0;
+        for (size_t k = 0; k < N_STATES; k++) finite = finite && isfinite(tmp->X[k]);
+        for (size_t k = 0; k < N_ELECTRODES; k++)
+            finite = finite && isfinite(tmp->u[k]) && fabs(tmp->u[k]) <= tmp->u_bound;
+        if (!finite) {
+            plant_log(log_to, PLANT_ERROR, "logStatusError",
+                      "deserialise: the state's time, poses or inputs are not finite or beyond the voltage bound");
+            status = PLANT_ERROR;
+        }
     }
+    Plant *s = status == PLANT_OK ? plant_state_copy(tmp, *state) : NULL;
+    free(tmp);
+    if (!s) return PLANT_ERROR;
     *state = s;
     return PLANT_OK;
 }
