@@ -19,7 +19,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from controller_service import registry  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import Scenario  # noqa: E402
 from twin.sweep import Family, family_scenario  # noqa: E402
@@ -84,17 +83,8 @@ def main() -> None:
 
 def solve_times(scenario) -> list[float]:
     """Every step's solve time (s) of the MPC on the scenario, in process."""
-    ctrl = registry.create("mpc")
     times = []
-    step = ctrl.step
-
-    def timed(observation):
-        cmd = step(observation)
-        times.append(cmd.diagnostics.solve_time_s)
-        return cmd
-
-    ctrl.step = timed
-    run_in_process(scenario, ctrl)
+    run_in_process(scenario, "mpc", on_command=lambda k, out, cmd: times.append(cmd.diagnostics.solve_time_s))
     return times
 
 

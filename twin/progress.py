@@ -15,6 +15,8 @@ from collections import deque
 import numpy as np
 from tqdm import tqdm
 
+from twin.summary import position_errors_um
+
 WINDOW_STEPS = 100  # the stretch over which the worst distance's rate of fall is measured
 REFRESH_S = 0.1  # the bar is redrawn at most this often
 
@@ -47,8 +49,7 @@ class RunProgress:
     def update(self, step: int, x_m, y_m) -> None:
         if not self.enabled:
             return
-        worst = float(np.max(np.hypot(np.asarray(x_m) - self._targets[:, 0],
-                                      np.asarray(y_m) - self._targets[:, 1]))) / 1e-6  # fmt: skip
+        worst = float(np.max(position_errors_um(x_m, y_m, self._targets)))
         self._history.append((step, worst))
         while len(self._history) > 2 and step - self._history[0][0] > WINDOW_STEPS:
             self._history.popleft()

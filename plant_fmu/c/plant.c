@@ -435,37 +435,33 @@ PlantStatus plant_check_float64(Plant *p, unsigned var, size_t first, size_t cou
     return PLANT_OK;
 }
 
+/* Voltages u[first .. first + count) beyond +-u_bound are saturated, each with a warning. */
+static PlantStatus saturate_voltages(Plant *p, size_t first, size_t count) {
+    PlantStatus status = PLANT_OK;
+    for (size_t k = first; k < first + count; k++) {
+        if (fabs(p->u[k]) > p->u_bound) {
+            double sat = p->u[k] > 0 ? p->u_bound : -p->u_bound;
+            plant_log(p, PLANT_WARNING, "logStatusWarning",
+                      "voltage %g V on electrode %zu exceeds the amplifier bound %g V; saturated to %g V", p->u[k],
+                      k + 1, p->u_bound, sat);
+            p->u[k] = sat;
+            status = PLANT_WARNING;
+        }
+    }
+    return status;
+}
+
 PlantStatus plant_set_float64(Plant *p, unsigned var, size_t first, size_t count, const double *values) {
     size_t len;
     VarKind kind;
     double *slot = float64_slot(p, var, &len, &kind);
-    PlantStatus status = PLANT_OK;
-    for (size_t k = 0; k < count; k++) {
-        double v = values[k];
-        if (var == VR_U && fabs(v) > p->u_bound) {
-            double sat = v > 0 ? p->u_bound : -p->u_bound;
-            plant_log(p, PLANT_WARNING, "logStatusWarning",
-                      "voltage %g V on electrode %zu exceeds the amplifier bound %g V; saturated to %g V", v,
-                      first + k + 1, p->u_bound, sat);
-            v = sat;
-            status = PLANT_WARNING;
-        }
-        slot[first + k] = v;
+    memcpy(slot + first, values, count * sizeof(double));
+    if (var == VR_U) {
+        p->fields_stale = 1;
+        return saturate_voltages(p, first, count);
     }
-    if (var == VR_U) p->fields_stale = 1;
-    if (var == VR_U_BOUND) { /* the bound applies to voltages set before it, too */
-        for (size_t k = 0; k < N_ELECTRODES; k++) {
-            if (fabs(p->u[k]) > p->u_bound) {
-                double sat = p->u[k] > 0 ? p->u_bound : -p->u_bound;
-                plant_log(p, PLANT_WARNING, "logStatusWarning",
-                          "voltage %g V on electrode %zu exceeds the new amplifier bound %g V; saturated to %g V",
-                          p->u[k], k + 1, p->u_bound, sat);
-                p->u[k] = sat;
-                status = PLANT_WARNING;
-            }
-        }
-    }
-    return status;
+    if (var == VR_U_BOUND) return saturate_voltages(p, 0, N_ELECTRODES); /* voltages set before it, too */
+    return PLANT_OK;
 }
 
 PlantStatus plant_get_float64(Plant *p, unsigned var, size_t first, size_t count, double *values) {
