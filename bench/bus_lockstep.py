@@ -3,7 +3,8 @@ ping-pong round trip between two processes; with recording off and on.
 
 Trivial controller ("zero") in a separate process, the 2 x 3 array with one wire, dt 0.1 s.
 Prints medians over several runs, open and secure mode side by side. Goals: lockstep at least 50 % of
-the ping-pong floor; recording and secure mode each cost at most 10 %.
+the ping-pong floor; recording and secure mode each cost at most 10 %. Recording is measured with the
+Foxglove scene channels (the default) and without them (--no-scene).
 Usage: python bench/bus_lockstep.py [--steps N] [--runs R]
 """
 
@@ -82,7 +83,7 @@ def in_process_rate(steps: int) -> float:
     return result.summary.steps / (time.perf_counter() - t)
 
 
-def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None) -> float:
+def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None, extra: tuple[str, ...] = ()) -> float:
     """Steady lockstep rate seen by a subscriber, from step 200 to the last step; open mode, or
     secure mode (credentials and access rules) with the configurations in secure_dir."""
     port = free_port()
@@ -96,7 +97,7 @@ def bus_rate(steps: int, record: Path | None, secure_dir: Path | None = None) ->
     else:
         bus, watch = ["--listen", ep], {"connect": [ep]}
     twin = subprocess.Popen(CLI + ["serve", "one-wire", *bus, "--controller", "zero", "--max-steps", str(steps),
-                                   "--json"] + (["--record", str(record)] if record else ["--no-record"]),
+                                   "--json", *extra] + (["--record", str(record)] if record else ["--no-record"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)  # fmt: skip
     arrivals: list[float] = []  # one State per step, in order: the n-th arrival is step n
     while True:  # the twin listens before anyone connects
@@ -128,18 +129,20 @@ def main() -> None:
     from nanowire_core.scenario import load_scenario
 
     cached_fmu(load_scenario("one-wire").structure)
-    rtt, inproc, bus, bus_rec, bus_sec = [], [], [], [], []
+    rtt, inproc, bus, bus_rec, bus_plain, bus_sec = [], [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.runs):  # interleaved, so drifts of the machine hit all alike
             rtt.append(ping_pong_us(2000))
             inproc.append(in_process_rate(args.steps))
             bus.append(bus_rate(args.steps, None))
             bus_rec.append(bus_rate(args.steps, Path(tmp) / f"r{r}.mcap"))
+            bus_plain.append(bus_rate(args.steps, Path(tmp) / f"p{r}.mcap", extra=("--no-scene",)))
             bus_sec.append(bus_rate(args.steps, None, Path(tmp) / f"secure{r}"))
             print(f"run {r + 1}: rtt {rtt[-1]:.0f} us, in-process {inproc[-1]:,.0f}/s, bus {bus[-1]:,.0f}/s, "
-                  f"bus+record {bus_rec[-1]:,.0f}/s, secure {bus_sec[-1]:,.0f}/s", file=sys.stderr)  # fmt: skip
+                  f"bus+record {bus_rec[-1]:,.0f}/s, without scene {bus_plain[-1]:,.0f}/s, secure {bus_sec[-1]:,.0f}/s", file=sys.stderr)  # fmt: skip
     med = {k: float(np.median(v)) for k, v in
-           {"rtt": rtt, "inproc": inproc, "bus": bus, "bus_rec": bus_rec, "bus_sec": bus_sec}.items()}  # fmt: skip
+           {"rtt": rtt, "inproc": inproc, "bus": bus, "bus_rec": bus_rec, "bus_plain": bus_plain,
+            "bus_sec": bus_sec}.items()}  # fmt: skip
     floor = 1e6 / med["rtt"]
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"one wire, 2 x 3 array, trivial controller in its own process, {args.steps} steps x {args.runs} runs")
@@ -149,6 +152,8 @@ def main() -> None:
           f"(goal >= 50 %)")
     print(f"lockstep, open mode, recording:       {med['bus_rec']:,.0f} steps/s  -> recording costs "
           f"{100 * (1 - med['bus_rec'] / med['bus']):.1f} % (goal <= 10 %)")
+    print(f"  of which the Foxglove scene:        {med['bus_plain']:,.0f} steps/s recording without it -> the scene "
+          f"costs {100 * (1 - med['bus_rec'] / med['bus_plain']):.1f} %")
     print(f"lockstep, secure mode:                {med['bus_sec']:,.0f} steps/s  -> secure mode costs "
           f"{100 * (1 - med['bus_sec'] / med['bus']):.1f} % (goal <= 10 %)")
     print(f"bus / in-process: {med['bus'] / med['inproc']:.2f}")

@@ -63,6 +63,22 @@ class Keys:
     def events(self) -> str:
         return f"{self.prefix}/events"
 
+    # Derived from the messages above for recordings and the Foxglove view; never on the bus.
+    @property
+    def scene(self) -> str:
+        """foxglove.SceneUpdate: electrodes, wires, trails, targets and field arrows."""
+        return f"{self.prefix}/scene"
+
+    @property
+    def log(self) -> str:
+        """foxglove.Log: the events as log lines."""
+        return f"{self.prefix}/log"
+
+    @property
+    def errors(self) -> str:
+        """Each wire's distance to its target per step."""
+        return f"{self.prefix}/errors"
+
     def diagnostics(self, controller: str) -> str:
         return f"{self.prefix}/diagnostics/{controller}"
 

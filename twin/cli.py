@@ -106,6 +106,18 @@ def cmd_run(args) -> int:
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be >= 0")
     progress = not args.json and sys.stderr.isatty()
+    extra = []
+    if args.foxglove is not None:
+        if args.in_process:
+            raise UsageError("--foxglove shows a run over the bus; leave out --in-process")
+        if args.foxglove == 0:  # the twin runs in a child process: choose the free port here, to tell it
+            import socket
+
+            with socket.socket() as sock:
+                sock.bind((args.foxglove_host, 0))
+                args.foxglove = sock.getsockname()[1]
+        extra = ["--foxglove", str(args.foxglove), "--foxglove-host", args.foxglove_host]
+        print(f"twin: Foxglove live view on ws://{args.foxglove_host}:{args.foxglove}", file=sys.stderr)
     if args.in_process:
         if len(names) > 1:
             raise UsageError("an in-process run takes one controller; give several only for a run over the bus")
@@ -113,7 +125,7 @@ def cmd_run(args) -> int:
     else:
         summary, code, err = run_over_bus(
             scenario, scenario_argument(args.scenario), names, record=args.record, no_record=args.no_record,
-            failover=args.failover, max_steps=args.max_steps, progress=progress,
+            failover=args.failover, max_steps=args.max_steps, progress=progress, extra_serve_args=extra,
         )  # fmt: skip
         if summary is None:
             sys.stderr.write(err)
@@ -131,6 +143,35 @@ def _install_stop_handlers(stop) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+def _live_topics(keys, controllers: list[str]) -> list[str]:
+    """The channels a live view advertises from the start, so a viewer can subscribe at once."""
+    return [keys.state, keys.command, keys.events, keys.summary, keys.scene, keys.log, keys.errors,
+            *(keys.diagnostics(name) for name in controllers)]  # fmt: skip
+
+
+def _start_foxglove(args, topics: list[str]):
+    from twin.live import FoxgloveError, FoxgloveLive
+
+    if not 0 <= args.foxglove <= 65535:
+        raise UsageError(f"--foxglove {args.foxglove}: a port is 0-65535 (0 picks a free one)")
+    try:
+        live = FoxgloveLive(args.foxglove, host=args.foxglove_host, topics=topics)
+    except FoxgloveError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"twin: Foxglove live view on ws://{args.foxglove_host}:{live.port} "
+          "(Foxglove: Open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)  # fmt: skip
+    return live
+
+
+def add_foxglove_arguments(s) -> None:
+    from twin.live import DEFAULT_PORT
+
+    s.add_argument("--foxglove", type=int, nargs="?", const=DEFAULT_PORT, metavar="PORT",
+                   help=f"serve the run live to Foxglove on a WebSocket (default port {DEFAULT_PORT}; 0: a free one)")
+    s.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address the Foxglove server listens on (default loopback; 0.0.0.0 exposes it to the network)")
 
 
 def cmd_serve(args) -> int:
@@ -160,13 +201,21 @@ def cmd_serve(args) -> int:
     if not args.zenoh_config:
         _open_listen(listen)
     make_config(listen, args.connect, args.zenoh_config)  # a bad configuration fails before any file is made
-    recorder = None
+    recorder = live = None
+    keys = Keys(args.twin_id)
+    if args.foxglove is not None:
+        live = _start_foxglove(args, _live_topics(keys, names))
     if not args.no_record:
         from twin.recording import Recorder, default_path
 
         path = Path(args.record) if args.record else default_path(scenario.name)
         recorder = Recorder(path, scenario.to_dict(), metadata={"command": "serve", "controllers": ",".join(names),
                             "twin_id": args.twin_id}, fmu_path=fmu, flush_interval_s=0.5)  # fmt: skip
+    outputs = None
+    if recorder is not None or live is not None:
+        from twin.outputs import RunOutputs
+
+        outputs = RunOutputs(scenario, keys, [recorder, live], scene=not args.no_scene)
     if secure:
         print(f"twin: secure mode: users, passwords and access rules from {args.secure}", file=sys.stderr)
     elif not args.zenoh_config:
@@ -174,8 +223,8 @@ def cmd_serve(args) -> int:
               "use --secure DIR for credentials and access control", file=sys.stderr)  # fmt: skip
     try:
         with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
-            service = TwinService(scenario, session, Keys(args.twin_id), controllers=names, failover=args.failover,
-                                  recorder=recorder, fmu_path=fmu, command_timeout_s=args.command_timeout,
+            service = TwinService(scenario, session, keys, controllers=names, failover=args.failover,
+                                  recorder=outputs, fmu_path=fmu, command_timeout_s=args.command_timeout,
                                   start_timeout_s=args.start_timeout, limits=limits)  # fmt: skip
             _install_stop_handlers(service.stop)
             try:
@@ -187,6 +236,8 @@ def cmd_serve(args) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+        if live is not None:
+            live.close()
     if recorder is not None:
         summary.recording = str(recorder.path)
     print(summary.to_json() if args.json else summary.table())
@@ -388,6 +439,8 @@ def cmd_replay(args) -> int:
         return 0
     if not args.rate > 0:
         raise UsageError("--rate must be > 0")
+    if args.foxglove is not None:
+        return _replay_to_foxglove(args, path)
     # In secure mode a replay speaks with the twin's identity, on the twin's endpoint (so not while
     # the twin runs): observers accept it; a controller serves no run without the twin's token.
     _use_secure(args, "twin")
@@ -404,6 +457,45 @@ def cmd_replay(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     print(f"replayed {sent} messages")
+    return 0
+
+
+def _replay_to_foxglove(args, path) -> int:
+    from twin.replay import replay_to_foxglove
+
+    stopping = []
+    _install_stop_handlers(lambda: stopping.append(True))
+    live = _start_foxglove(args, [])
+    try:
+        sent = replay_to_foxglove(
+            path, live, rate=args.rate, loop=args.loop, topics=args.topics, start_s=args.start,
+            viewer_timeout_s=args.viewer_timeout, stop=lambda: bool(stopping),
+            on_ready=lambda: print(f"twin: waiting up to {args.viewer_timeout:g} s for a Foxglove viewer",
+                                   file=sys.stderr, flush=True),
+        )  # fmt: skip
+    except TimeoutError as exc:
+        print(f"error: {exc}; connect Foxglove to {live.url} while the replay waits", file=sys.stderr)
+        return EXIT_ERROR
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    finally:
+        live.close()
+    print(f"replayed {sent} messages to Foxglove")
+    return 0
+
+
+def cmd_layout(args) -> int:
+    from twin.layout import foxglove_layout
+
+    text = json.dumps(json.loads(foxglove_layout(_scenario(args.scenario), args.twin_id)), indent=2) + "\n"
+    if args.output in (None, "-"):
+        sys.stdout.write(text)
+        return 0
+    out = Path(args.output)
+    if out.exists() and not args.force:
+        raise UsageError(f"{out} exists; give --force to replace it")
+    out.write_text(text)
+    print(f"wrote {out}: in Foxglove, Layouts, Import from file", file=sys.stderr)
     return 0
 
 
@@ -484,6 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-record", action="store_true", help="do not record")
     s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--max-steps", type=int, help="override the scenario's max_steps")
+    add_foxglove_arguments(s)
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.set_defaults(func=cmd_run)
 
@@ -504,6 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--max-command-bytes", type=int, metavar="N",
                    help="largest command payload accepted (default 65536); larger ones are rejected")
+    add_foxglove_arguments(s)
+    s.add_argument("--no-scene", action="store_true",
+                   help="leave the Foxglove scene, log and errors channels out of the recording and live view")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("-v", "--verbose", action="store_true", help="log events")
     s.set_defaults(func=cmd_serve)
@@ -589,7 +685,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=int, default=20, help="frames per second of the film (default 20)")
     s.set_defaults(func=cmd_plot)
 
-    s = sub.add_parser("replay", help="publish a recording on the bus with its timing, or re-simulate it")
+    s = sub.add_parser("layout", help="write a Foxglove layout for a twin's channels: scene, errors, voltages, log")
+    s.add_argument("scenario", nargs="?", help="scenario whose chip the camera frames (default: paper-mpc-4)")
+    s.add_argument("-o", "--output", metavar="FILE", help="layout file to write (default: stdout)")
+    s.add_argument("--twin-id", default="twin0", help="twin id in the key space (default twin0)")
+    s.add_argument("--force", action="store_true", help="replace an existing FILE")
+    s.set_defaults(func=cmd_layout)
+
+    s = sub.add_parser("replay", help="publish a recording on the bus (or to Foxglove) with its timing, or re-simulate it")
     s.add_argument("recording")
     s.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1: real time)")
     s.add_argument("--loop", action="store_true", help="start over at the end")
@@ -599,6 +702,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resimulate", action="store_true",
                    help="re-drive the attached FMU with the recorded commands and report the deviation")
     s.add_argument("--json", action="store_true", help="with --resimulate: print the result as JSON")
+    add_foxglove_arguments(s)
+    s.add_argument("--viewer-timeout", type=float, default=300.0, metavar="S",
+                   help="with --foxglove: how long to wait for a viewer before giving up (default 300)")
     add_bus_arguments(s, listen_default=True)
     s.set_defaults(func=cmd_replay)
     return p

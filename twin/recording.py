@@ -46,6 +46,8 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Me
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from twin import scene as _scene
+
 __all__ = [
     "ATTACHMENT_MEDIA_TYPE_FMU",
     "PART_SUFFIX",
@@ -58,6 +60,7 @@ __all__ = [
     "info",
     "read_recording",
     "recover",
+    "schema_for",
     "schema_key",
 ]
 
@@ -186,6 +189,9 @@ SCHEMAS: dict[str, dict] = {
     },
 }
 
+# The channels derived for Foxglove (twin.scene): its well-known scene and log types, and errors.
+SCHEMAS.update({"scene": _scene.SCENE_SCHEMA, "log": _scene.LOG_SCHEMA, "errors": _scene.ERRORS_SCHEMA})
+
 # MCAP schema record names (what Foxglove shows as the type of a topic).
 SCHEMA_NAMES: dict[str, str] = {k: v["title"] for k, v in SCHEMAS.items()}
 _ANY_SCHEMA_NAME = "any"
@@ -211,7 +217,8 @@ def schema_key(topic: str) -> str | None:
     return None
 
 
-def _schema_for(topic: str) -> tuple[str, dict]:
+def schema_for(topic: str) -> tuple[str, dict]:
+    """The schema name and JSON Schema of a topic ("any" and {} outside the key space)."""
     key = schema_key(topic)
     if key is None:
         return _ANY_SCHEMA_NAME, {}
@@ -498,7 +505,7 @@ class Recorder:
             raise RuntimeError(f"recorder for {self.path} is closed")
 
     def _register(self, topic: str) -> int:
-        name, schema = _schema_for(topic)
+        name, schema = schema_for(topic)
         schema_id = self._schemas.get(name)
         if schema_id is None:
             schema_id = self._writer.register_schema(

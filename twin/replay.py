@@ -10,52 +10,107 @@ from pathlib import Path
 
 import numpy as np
 
-from nanowire_core.bus import JSON
+from nanowire_core.bus import JSON, Keys
 from twin.recording import read_recording
 
-# Channels that exist only in recordings: they are not published on replay unless asked for.
-RECORDING_ONLY_SUFFIXES = ("/command/rejected",)
+# Channels that exist only in recordings (and the Foxglove view): never published on the bus.
+RECORDING_ONLY_SUFFIXES = ("/command/rejected", "/scene", "/log", "/errors")
 
 
-def select_topics(all_topics: list[str], wanted: list[str] | None) -> list[str]:
-    """Topics to replay: all but recording-only ones, or those matching wanted (full key or suffix)."""
+def select_topics(all_topics: list[str], wanted: list[str] | None, recording_only: bool = False) -> list[str]:
+    """Topics to replay: those matching wanted (full key or suffix), or all but the recording-only
+    ones (all of them with recording_only)."""
     if not wanted:
-        return [t for t in all_topics if not t.endswith(RECORDING_ONLY_SUFFIXES)]
+        return [t for t in all_topics if recording_only or not t.endswith(RECORDING_ONLY_SUFFIXES)]
     chosen = [t for t in all_topics if any(t == w or t.endswith("/" + w.strip("/")) for w in wanted)]
     if not chosen:
         raise ValueError(f"no topic matches {', '.join(wanted)}; topics: {', '.join(sorted(all_topics))}")
     return chosen
 
 
-def replay(path, session, rate: float = 1.0, loop: bool = False, topics: list[str] | None = None,
-           start_s: float = 0.0, progress=None, stop=None) -> int:  # fmt: skip
-    """Publish the recorded messages with their original timing divided by rate; returns the count sent."""
-    if not rate > 0:
-        raise ValueError("--rate must be > 0")
-    rec = read_recording(path)
-    chosen = select_topics(list(rec.messages), topics)
-    items = sorted(((t_ns, topic, msg) for topic in chosen for t_ns, msg in rec.messages[topic]), key=lambda x: x[0])
+def _timed(items: list[tuple[int, str, bytes]], send, rate: float, loop: bool, progress, stop) -> int:
+    """Send (t_ns, topic, payload) items with their original spacing divided by rate."""
     if not items:
         return 0
-    t_first = items[0][0] + int(start_s * 1e9)
-    items = [it for it in items if it[0] >= t_first]
-    pubs = {topic: session.declare_publisher(topic, encoding=JSON) for topic in chosen}
+    t_first = items[0][0]
     sent = 0
     while True:
         wall0 = time.monotonic()
-        for t_ns, topic, msg in items:
+        for t_ns, topic, payload in items:
             if stop is not None and stop():
                 return sent
-            due = wall0 + (t_ns - t_first) / 1e9 / rate
-            delay = due - time.monotonic()
+            delay = wall0 + (t_ns - t_first) / 1e9 / rate - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            pubs[topic].put(json.dumps(msg))
+            send(topic, payload, t_ns)
             sent += 1
             if progress:
                 progress(sent)
         if not loop:
             return sent
+
+
+def _items(rec, chosen: list[str], start_s: float) -> list[tuple[int, str, bytes]]:
+    items = sorted(((t_ns, topic, msg) for topic in chosen for t_ns, msg in rec.messages[topic]), key=lambda x: x[0])
+    if not items:
+        return []
+    t_from = items[0][0] + int(start_s * 1e9)
+    return [(t, topic, json.dumps(msg).encode()) for t, topic, msg in items if t >= t_from]
+
+
+def replay(path, session, rate: float = 1.0, loop: bool = False, topics: list[str] | None = None,
+           start_s: float = 0.0, progress=None, stop=None) -> int:  # fmt: skip
+    """Publish the recorded messages on the bus with their original timing divided by rate;
+    returns the count sent."""
+    if not rate > 0:
+        raise ValueError("--rate must be > 0")
+    rec = read_recording(path)
+    chosen = select_topics(list(rec.messages), topics)
+    pubs = {topic: session.declare_publisher(topic, encoding=JSON) for topic in chosen}
+    return _timed(_items(rec, chosen, start_s), lambda topic, payload, t_ns: pubs[topic].put(payload),
+                  rate, loop, progress, stop)  # fmt: skip
+
+
+def twin_keys(topics) -> Keys:
+    """The key space a recording was made in, from its State topic."""
+    for t in topics:
+        parts = t.split("/")
+        if len(parts) == 3 and parts[0] == "nanowire" and parts[2] == "state":
+            return Keys(parts[1])
+    raise ValueError("the recording has no State channel (nanowire/<twin>/state)")
+
+
+def replay_to_foxglove(path, live, rate: float = 1.0, loop: bool = False, topics: list[str] | None = None,
+                       start_s: float = 0.0, viewer_timeout_s: float = 300.0, progress=None, stop=None,
+                       on_ready=None) -> int:  # fmt: skip
+    """Send a recording to a Foxglove live view with its timing, once a viewer subscribes.
+
+    A recording made before the scene channels existed gets them derived from its States,
+    commands and events on the way, as a run would have recorded them.
+    """
+    from nanowire_core.scenario import Scenario
+    from twin.outputs import RunOutputs
+
+    if not rate > 0:
+        raise ValueError("--rate must be > 0")
+    rec = read_recording(path)
+    keys = twin_keys(rec.messages)
+    chosen = select_topics(list(rec.messages), topics, recording_only=True)
+    items = _items(rec, chosen, start_s)
+    send = live.write_raw
+    if keys.scene not in rec.messages and not topics:
+        if not rec.scenario:
+            raise ValueError(f"{path}: the recording has no scenario metadata to draw its scene from")
+        outputs = RunOutputs(Scenario.from_dict(rec.scenario, source=f"{path} (scenario metadata)"), keys, [live])
+        send = outputs.write_raw
+        chosen += [keys.scene, keys.log, keys.errors]
+    for topic in chosen:
+        live.channel(topic)  # advertised before a viewer connects, so it can subscribe to all
+    if on_ready is not None:
+        on_ready()
+    if not live.wait_for_viewer(viewer_timeout_s):
+        raise TimeoutError(f"no Foxglove viewer subscribed within {viewer_timeout_s:g} s")
+    return _timed(items, send, rate, loop, progress, stop)
 
 
 @dataclass

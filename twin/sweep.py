@@ -385,15 +385,17 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
 def _case_recorder(path: Path, scenario, fmu):
     from nanowire_core.bus import Keys
     from nanowire_core.messages import encode_command, encode_state
+    from twin.outputs import RunOutputs
     from twin.recording import Recorder
 
     keys = Keys()
     rec = Recorder(path, scenario.to_dict(), metadata={"command": "sweep"}, fmu_path=fmu)
+    out = RunOutputs(scenario, keys, [rec])
 
     def on_step(k, t_s, outputs, u) -> None:
-        rec.write_raw(keys.state, encode_state(k, t_s, outputs))
+        out.write_raw(keys.state, encode_state(k, t_s, outputs))
         if u is not None:
-            rec.write_raw(keys.command, encode_command(scenario.controller["name"], k, u))
+            out.write_raw(keys.command, encode_command(scenario.controller["name"], k, u))
 
     return rec, on_step
 

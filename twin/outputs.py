@@ -1,0 +1,65 @@
+"""Where a run's messages go besides the bus: its recording and its live view.
+
+``RunOutputs`` takes each message the twin records, hands it to every sink (a ``Recorder``, a
+``FoxgloveLive``, or both) and adds the Foxglove channels derived from it (``twin.scene``), so a
+recording and the live view always hold the same channels.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any, Mapping
+
+import msgspec
+
+from twin.recording import _dumps
+from twin.scene import SceneChannels
+
+
+def _numpy_scalar(obj):
+    if hasattr(obj, "item"):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
+
+
+# the scene is large and made every step: the fast encoder
+_encode = msgspec.json.Encoder(enc_hook=_numpy_scalar).encode
+
+
+class RunOutputs:
+    """Fan-out of a run's messages to its sinks, with the scene channels derived on the way.
+
+    Sinks need ``write_raw(topic, payload, log_time_ns, publish_time_ns)``; ``maybe_flush`` is
+    passed to those that have it. With ``scene`` False nothing is derived.
+    """
+
+    def __init__(self, scenario, keys, sinks: list, scene: bool = True):
+        self.sinks = [s for s in sinks if s is not None]
+        self.scene = SceneChannels(scenario, keys) if scene else None
+        self._derived_from = {keys.state, keys.command, keys.events}
+
+    def write_raw(self, topic: str, payload: bytes, log_time_ns: int | None = None,
+                  publish_time_ns: int | None = None) -> None:  # fmt: skip
+        t_ns = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        for sink in self.sinks:
+            sink.write_raw(topic, payload, t_ns, publish_time_ns)
+        if self.scene is not None and topic in self._derived_from:
+            try:
+                message = json.loads(payload)
+            except ValueError:
+                return
+            if isinstance(message, dict):
+                for derived_topic, derived in self.scene.derive(topic, message, t_ns):
+                    data = _encode(derived)
+                    for sink in self.sinks:
+                        sink.write_raw(derived_topic, data, t_ns)
+
+    def write(self, topic: str, message: Mapping[str, Any], log_time_ns: int | None = None,
+              publish_time_ns: int | None = None) -> None:  # fmt: skip
+        self.write_raw(topic, _dumps(message).encode("utf-8"), log_time_ns, publish_time_ns)
+
+    def maybe_flush(self) -> None:
+        for sink in self.sinks:
+            if hasattr(sink, "maybe_flush"):
+                sink.maybe_flush()

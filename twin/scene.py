@@ -1,0 +1,363 @@
+"""What a run looks like in Foxglove: the chip, the wires and their targets as a 3D scene.
+
+Three channels are derived from the messages of a run, for recordings and for the live view, never
+for the bus (``Keys.scene``, ``Keys.log``, ``Keys.errors``):
+
+- ``scene``: Foxglove's well-known ``foxglove.SceneUpdate`` in JSON. The DC electrodes as disks
+  coloured by their voltage (blue negative, red positive, white 0 V), the four AC electrodes, each
+  wire as a rod coloured per wire with a fading trail and its number, each target with its
+  tolerance ring, and an arrow along the field at each wire.
+- ``log``: every event as a ``foxglove.Log`` line (warnings for timeouts, rejections, collisions).
+- ``errors``: each wire's distance to its target per step, for a plot.
+
+Scene units are millimetres in the frame ``chip`` (x right, y up, z out of the chip; the wires at
+the device height above the electrodes). Rods are drawn at their true length; their thickness is
+raised to a tenth of the length so that they can be seen. The JSON Schemas here are written for
+this project from Foxglove's published message definitions; a test validates the messages against
+Foxglove's own schema package.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+from typing import Any, Iterator
+
+import numpy as np
+
+FRAME = "chip"
+MM_PER_M = 1e3
+MM_PER_UM = 1e-3
+SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
+LOG_SCHEMA_NAME = "foxglove.Log"
+
+# Wire colours: the ten of matplotlib's "tab10", so the scene and ``twin plot`` agree.
+WIRE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
+                "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")  # fmt: skip
+POSITIVE_COLOUR, NEGATIVE_COLOUR = (0.84, 0.19, 0.15), (0.15, 0.32, 0.84)  # electrodes at +bound, -bound
+TRAIL_PARTS = 4  # strips per trail, each fainter than the next
+AC_COLOUR = (0.36, 0.48, 0.69, 0.85)
+FIELD_COLOUR = (0.15, 0.15, 0.15, 0.8)
+
+# foxglove.LogLevel
+INFO, WARNING, ERROR = 2, 3, 4
+WARNING_EVENTS = frozenset({"timeout", "safe", "rejection", "rejections_suppressed", "collision",
+                            "controller_lost", "overload", "waiting"})  # fmt: skip
+
+
+# ---- JSON Schemas ------------------------------------------------------------------------------
+
+
+def _obj(title: str | None = None, **props: Any) -> dict:
+    out: dict[str, Any] = {"type": "object", "properties": props, "required": list(props)}
+    if title:
+        out["title"] = title
+    return out
+
+
+def _array(items: dict) -> dict:
+    return {"type": "array", "items": items}
+
+
+def _enum(title: str, n: int) -> dict:
+    return {"title": title, "type": "integer", "minimum": 0, "maximum": n - 1}
+
+
+_N = {"type": "number"}
+_B = {"type": "boolean"}
+_S = {"type": "string"}
+_TIME = _obj("time", sec={"type": "integer", "minimum": 0},
+             nsec={"type": "integer", "minimum": 0, "maximum": 999_999_999})  # fmt: skip
+_DURATION = _obj("duration", sec={"type": "integer"}, nsec={"type": "integer", "minimum": 0, "maximum": 999_999_999})
+_VEC3 = _obj("foxglove.Vector3", x=_N, y=_N, z=_N)
+_POINT = _obj("foxglove.Point3", x=_N, y=_N, z=_N)
+_POSE = _obj("foxglove.Pose", position=_VEC3, orientation=_obj("foxglove.Quaternion", x=_N, y=_N, z=_N, w=_N))
+_COLOR = _obj("foxglove.Color", r=_N, g=_N, b=_N, a=_N)
+
+SCENE_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    **_obj(
+        SCENE_SCHEMA_NAME,
+        deletions=_array(_obj("foxglove.SceneEntityDeletion", timestamp=_TIME,
+                              type=_enum("foxglove.SceneEntityDeletionType", 2), id=_S)),  # fmt: skip
+        entities=_array(_obj(
+            "foxglove.SceneEntity",
+            timestamp=_TIME, frame_id=_S, id=_S, lifetime=_DURATION, frame_locked=_B,
+            metadata=_array(_obj("foxglove.KeyValuePair", key=_S, value=_S)),
+            arrows=_array(_obj("foxglove.ArrowPrimitive", pose=_POSE, shaft_length=_N, shaft_diameter=_N,
+                               head_length=_N, head_diameter=_N, color=_COLOR)),  # fmt: skip
+            cubes=_array(_obj("foxglove.CubePrimitive", pose=_POSE, size=_VEC3, color=_COLOR)),
+            spheres=_array(_obj("foxglove.SpherePrimitive", pose=_POSE, size=_VEC3, color=_COLOR)),
+            cylinders=_array(_obj("foxglove.CylinderPrimitive", pose=_POSE, size=_VEC3, bottom_scale=_N,
+                                  top_scale=_N, color=_COLOR)),  # fmt: skip
+            lines=_array(_obj("foxglove.LinePrimitive", type=_enum("foxglove.LineType", 3), pose=_POSE,
+                              thickness=_N, scale_invariant=_B, points=_array(_POINT), color=_COLOR,
+                              colors=_array(_COLOR), indices=_array({"type": "integer", "minimum": 0}))),  # fmt: skip
+            triangles=_array({"type": "object"}),
+            texts=_array(_obj("foxglove.TextPrimitive", pose=_POSE, billboard=_B, font_size=_N,
+                              scale_invariant=_B, color=_COLOR, text=_S)),  # fmt: skip
+            models=_array({"type": "object"}),
+        )),
+    ),
+    "description": "The chip, the wires, their targets and the field, as a Foxglove 3D scene (millimetres).",
+}
+
+LOG_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    **_obj(LOG_SCHEMA_NAME, timestamp=_TIME, level=_enum("foxglove.LogLevel", 6), message=_S, name=_S, file=_S,
+           line={"type": "integer", "minimum": 0}),  # fmt: skip
+    "description": "A twin event as a log line.",
+}
+
+ERRORS_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    **_obj("nanowire.PositionErrors", step={"type": "integer", "minimum": 0}, t_s=_N,
+           error_um=_array(_N), max_error_um=_N, tolerance_um=_N),  # fmt: skip
+    "description": "Each wire's distance to its target after a step, and the run's tolerance.",
+}
+
+
+# ---- building blocks ---------------------------------------------------------------------------
+
+
+def stamp(t_ns: int) -> dict:
+    t_ns = max(int(t_ns), 0)
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def _rgba(hex_colour: str, a: float = 1.0) -> dict:
+    h = hex_colour.lstrip("#")
+    return {"r": round(int(h[0:2], 16) / 255, 3), "g": round(int(h[2:4], 16) / 255, 3),
+            "b": round(int(h[4:6], 16) / 255, 3), "a": a}
+
+
+def _colour(c: tuple[float, float, float, float]) -> dict:
+    return {"r": c[0], "g": c[1], "b": c[2], "a": c[3]}
+
+
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, yaw: float = 0.0) -> dict:
+    # a rotation by yaw about z; identity for yaw 0
+    if yaw == 0.0:
+        return {"position": {"x": x, "y": y, "z": z}, "orientation": _IDENTITY}
+    return {"position": {"x": x, "y": y, "z": z},
+            "orientation": {"x": 0.0, "y": 0.0, "z": round(math.sin(yaw / 2), 5), "w": round(math.cos(yaw / 2), 5)}}  # fmt: skip
+
+
+def _text(x: float, y: float, z: float, text: str, colour: dict, size: float = 12.0) -> dict:
+    return {"pose": _pose(x, y, z), "billboard": True, "font_size": size, "scale_invariant": True,
+            "color": colour, "text": text}  # fmt: skip
+
+
+def _line(points: list[dict], colour: dict, thickness: float, kind: int = 0, colours: list | None = None) -> dict:
+    return {"type": kind, "pose": _pose(), "thickness": thickness, "scale_invariant": True, "points": points,
+            "color": colour, "colors": colours or [], "indices": []}  # fmt: skip
+
+
+def entity(entity_id: str, t_ns: int, **primitives: list) -> dict:
+    """A SceneEntity in the chip frame that stays until replaced; unset primitive lists are empty."""
+    out = {"timestamp": stamp(t_ns), "frame_id": FRAME, "id": entity_id, "lifetime": {"sec": 0, "nsec": 0},
+           "frame_locked": False, "metadata": []}  # fmt: skip
+    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        out[kind] = primitives.pop(kind, [])
+    if primitives:
+        raise TypeError(f"unknown primitive lists: {', '.join(primitives)}")
+    return out
+
+
+def voltage_colour(u: float, bound: float) -> dict:
+    """White at 0 V, towards red for positive and blue for negative voltages, full at the bound."""
+    s = max(-1.0, min(1.0, u / bound)) if bound > 0 else 0.0
+    end = POSITIVE_COLOUR if s >= 0 else NEGATIVE_COLOUR
+    a = abs(s)
+    return {"r": round(1 + a * (end[0] - 1), 3), "g": round(1 + a * (end[1] - 1), 3),
+            "b": round(1 + a * (end[2] - 1), 3), "a": 0.9}
+
+
+# ---- the scene of one run ------------------------------------------------------------------------
+
+
+class SceneBuilder:
+    """Scene messages of one scenario, fed with its states and commands in order.
+
+    :param trail_points: how many past positions each wire's trail keeps.
+    :param trail_stride: steps between two trail points.
+    :param static_every: the chip and the targets are sent again every this many states, so a
+        viewer that joins late, or seeks in a recording, draws them within that many steps.
+    """
+
+    def __init__(self, scenario, trail_points: int = 40, trail_stride: int = 5, static_every: int = 20):
+        d = scenario.device
+        self.scenario = scenario
+        self.u_bound = float(d.u_bound_V)
+        self.z_wires = d.height_um * MM_PER_UM
+        self.centres = (d.electrode_centres_um() * MM_PER_UM).tolist()
+        self.targets = scenario.targets_m() * MM_PER_M
+        self.tolerance = scenario.run.tolerance_um * MM_PER_UM
+        self.lengths = np.array([w.length_um for w in scenario.wires]) * MM_PER_UM
+        self.colours = [_rgba(WIRE_COLOURS[i % len(WIRE_COLOURS)]) for i in range(scenario.n_wires)]
+        self.trail_stride = max(1, int(trail_stride))
+        self.static_every = max(1, int(static_every))
+        self.trails = [deque(maxlen=max(2, int(trail_points))) for _ in range(scenario.n_wires)]
+        self._states = 0
+        self._last_u: np.ndarray = np.zeros(d.n_electrodes)
+
+    # -- the parts that do not move
+
+    def chip(self, t_ns: int) -> dict:
+        """The AC electrodes, the targets with their tolerance rings, and the DC electrodes at the
+        last commanded voltages."""
+        d = self.scenario.device
+        ac = []
+        for x, y, w, h in d.ac_electrodes_um():
+            ac.append({"pose": _pose((x + w / 2) * MM_PER_UM, (y + h / 2) * MM_PER_UM, 0.0),
+                       "size": {"x": w * MM_PER_UM, "y": h * MM_PER_UM, "z": 0.002}, "color": _colour(AC_COLOUR)})  # fmt: skip
+        ac_texts = [_text((x + w / 2) * MM_PER_UM, (y + h / 2) * MM_PER_UM, 0.004, f"AC{k + 1}", _colour(AC_COLOUR))
+                    for k, (x, y, w, h) in enumerate(d.ac_electrodes_um())]  # fmt: skip
+        rings, marks = [], []
+        for i, (tx, ty) in enumerate(self.targets.tolist()):
+            ring = [{"x": tx + self.tolerance * math.cos(a), "y": ty + self.tolerance * math.sin(a), "z": self.z_wires}
+                    for a in np.linspace(0, 2 * math.pi, 32, endpoint=False)]  # fmt: skip
+            rings.append(_line(ring, self.colours[i], 2.0, kind=1))
+            marks.append(_text(tx, ty, self.z_wires, f"T{i + 1}", self.colours[i], 10.0))
+        numbers = [_text(cx, cy, 0.004, f"{j + 1}", {"r": 0.45, "g": 0.35, "b": 0.1, "a": 1.0}, 10.0)
+                   for j, (cx, cy) in enumerate(self.centres)]  # fmt: skip
+        return {"deletions": [], "entities": [
+            self._electrodes(t_ns),
+            entity("electrode_numbers", t_ns, texts=numbers),
+            entity("ac_electrodes", t_ns, cubes=ac, texts=ac_texts),
+            entity("targets", t_ns, lines=rings, texts=marks),
+        ]}  # fmt: skip
+
+    def _electrodes(self, t_ns: int) -> dict:
+        r = self.scenario.device.electrode_radius_um * MM_PER_UM
+        disks = [{"pose": _pose(cx, cy, 0.0), "size": {"x": 2 * r, "y": 2 * r, "z": 0.002}, "bottom_scale": 1.0,
+                  "top_scale": 1.0, "color": voltage_colour(float(u), self.u_bound)}
+                 for (cx, cy), u in zip(self.centres, self._last_u)]  # fmt: skip
+        return entity("dc_electrodes", t_ns, cylinders=disks)
+
+    # -- the parts that move
+
+    def command(self, u_V, t_ns: int) -> dict:
+        """The DC electrodes recoloured for the voltages just applied."""
+        u = np.asarray(u_V, dtype=float)
+        if u.shape == self._last_u.shape and np.all(np.isfinite(u)):
+            self._last_u = u
+        return {"deletions": [], "entities": [self._electrodes(t_ns)]}
+
+    def state(self, x_m, y_m, theta_rad, field_V_per_m, step: int, t_ns: int) -> dict:
+        """Rods, numbers and field arrows for one State; the trails when they gain a point."""
+        x = np.round(np.asarray(x_m, dtype=float) * MM_PER_M, 6)
+        y = np.round(np.asarray(y_m, dtype=float) * MM_PER_M, 6)
+        th = np.asarray(theta_rad, dtype=float)
+        field = np.asarray(field_V_per_m, dtype=float).reshape(-1, 2)
+        z = self.z_wires
+        rods, labels, arrows = [], [], []
+        for i in range(x.size):
+            xi, yi, length = float(x[i]), float(y[i]), float(self.lengths[i])
+            rods.append({"pose": _pose(xi, yi, z, float(th[i])),
+                         "size": {"x": length, "y": 0.1 * length, "z": 0.1 * length}, "color": self.colours[i]})  # fmt: skip
+            labels.append(_text(xi, yi + 0.6 * length, z, f"{i + 1}", self.colours[i]))
+            ex, ey = field[i] if i < len(field) else (0.0, 0.0)
+            if math.hypot(ex, ey) > 0:
+                arrows.append({"pose": _pose(xi, yi, z + 0.001, math.atan2(ey, ex)),
+                               "shaft_length": 1.2 * length, "shaft_diameter": 0.08 * length,
+                               "head_length": 0.4 * length, "head_diameter": 0.25 * length,
+                               "color": _colour(FIELD_COLOUR)})  # fmt: skip
+        wires = entity("wires", t_ns, cubes=rods, texts=labels)
+        wires["metadata"] = [{"key": "step", "value": str(int(step))}]
+        entities = [wires, entity("field", t_ns, arrows=arrows)]
+        if step % self.trail_stride == 0 or not self.trails[0]:
+            for i, trail in enumerate(self.trails):
+                trail.append({"x": float(x[i]), "y": float(y[i]), "z": z})
+            entities.append(entity("trails", t_ns, lines=self._trail_lines()))
+        return {"deletions": [], "entities": entities}
+
+    def _trail_lines(self) -> list[dict]:
+        """Each trail as a few strips, older ones fainter: a fade without a colour per point."""
+        lines = []
+        for i, trail in enumerate(self.trails):
+            points = list(trail)
+            n = len(points)
+            parts = min(TRAIL_PARTS, max(1, n - 1))
+            bounds = np.linspace(0, n - 1, parts + 1).round().astype(int)
+            for p in range(parts):
+                strip = points[bounds[p]: bounds[p + 1] + 1]
+                if len(strip) >= 2:
+                    lines.append(_line(strip, dict(self.colours[i], a=round(0.15 + 0.75 * (p + 1) / parts, 3)), 1.5))
+        return lines
+
+    def errors(self, x_m, y_m, step: int, t_s: float) -> dict:
+        d = np.hypot(np.asarray(x_m, dtype=float) * MM_PER_M - self.targets[:, 0],
+                     np.asarray(y_m, dtype=float) * MM_PER_M - self.targets[:, 1]) / MM_PER_UM  # fmt: skip
+        return {"step": int(step), "t_s": float(t_s), "error_um": [round(float(e), 4) for e in d],
+                "max_error_um": round(float(d.max()), 4), "tolerance_um": self.scenario.run.tolerance_um}  # fmt: skip
+
+    def static_due(self) -> bool:
+        """True on the first State and every static_every States after it."""
+        due = self._states % self.static_every == 0
+        self._states += 1
+        return due
+
+
+def log_message(event: dict, t_ns: int) -> dict:
+    """A twin event as a foxglove.Log line."""
+    kind = str(event.get("kind", "?"))
+    detail = event.get("detail") or {}
+    level = WARNING if kind in WARNING_EVENTS else INFO
+    if kind == "finish" and not detail.get("success", True):
+        level = WARNING
+    text = ", ".join(f"{k}={json.dumps(v, separators=(',', ':'))}" for k, v in detail.items())
+    return {"timestamp": stamp(t_ns), "level": level, "message": f"step {event.get('step', '?')}: {kind}"
+            + (f" ({text})" if text else ""), "name": "twin", "file": "", "line": 0}  # fmt: skip
+
+
+# ---- the derived channels, from the run's own messages ---------------------------------------------
+
+
+class SceneChannels:
+    """Turns the messages of a run into its Foxglove channels: feed it what is recorded, in order.
+
+    ``derive(topic, message, t_ns)`` yields ``(topic, message)`` pairs for the scene, log and
+    errors channels; topics it does not know yield nothing. Messages are the twin's own (already
+    checked), but a malformed one is skipped rather than allowed to stop a run.
+    """
+
+    def __init__(self, scenario, keys, **scene_options: Any):
+        self.keys = keys
+        self.builder = SceneBuilder(scenario, **scene_options)
+
+    @property
+    def topics(self) -> tuple[str, str, str]:
+        return (self.keys.scene, self.keys.log, self.keys.errors)
+
+    def derive(self, topic: str, message: dict, t_ns: int) -> Iterator[tuple[str, dict]]:
+        b = self.builder
+        n = b.scenario.n_wires
+        try:
+            if topic == self.keys.state:
+                x, y, th = (_finite(message[k], n) for k in ("x_m", "y_m", "theta_rad"))
+                field = _finite(message["field_V_per_m"], 2 * n)
+                step, t_s = int(message["step"]), float(message["t_s"])
+                if b.static_due():
+                    yield self.keys.scene, b.chip(t_ns)
+                yield self.keys.scene, b.state(x, y, th, field, step, t_ns)
+                yield self.keys.errors, b.errors(x, y, step, t_s)
+            elif topic == self.keys.command:
+                u = _finite(message["u_V"], b.scenario.n_electrodes)
+                yield self.keys.scene, b.command(u, t_ns)
+            elif topic == self.keys.events:
+                yield self.keys.log, log_message(message, t_ns)
+        except (KeyError, TypeError, ValueError):
+            return
+
+
+def _finite(values, size: int) -> np.ndarray:
+    """values as a flat float array of the given size, all finite; ValueError otherwise."""
+    a = np.asarray(values, dtype=float).reshape(-1)
+    if a.size != size or not np.all(np.isfinite(a)):
+        raise ValueError("not the expected finite values")
+    return a
