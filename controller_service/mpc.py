@@ -82,6 +82,14 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
   the parameters (observed poses, targets, weights, wire parameters, gains) and a warm start:
   the previous plan shifted by one step, its fields and states re-simulated from the observed
   poses so that the guess is feasible.
+- Wires are kept apart (``min_separation``, default 1.5 wire lengths, 0 turns it off): every
+  predicted stage has |p_i - p_j|^2 >= r_ij^2 for the pairs in its slots, where r_ij is the
+  separation, but never more than the pair has now or than its targets are apart
+  (``separation_parameters``), so zero volts always satisfy it and arriving stays possible. Up to
+  seven wires every pair has a slot; beyond, the 3n nearest pairs (``pair_slots``), chosen afresh
+  every step, so the constraint count grows linearly with the wires. The plant's Brownian motion
+  is not in the model and can still close a gap between steps; the next step's r then starts
+  from the gap there is.
 - Every solve runs in a forked child process, killed after ``max_solve_time_s``: fatrop can
   loop forever inside one iteration, deaf to ``max_iter`` and to signals (``MPCProblem.solve``).
   IPOPT also stops itself, at half that time (``max_wall_time``). fatrop has no time limit.
@@ -116,9 +124,12 @@ __all__ = ["MPCController", "MPCProblem", "MPCSettings"]
 UM = 1e-6
 E_REF = 1e5  # V/m: the unit of the lifted field variables
 RK4_STABLE = 2.5  # |lambda| h below which classic RK4 is stable (the bound is 2.785)
-MU_INIT = 1e-3
+MU_INIT = 1e-3  # initial barrier parameter: the warm start is close to the solution
+# The pair distances reach the solver in units of (100 um)^2: in um^2 (thousands for pairs far
+# apart) fatrop's first step of paper-mpc-4 took 36 iterations instead of 24, and with 25 stopped
+# short at another point; in this unit it finds the unconstrained answer in 25.
+SEPARATION_UNIT_UM = 100.0
 FATROP_MAX_WIRES = 12  # beyond, IPOPT's sparse solve is faster (bench/mpc_solve.py)
-  # initial barrier parameter: the warm start is close to the solution
 
 _CHOICES = {
     "heading_model": ("full", "ac"),
@@ -152,6 +163,7 @@ class MPCSettings:
     max_solve_time_s: float = 1.0  # wall time of one solve; the solver's process is killed beyond
     cost_scale: float = 1e-3  # the solver sees the cost times this (thousands of um^2)
     bound_push: float = 1e-5  # how far the solver moves the warm start off the voltage bounds
+    min_separation: float = 1.5  # wire lengths (of the longer wire of a pair) kept between wires; 0: off
 
     @classmethod
     def from_controller(cls, settings: dict) -> "MPCSettings":
@@ -206,6 +218,34 @@ class MPCSettings:
             )
 
 
+def pair_slots(n: int) -> int:
+    """How many pairs of wires the MPC keeps apart at once: all of them up to 7 wires, then the
+    3n nearest (a wire has only a few neighbours near enough to reach within one horizon)."""
+    return min(n * (n - 1) // 2, 3 * n)
+
+
+def separation_parameters(positions_um: np.ndarray, targets_um: np.ndarray, lengths_um: np.ndarray,
+                          min_separation: float, slots: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The pair slots' rows A (slots, n) and squared distances R2 (um^2) for this step.
+
+    The nearest pairs fill the slots. A pair keeps min_separation times the longer wire's length,
+    but never more than it has now (the constraint holds at the start, so the problem stays
+    feasible: zero volts keep every wire where it is) nor more than its targets are apart (it
+    could not arrive otherwise).
+    """
+    n = len(positions_um)
+    i, j = np.triu_indices(n, 1)
+    now = np.hypot(*(positions_um[i] - positions_um[j]).T)
+    order = np.argsort(now, kind="stable")[:slots]
+    i, j, now = i[order], j[order], now[order]
+    apart = np.hypot(*(targets_um[i] - targets_um[j]).T)
+    r = np.minimum.reduce([min_separation * np.maximum(lengths_um[i], lengths_um[j]), now, apart])
+    A = np.zeros((len(order), n))
+    A[np.arange(len(order)), i] = 1.0
+    A[np.arange(len(order)), j] = -1.0
+    return A, r * r
+
+
 def _wire_step(model: NominalModel, full: bool, substeps: int) -> ca.Function:
     """One wire's state one step on in a given field, in decision units (um, rad, E_REF).
 
@@ -241,12 +281,14 @@ class MPCProblem:
     ``E_j = [E_x, E_y] / E_REF`` with the constraint E_j = B(p_j) u_j (this halves the cost of
     the Hessian against substituting it into the dynamics; ``lift_field = false`` substitutes it);
     positions in um and, with the full model, headings in rad. Parameters ``[X_0, theta_0,
-    targets (um), per-wire weights, wire parameters (WIRE_PARAMETERS x n, column-major), gains]``:
+    targets (um), per-wire weights, wire parameters (WIRE_PARAMETERS x n, column-major), gains,
+    pair rows A (P x n, column-major), pair distances R2 (P, um^2)]``:
     the gains are B at the observed positions (and, for "linear", dB/dx and dB/dy), per decision
     unit; none for "exact". dt, the voltage bound, the substeps, the settings and (for "exact")
     the geometry are constants: one compiled library serves every scenario that shares them.
     Constraints stage by stage: the dynamics X_{j+1} - F(X_j, E_j), then the field of stage j,
-    then (hard alignment) E_perp of stage j = 0. That is the stage-wise layout fatrop is given:
+    then (hard alignment) E_perp of stage j = 0, then (j >= 1) the pair distances of X_j >= 0;
+    the terminal stage has the pair distances of X_N. That is the stage-wise layout fatrop is given:
     stage 0 has no state variables (X_0 is a parameter) and (U_j, E_j) are its controls.
     """
 
@@ -280,6 +322,11 @@ class MPCProblem:
         U = [ca.MX.sym(f"U{j}", m) for j in range(N)]
         E = [ca.MX.sym(f"E{j}", ne) for j in range(N)]
         X = [ca.MX.sym(f"X{j + 1}", nx) for j in range(N)]
+        # keeping wires apart: P pair slots, each a row of A (+1 at wire i, -1 at wire j) and the
+        # squared distance R2 (um^2) that pair must keep at every predicted stage
+        self.P = pair_slots(n) if s.min_separation > 0 else 0
+        A = ca.MX.sym("A", self.P, n)
+        R2 = ca.MX.sym("R2", self.P)
         wire_step = _wire_step(model, self.full, self.substeps).map(n)
         wire_field = _wire_field(model).map(n) if s.field_model == "exact" else None
 
@@ -321,27 +368,42 @@ class MPCProblem:
                 return nxt, rates * model.dt  # heading change in one step by the DC torque, rad
             return nxt, None
 
+        def apart(x):  # >= 0 where every slot's pair keeps its distance
+            dx, dy = ca.mtimes(A, x[:n]), ca.mtimes(A, x[n : 2 * n])
+            return (dx * dx + dy * dy - R2) / SEPARATION_UNIT_UM**2
+
         wq = ca.vertcat(Wq, Wq)
-        cost, g = 0, []
+        cost, g, inequality = 0, [], []
         x_prev = X0
         for j in range(N):
             nxt, align = stage(x_prev, E[j] if self.lift else field(x_prev, U[j]), j)
             g.append(X[j] - nxt)
+            inequality.append(np.zeros(nx, dtype=bool))
             if self.lift:
                 g.append(E[j] - field(x_prev, U[j]))
+                inequality.append(np.zeros(ne, dtype=bool))
             if self.hard:
                 g.append(align)
+                inequality.append(np.zeros(n, dtype=bool))
             elif align is not None:
                 cost += s.w_alignment * ca.sumsqr(align)
+            if self.P and j > 0:  # stage j's own state: X_j
+                g.append(apart(x_prev))
+                inequality.append(np.ones(self.P, dtype=bool))
             q = s.q_position + (s.q_terminal if j == N - 1 else 0.0)
             cost += q * ca.sumsqr(wq * (X[j][: 2 * n] - T))
             cost += s.r_voltage * ub * ub * ca.sumsqr(U[j])
             x_prev = X[j]
+        if self.P:  # the terminal stage's state
+            g.append(apart(x_prev))
+            inequality.append(np.ones(self.P, dtype=bool))
         w = ca.vertcat(*[v for j in range(N) for v in (U[j], E[j], X[j])])
         Gp = [ca.vec(Gk) for Gk in G]
-        p = ca.vertcat(X0, th0, T, Wq, ca.vec(Wp), *Gp)
+        p = ca.vertcat(X0, th0, T, Wq, ca.vec(Wp), *Gp, ca.vec(A), R2)
         g = ca.vertcat(*g)
         self.nw, self.ng = w.shape[0], g.shape[0]
+        self.lbg = np.zeros(self.ng)
+        self.ubg = np.where(np.concatenate(inequality), np.inf, 0.0)
         self.lbx = np.full(self.nw, -np.inf)
         self.ubx = np.full(self.nw, np.inf)
         for j in range(N):
@@ -373,7 +435,7 @@ class MPCProblem:
                 "N": N,
                 "nx": [0] + [nx] * N,
                 "nu": [nu] * N + [0],
-                "ng": [ne + (n if self.hard else 0)] * N + [0],
+                "ng": [ne + (n if self.hard else 0) + (self.P if j else 0) for j in range(N)] + [self.P],
                 "fatrop": {"print_level": 0, "max_iter": s.max_iter, "tol": s.tol,
                            "mu_init": MU_INIT, "bound_push": s.bound_push},
             }
@@ -427,7 +489,7 @@ class MPCProblem:
 
     def solve(self, w0, p, lam=None) -> dict:
         """One NLP solve from w0; the result as numpy values and the solver's verdict."""
-        kw = dict(x0=w0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
+        kw = dict(x0=w0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         if lam is not None and self.solver_name == "ipopt":
             kw.update(lam_x0=lam[0], lam_g0=lam[1])
         res, st = self._run(kw)
@@ -567,6 +629,8 @@ class MPCController(Controller):
         else:
             w = np.ones(self.model.n_wires)
         self._weights = w
+        self._target_points = t
+        self._lengths = np.array([wire.length_um for wire in scenario.wires], dtype=float)
         self._plan = None  # the last plan's voltages / u_bound, (N, m)
         self._lam = None
 
@@ -588,7 +652,12 @@ class MPCController(Controller):
             if not np.all(np.isfinite(x0)):
                 raise ValueError("the observation is not finite")
             gains = pr.gain_parameters(pos)
-            p = np.concatenate([x0, theta, self._targets, self._weights, pr.wires, gains])
+            sep = []
+            if pr.P:
+                A, R2 = separation_parameters(pos / UM, self._target_points, self._lengths,
+                                              self.settings.min_separation, pr.P)  # fmt: skip
+                sep = [A.ravel(order="F"), R2]
+            p = np.concatenate([x0, theta, self._targets, self._weights, pr.wires, gains, *sep])
             if not np.all(np.isfinite(p)):
                 raise ValueError("the observation is not finite")
             w0 = pr.initial_guess(plan, x0, theta, gains)

@@ -30,7 +30,7 @@ from twin.inprocess import run_in_process
 from twin.layout import foxglove_layout
 from twin.outputs import RunOutputs
 from twin.recording import Recorder
-from twin.scene import ERRORS_SCHEMA, LOG_SCHEMA, SCENE_SCHEMA, SceneBuilder, log_message
+from twin.scene import ERRORS_SCHEMA, LOG_SCHEMA, SCENE_SCHEMA, SceneBuilder, SceneChannels, log_message
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA_PACKAGE = Path(__file__).parent / "foxglove"
@@ -114,7 +114,8 @@ def test_trails_gain_a_point_every_stride_and_fade(scenario):
     sent = []
     for k in range(30):
         x = np.full(n, k * 1e-6)
-        msg = b.state(x, np.zeros(n), np.zeros(n), np.zeros((n, 2)), step=k, t_ns=k)
+        changed = b.note_trail(x, np.zeros(n), k)
+        msg = b.state(x, np.zeros(n), np.zeros(n), np.zeros((n, 2)), step=k, t_ns=k, trails=changed)
         trails = [e for e in msg["entities"] if e["id"] == "trails"]
         sent.append(bool(trails))
         if trails and k >= 20:
@@ -141,6 +142,24 @@ def test_electrodes_take_the_colour_of_their_voltage(scenario):
     r = [math.hypot(p["x"] - tx, p["y"] - ty) for p in rings[0]["points"]]
     assert r == pytest.approx([scenario.run.tolerance_um * 1e-3] * len(r))
     assert len({e["id"] for e in chip["entities"]} & {"dc_electrodes", "ac_electrodes", "targets"}) == 3
+
+
+@pytest.mark.parametrize("spacing_ms,frames", [(1, 10), (100, 200)])
+def test_scene_is_drawn_at_most_at_its_rate(scenario, spacing_ms, frames):
+    channels = SceneChannels(scenario, KEYS, max_rate_hz=50)
+    n, m = scenario.n_wires, scenario.n_electrodes
+    out = {KEYS.scene: [], KEYS.errors: []}
+    for k in range(200):
+        t_ns = k * spacing_ms * 1_000_000
+        state = {"step": k, "t_s": k * 0.1, "x_m": [k * 1e-6] * n, "y_m": [0.0] * n, "theta_rad": [0.0] * n,
+                 "field_V_per_m": [[1.0, 0.0]] * n}  # fmt: skip
+        for topic, msg in [*channels.derive(KEYS.state, state, t_ns),
+                           *channels.derive(KEYS.command, {"u_V": [1.0] * m}, t_ns)]:  # fmt: skip
+            out[topic].append((t_ns, {e["id"] for e in msg.get("entities", [])}))
+    drawn = [t for t, ids in out[KEYS.scene] if "wires" in ids]
+    assert len(drawn) == frames and len(out[KEYS.errors]) == 200
+    assert min(np.diff(drawn)) >= 20_000_000  # 50 Hz at most
+    assert sum("dc_electrodes" in ids for _, ids in out[KEYS.scene]) >= frames  # each drawn State's command
 
 
 def test_events_become_log_lines_with_levels():
@@ -312,7 +331,7 @@ def _scene_matches_states(got) -> int:
 def test_serve_shows_the_run_live(tmp_path):
     port = free_port()
     record = tmp_path / "live.mcap"
-    twin, endpoint = start_twin("paper-mpc-4", "--foxglove", str(port), "--max-steps", "60", record=record)
+    twin, endpoint = start_twin("paper-mpc-4", "--foxglove", str(port), "--max-steps", "300", record=record)
     ctrl = None
     try:
         with FoxgloveClient(port) as client:
@@ -322,11 +341,11 @@ def test_serve_shows_the_run_live(tmp_path):
             assert json.loads(channels[KEYS.scene]["schema"]) == SCENE_SCHEMA
             client.subscribe({KEYS.scene, KEYS.state, KEYS.log})
             ctrl = start_controller("mpc", endpoint)
-            got = client.messages(lambda g: _scene_matches_states(g) >= 20 and any(t == KEYS.log for t, _, _ in g))
+            got = client.messages(lambda g: _scene_matches_states(g) >= 10 and any(t == KEYS.log for t, _, _ in g))
         out, err = finish(twin, 120)
         assert twin.returncode == 0, err
         assert "Foxglove live view on ws://127.0.0.1" in err
-        assert json.loads(out)["steps"] == 60
+        assert json.loads(out)["steps"] == 300
     finally:
         stop_all(*(p for p in (twin, ctrl) if p is not None))
     assert any("switch" in m["message"] for t, _, m in got if t == KEYS.log)
@@ -351,9 +370,11 @@ def test_replay_sends_an_old_recording_with_its_scene(scenario, tmp_path):
         stop_all(proc)
     assert proc.returncode == 0, err
     assert "replayed" in out
-    assert _scene_matches_states(got) == 26
+    assert _scene_matches_states(got) >= 1  # at most 50 frames per second of the recording's clock
     times = [t_ns for t, t_ns, _ in got if t == KEYS.state]
     assert times == sorted(times) and times[0] > 0  # the recording's own clock
+    frames = [t_ns for t, t_ns, m in got if t == KEYS.scene and any(e["id"] == "wires" for e in m["entities"])]
+    assert len(frames) >= 1 and (len(frames) == 1 or min(np.diff(frames)) >= 20_000_000)
 
 
 def test_replay_waits_for_a_viewer_only_so_long(scenario, tmp_path):

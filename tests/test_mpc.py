@@ -247,3 +247,51 @@ def test_automatic_substeps_follow_the_voltage_bound():
     assert high.problem.substeps > 2 * low.problem.substeps
     stiffness = NominalModel(s).heading_stiffness()
     assert stiffness * s.run.dt_s / low.problem.substeps <= 2.785  # RK4's stability bound
+
+
+def test_separation_parameters_keep_the_start_feasible_and_take_the_nearest_pairs():
+    from controller_service.mpc import pair_slots, separation_parameters
+
+    rng = np.random.default_rng(5)
+    for n in (2, 5, 9, 16):
+        pos = rng.uniform(0, 300, (n, 2))
+        targets = rng.uniform(0, 300, (n, 2))
+        lengths = rng.uniform(5, 15, n)
+        slots = pair_slots(n)
+        A, R2 = separation_parameters(pos, targets, lengths, 1.5, slots)
+        assert A.shape == (slots, n) and R2.shape == (slots,)
+        assert np.all(A.sum(axis=1) == 0) and np.all(np.abs(A).sum(axis=1) == 2)
+        now = np.hypot(A @ pos[:, 0], A @ pos[:, 1])
+        apart = np.hypot(A @ targets[:, 0], A @ targets[:, 1])
+        first, second = np.argmax(A == 1, axis=1), np.argmax(A == -1, axis=1)
+        longer = np.maximum(lengths[first], lengths[second])
+        assert np.all(np.sqrt(R2) <= now + 1e-9) and np.all(np.sqrt(R2) <= apart + 1e-9)
+        assert np.all(np.sqrt(R2) <= 1.5 * longer + 1e-9)
+        i, j = np.triu_indices(n, 1)
+        all_now = np.sort(np.hypot(*(pos[i] - pos[j]).T))
+        assert np.allclose(np.sort(now), all_now[:slots])  # the nearest pairs have the slots
+
+
+def _crossing(min_separation: float):
+    """Two wires that swap places head-on: left alone, the MPC drives them 2.5 um past each other."""
+    s = load_scenario("paper-mpc-4")
+    wires = [dataclasses.replace(s.wires[0], x_um=100.0, y_um=150.0, target_x_um=200.0, target_y_um=150.0),
+             dataclasses.replace(s.wires[1], x_um=200.0, y_um=150.0, target_x_um=100.0, target_y_um=150.0)]
+    return s.with_changes(name="crossing", wires=[dataclasses.asdict(w) for w in wires],
+                          controller={"name": "mpc", "min_separation": min_separation})  # fmt: skip
+
+
+def _closest_approach_um(scenario) -> tuple[float, bool]:
+    closest = []
+    result = run_in_process(scenario, "mpc", on_step=lambda k, t, out, u: closest.append(
+        float(np.hypot(out[0][0] - out[0][1], out[1][0] - out[1][1])) * 1e6))  # fmt: skip
+    return min(closest), result.summary.success
+
+
+def test_mpc_keeps_wires_that_swap_places_apart():
+    length = _crossing(1.5).wires[0].length_um
+    free, free_ok = _closest_approach_um(_crossing(0.0))
+    kept, kept_ok = _closest_approach_um(_crossing(1.5))
+    assert free_ok and kept_ok
+    assert free < 1.5 * length, f"without the constraint the wires pass {free:.1f} um apart: no test"
+    assert kept >= 0.98 * 1.5 * length, f"closest approach {kept:.2f} um with a separation of {1.5 * length} um"

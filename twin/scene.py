@@ -36,6 +36,7 @@ LOG_SCHEMA_NAME = "foxglove.Log"
 WIRE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
                 "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")  # fmt: skip
 POSITIVE_COLOUR, NEGATIVE_COLOUR = (0.84, 0.19, 0.15), (0.15, 0.32, 0.84)  # electrodes at +bound, -bound
+DEFAULT_SCENE_RATE_HZ = 50.0  # scene frames per second at most
 TRAIL_PARTS = 4  # strips per trail, each fainter than the next
 AC_COLOUR = (0.36, 0.48, 0.69, 0.85)
 FIELD_COLOUR = (0.15, 0.15, 0.15, 0.8)
@@ -185,8 +186,8 @@ class SceneBuilder:
 
     :param trail_points: how many past positions each wire's trail keeps.
     :param trail_stride: steps between two trail points.
-    :param static_every: the chip and the targets are sent again every this many states, so a
-        viewer that joins late, or seeks in a recording, draws them within that many steps.
+    :param static_every: the chip and the targets are sent again every this many frames, so a
+        viewer that joins late, or seeks in a recording, draws them soon.
     """
 
     def __init__(self, scenario, trail_points: int = 40, trail_stride: int = 5, static_every: int = 20):
@@ -241,15 +242,15 @@ class SceneBuilder:
 
     # -- the parts that move
 
-    def command(self, u_V, t_ns: int) -> dict:
-        """The DC electrodes recoloured for the voltages just applied."""
+    def command(self, u_V, t_ns: int | None = None) -> dict | None:
+        """Note the voltages just applied; with t_ns, the DC electrodes recoloured for them."""
         u = np.asarray(u_V, dtype=float)
         if u.shape == self._last_u.shape and np.all(np.isfinite(u)):
             self._last_u = u
-        return {"deletions": [], "entities": [self._electrodes(t_ns)]}
+        return None if t_ns is None else {"deletions": [], "entities": [self._electrodes(t_ns)]}
 
-    def state(self, x_m, y_m, theta_rad, field_V_per_m, step: int, t_ns: int) -> dict:
-        """Rods, numbers and field arrows for one State; the trails when they gain a point."""
+    def state(self, x_m, y_m, theta_rad, field_V_per_m, step: int, t_ns: int, trails: bool = True) -> dict:
+        """Rods, numbers and field arrows for one State, and (trails) the trails as noted so far."""
         x = np.round(np.asarray(x_m, dtype=float) * MM_PER_M, 6)
         y = np.round(np.asarray(y_m, dtype=float) * MM_PER_M, 6)
         th = np.asarray(theta_rad, dtype=float)
@@ -270,11 +271,18 @@ class SceneBuilder:
         wires = entity("wires", t_ns, cubes=rods, texts=labels)
         wires["metadata"] = [{"key": "step", "value": str(int(step))}]
         entities = [wires, entity("field", t_ns, arrows=arrows)]
-        if step % self.trail_stride == 0 or not self.trails[0]:
-            for i, trail in enumerate(self.trails):
-                trail.append({"x": float(x[i]), "y": float(y[i]), "z": z})
+        if trails:
             entities.append(entity("trails", t_ns, lines=self._trail_lines()))
         return {"deletions": [], "entities": entities}
+
+    def note_trail(self, x_m, y_m, step: int) -> bool:
+        """Add the positions to the trails on every trail_stride-th step; True if they were."""
+        if step % self.trail_stride and self.trails[0]:
+            return False
+        for i, trail in enumerate(self.trails):
+            trail.append({"x": round(float(x_m[i]) * MM_PER_M, 6), "y": round(float(y_m[i]) * MM_PER_M, 6),
+                          "z": self.z_wires})  # fmt: skip
+        return True
 
     def _trail_lines(self) -> list[dict]:
         """Each trail as a few strips, older ones fainter: a fade without a colour per point."""
@@ -297,7 +305,7 @@ class SceneBuilder:
                 "max_error_um": round(float(d.max()), 4), "tolerance_um": self.scenario.run.tolerance_um}  # fmt: skip
 
     def static_due(self) -> bool:
-        """True on the first State and every static_every States after it."""
+        """True on the first frame and every static_every frames after it."""
         due = self._states % self.static_every == 0
         self._states += 1
         return due
@@ -324,15 +332,31 @@ class SceneChannels:
     ``derive(topic, message, t_ns)`` yields ``(topic, message)`` pairs for the scene, log and
     errors channels; topics it does not know yield nothing. Messages are the twin's own (already
     checked), but a malformed one is skipped rather than allowed to stop a run.
+
+    The scene is drawn at most ``max_rate_hz`` times per second of the messages' clock (0: every
+    State). A screen shows no more, and a lockstep run of a thousand steps a second would
+    otherwise spend a third of its time drawing; at 10 steps a second (realtime) every State is
+    drawn. The trails still gain their points from every State, and the errors are every State's.
     """
 
-    def __init__(self, scenario, keys, **scene_options: Any):
+    def __init__(self, scenario, keys, max_rate_hz: float = DEFAULT_SCENE_RATE_HZ, **scene_options: Any):
         self.keys = keys
         self.builder = SceneBuilder(scenario, **scene_options)
+        self.min_gap_ns = int(1e9 / max_rate_hz) if max_rate_hz > 0 else 0
+        self._last_frame_ns: int | None = None
+        self._framed = False  # the last State was drawn: its command is drawn too
+        self._trails_changed = False
 
     @property
     def topics(self) -> tuple[str, str, str]:
         return (self.keys.scene, self.keys.log, self.keys.errors)
+
+    def _frame_due(self, t_ns: int) -> bool:
+        last = self._last_frame_ns
+        if last is None or t_ns - last >= self.min_gap_ns or t_ns < last:  # (a looped replay starts over)
+            self._last_frame_ns = t_ns
+            return True
+        return False
 
     def derive(self, topic: str, message: dict, t_ns: int) -> Iterator[tuple[str, dict]]:
         b = self.builder
@@ -342,13 +366,19 @@ class SceneChannels:
                 x, y, th = (_finite(message[k], n) for k in ("x_m", "y_m", "theta_rad"))
                 field = _finite(message["field_V_per_m"], 2 * n)
                 step, t_s = int(message["step"]), float(message["t_s"])
-                if b.static_due():
-                    yield self.keys.scene, b.chip(t_ns)
-                yield self.keys.scene, b.state(x, y, th, field, step, t_ns)
+                self._trails_changed |= b.note_trail(x, y, step)
+                self._framed = self._frame_due(t_ns)
+                if self._framed:
+                    if b.static_due():
+                        yield self.keys.scene, b.chip(t_ns)
+                    yield self.keys.scene, b.state(x, y, th, field, step, t_ns, trails=self._trails_changed)
+                    self._trails_changed = False
                 yield self.keys.errors, b.errors(x, y, step, t_s)
             elif topic == self.keys.command:
                 u = _finite(message["u_V"], b.scenario.n_electrodes)
-                yield self.keys.scene, b.command(u, t_ns)
+                scene = b.command(u, t_ns if self._framed else None)
+                if scene is not None:
+                    yield self.keys.scene, scene
             elif topic == self.keys.events:
                 yield self.keys.log, log_message(message, t_ns)
         except (KeyError, TypeError, ValueError):
