@@ -85,11 +85,20 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
 - Wires are kept apart (``min_separation``, default 1.5 wire lengths, 0 turns it off): every
   predicted stage has |p_i - p_j|^2 >= r_ij^2 for the pairs in its slots, where r_ij is the
   separation, but never more than the pair has now or than its targets are apart
-  (``separation_parameters``), so zero volts always satisfy it and arriving stays possible. Up to
-  seven wires every pair has a slot; beyond, the 3n nearest pairs (``pair_slots``), chosen afresh
-  every step, so the constraint count grows linearly with the wires. The plant's Brownian motion
-  is not in the model and can still close a gap between steps; the next step's r then starts
-  from the gap there is.
+  (``separation_parameters``), so zero volts always satisfy it and arriving stays possible. The
+  constraint is the half-plane (p_i - p_j) . e_ij >= r_ij along the pair's present direction,
+  linear in the positions; the receding horizon turns e_ij as wires move round each other (two
+  wires swapping places head-on pass 15.0 um apart instead of 2.5). The four nearest pairs have
+  slots (``pair_slots``), chosen afresh every step. A slot's row spans every wire's position
+  (which pair it holds is a parameter), and such rows cost the sparse solver fill-in: with n
+  slots the constrained solve of 16 wires took three times the unconstrained one, with four
+  twice. So the constrained problem is a second NLP, solved only on steps where some pair could
+  close its gap to the separation within the horizon at its fastest speed (the largest field
+  anywhere); other steps solve the unconstrained one, and runs whose wires stay apart cost what
+  they did. Measured on 16 random 2 x 3 cases with 2-6 wires (noise on): every target reached, steps
+  0.999 of the unconstrained MPC in the median (0.97-1.12), no collision against one. The plant's
+  Brownian motion is not in the model and can still close a gap between steps; the next step's r
+  then starts from the gap there is.
 - Every solve runs in a forked child process, killed after ``max_solve_time_s``: fatrop can
   loop forever inside one iteration, deaf to ``max_iter`` and to signals (``MPCProblem.solve``).
   IPOPT also stops itself, at half that time (``max_wall_time``). fatrop has no time limit.
@@ -125,10 +134,12 @@ UM = 1e-6
 E_REF = 1e5  # V/m: the unit of the lifted field variables
 RK4_STABLE = 2.5  # |lambda| h below which classic RK4 is stable (the bound is 2.785)
 MU_INIT = 1e-3  # initial barrier parameter: the warm start is close to the solution
-# The pair distances reach the solver in units of (100 um)^2: in um^2 (thousands for pairs far
-# apart) fatrop's first step of paper-mpc-4 took 36 iterations instead of 24, and with 25 stopped
-# short at another point; in this unit it finds the unconstrained answer in 25.
+# The pair separations reach the solver in units of 100 um: unscaled (squared distances in um^2,
+# thousands for pairs far apart, in a first version) fatrop's first step of paper-mpc-4 took 36
+# iterations instead of 24, and with 25 stopped short at another point.
 SEPARATION_UNIT_UM = 100.0
+PAIR_SLOTS = 4
+REACH_SAFETY = 1.0  # a pair is near when it could close its gap at its fastest speeds (max |E| anywhere)
 FATROP_MAX_WIRES = 12  # beyond, IPOPT's sparse solve is faster (bench/mpc_solve.py)
 
 _CHOICES = {
@@ -219,31 +230,40 @@ class MPCSettings:
 
 
 def pair_slots(n: int) -> int:
-    """How many pairs of wires the MPC keeps apart at once: all of them up to 7 wires, then the
-    3n nearest (a wire has only a few neighbours near enough to reach within one horizon)."""
-    return min(n * (n - 1) // 2, 3 * n)
+    """How many pairs of wires the MPC keeps apart at once: the PAIR_SLOTS nearest. Few pairs are
+    near enough to close their gap within one horizon, and every slot costs: with n slots the
+    constrained solve of 16 wires on 4 x 4 took three times the unconstrained one."""
+    return min(n * (n - 1) // 2, PAIR_SLOTS)
 
 
 def separation_parameters(positions_um: np.ndarray, targets_um: np.ndarray, lengths_um: np.ndarray,
-                          min_separation: float, slots: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """The pair slots' rows A (slots, n) and squared distances R2 (um^2) for this step.
+                          min_separation: float, slots: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The pair slots' rows Ax, Ay (slots, n) and distances R (um) for this step.
 
-    The nearest pairs fill the slots. A pair keeps min_separation times the longer wire's length,
-    but never more than it has now (the constraint holds at the start, so the problem stays
-    feasible: zero volts keep every wire where it is) nor more than its targets are apart (it
-    could not arrive otherwise).
+    The nearest pairs fill the slots. A slot's rows measure its pair's separation along the
+    direction between the two wires now: (p_i - p_j) . e_ij >= R keeps them apart, linear in the
+    positions (a half-plane, not the disk's outside: linear, it adds nothing to the Hessian; the
+    receding horizon turns e_ij as the wires move round each other). A pair keeps
+    min_separation times the longer wire's length, but never more than it has now (the
+    constraint holds at the start, so the problem stays feasible: zero volts keep every wire
+    where it is) nor more than its targets are apart (it could not arrive otherwise).
     """
     n = len(positions_um)
     i, j = np.triu_indices(n, 1)
-    now = np.hypot(*(positions_um[i] - positions_um[j]).T)
+    gap = positions_um[i] - positions_um[j]
+    now = np.hypot(*gap.T)
     order = np.argsort(now, kind="stable")[:slots]
-    i, j, now = i[order], j[order], now[order]
+    i, j, gap, now = i[order], j[order], gap[order], now[order]
+    e = gap / np.where(now > 0, now, 1.0)[:, None]
+    e[now == 0] = (1.0, 0.0)
     apart = np.hypot(*(targets_um[i] - targets_um[j]).T)
-    r = np.minimum.reduce([min_separation * np.maximum(lengths_um[i], lengths_um[j]), now, apart])
-    A = np.zeros((len(order), n))
-    A[np.arange(len(order)), i] = 1.0
-    A[np.arange(len(order)), j] = -1.0
-    return A, r * r
+    keep = min_separation * np.maximum(lengths_um[i], lengths_um[j])
+    R = np.minimum.reduce([keep, now, apart])
+    Ax, Ay = np.zeros((len(order), n)), np.zeros((len(order), n))
+    rows = np.arange(len(order))
+    Ax[rows, i], Ax[rows, j] = e[:, 0], -e[:, 0]
+    Ay[rows, i], Ay[rows, j] = e[:, 1], -e[:, 1]
+    return Ax, Ay, R
 
 
 def _wire_step(model: NominalModel, full: bool, substeps: int) -> ca.Function:
@@ -282,7 +302,7 @@ class MPCProblem:
     the Hessian against substituting it into the dynamics; ``lift_field = false`` substitutes it);
     positions in um and, with the full model, headings in rad. Parameters ``[X_0, theta_0,
     targets (um), per-wire weights, wire parameters (WIRE_PARAMETERS x n, column-major), gains,
-    pair rows A (P x n, column-major), pair distances R2 (P, um^2)]``:
+    pair rows Ax, Ay (P x n each, column-major), pair distances R (P, um)]``:
     the gains are B at the observed positions (and, for "linear", dB/dx and dB/dy), per decision
     unit; none for "exact". dt, the voltage bound, the substeps, the settings and (for "exact")
     the geometry are constants: one compiled library serves every scenario that shares them.
@@ -292,7 +312,7 @@ class MPCProblem:
     stage 0 has no state variables (X_0 is a parameter) and (U_j, E_j) are its controls.
     """
 
-    def __init__(self, model: NominalModel, s: MPCSettings) -> None:
+    def __init__(self, model: NominalModel, s: MPCSettings, separation: bool = False) -> None:
         self.model, self.s = model, s
         n, m, N = model.n_wires, model.n_electrodes, s.horizon
         self.n, self.m, self.N = n, m, N
@@ -322,11 +342,11 @@ class MPCProblem:
         U = [ca.MX.sym(f"U{j}", m) for j in range(N)]
         E = [ca.MX.sym(f"E{j}", ne) for j in range(N)]
         X = [ca.MX.sym(f"X{j + 1}", nx) for j in range(N)]
-        # keeping wires apart: P pair slots, each a row of A (+1 at wire i, -1 at wire j) and the
-        # squared distance R2 (um^2) that pair must keep at every predicted stage
-        self.P = pair_slots(n) if s.min_separation > 0 else 0
-        A = ca.MX.sym("A", self.P, n)
-        R2 = ca.MX.sym("R2", self.P)
+        # keeping wires apart: P pair slots; rows of Ax, Ay give a pair's separation along its
+        # present direction (+cos, +sin at wire i; -cos, -sin at wire j), R the distance to keep (um)
+        self.P = pair_slots(n) if separation else 0
+        Ax, Ay = ca.MX.sym("Ax", self.P, n), ca.MX.sym("Ay", self.P, n)
+        R = ca.MX.sym("R", self.P)
         wire_step = _wire_step(model, self.full, self.substeps).map(n)
         wire_field = _wire_field(model).map(n) if s.field_model == "exact" else None
 
@@ -368,9 +388,8 @@ class MPCProblem:
                 return nxt, rates * model.dt  # heading change in one step by the DC torque, rad
             return nxt, None
 
-        def apart(x):  # >= 0 where every slot's pair keeps its distance
-            dx, dy = ca.mtimes(A, x[:n]), ca.mtimes(A, x[n : 2 * n])
-            return (dx * dx + dy * dy - R2) / SEPARATION_UNIT_UM**2
+        def apart(x):  # >= 0 where every slot's pair keeps its distance, along its present direction
+            return (ca.mtimes(Ax, x[:n]) + ca.mtimes(Ay, x[n : 2 * n]) - R) / SEPARATION_UNIT_UM
 
         wq = ca.vertcat(Wq, Wq)
         cost, g, inequality = 0, [], []
@@ -399,7 +418,7 @@ class MPCProblem:
             inequality.append(np.ones(self.P, dtype=bool))
         w = ca.vertcat(*[v for j in range(N) for v in (U[j], E[j], X[j])])
         Gp = [ca.vec(Gk) for Gk in G]
-        p = ca.vertcat(X0, th0, T, Wq, ca.vec(Wp), *Gp, ca.vec(A), R2)
+        p = ca.vertcat(X0, th0, T, Wq, ca.vec(Wp), *Gp, ca.vec(Ax), ca.vec(Ay), R)
         g = ca.vertcat(*g)
         self.nw, self.ng = w.shape[0], g.shape[0]
         self.lbg = np.zeros(self.ng)
@@ -451,7 +470,7 @@ class MPCProblem:
         self.solver = ca.nlpsol("mpc", self.solver_name, nlp, opts)
         self.compiled: str = "no (compile = false)"
         if s.compile:
-            name = f"mpc_{self.solver_name}_{n}w_{model.rows}x{model.cols}"
+            name = f"mpc_{self.solver_name}_{n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
             try:
                 opts.pop("expand", None)
                 self.solver = compiled_nlpsol(name, self.solver_name, self.solver, opts)
@@ -622,6 +641,13 @@ class MPCController(Controller):
         self.settings = MPCSettings.from_controller(self._own_settings(scenario))
         self.model = NominalModel(scenario)
         self.problem = MPCProblem(self.model, self.settings)
+        # the same problem with the pairs kept apart, solved only on steps where a pair could come
+        # within its separation over the horizon: elsewhere it would cost a third more for nothing
+        self.apart = None
+        if self.settings.min_separation > 0 and self.model.n_wires > 1:
+            self.apart = MPCProblem(self.model, self.settings, separation=True)
+            mobility = np.abs(np.linalg.eigvalsh(self.model.mobility_tensors(np.zeros(self.model.n_wires)))).max(axis=1)
+            self._reach_um = REACH_SAFETY * mobility * self.model.max_field() * self.problem.N * self.model.dt / UM
         t = scenario.targets_m() / UM
         self._targets = np.concatenate([t[:, 0], t[:, 1]])
         if self.settings.weighting == "mobility":
@@ -633,43 +659,59 @@ class MPCController(Controller):
         self._lengths = np.array([wire.length_um for wire in scenario.wires], dtype=float)
         self._plan = None  # the last plan's voltages / u_bound, (N, m)
         self._lam = None
+        self._lam_of: MPCProblem | None = None  # the problem whose multipliers _lam are
+
+    def _near(self, positions_um: np.ndarray) -> bool:
+        """Could a pair come within its separation over the horizon, each at its fastest?"""
+        if self.apart is None:
+            return False
+        i, j = np.triu_indices(len(positions_um), 1)
+        now = np.hypot(*(positions_um[i] - positions_um[j]).T)
+        keep = self.settings.min_separation * np.maximum(self._lengths[i], self._lengths[j])
+        return bool(np.any(now - self._reach_um[i] - self._reach_um[j] < keep))
 
     def step(self, observation: Observation) -> Command:
         t0 = time.perf_counter()
-        pr, ub = self.problem, self.model.u_bound
+        ub = self.model.u_bound
+        pr = self.problem
+        try:
+            if self._near(np.column_stack([observation.x_m, observation.y_m]).astype(float) / UM):
+                pr = self.apart
+        except Exception:  # a malformed observation: the step below says what is wrong with it
+            pass
         if self._plan is None:
             plan = np.zeros((pr.N, pr.m))
         else:  # the last plan, one step on
             plan = np.vstack([self._plan[1:], self._plan[-1:]])
-        extra: dict = {"solver": pr.solver_name, "compiled": pr.compiled == "yes"}
+        extra: dict = {"solver": pr.solver_name, "compiled": pr.compiled == "yes", "apart": bool(pr.P)}
         u_scaled, cost = None, None
         try:
             theta = np.asarray(observation.theta_rad, dtype=float).reshape(pr.n)
             x0 = np.concatenate([observation.x_m, observation.y_m]).astype(float) / UM
             if pr.full:
                 x0 = np.concatenate([x0, theta])
-            pos = np.column_stack([observation.x_m, observation.y_m]).astype(float)
             if not np.all(np.isfinite(x0)):
                 raise ValueError("the observation is not finite")
+            pos = np.column_stack([observation.x_m, observation.y_m]).astype(float)
             gains = pr.gain_parameters(pos)
             sep = []
             if pr.P:
-                A, R2 = separation_parameters(pos / UM, self._target_points, self._lengths,
-                                              self.settings.min_separation, pr.P)  # fmt: skip
-                sep = [A.ravel(order="F"), R2]
+                Ax, Ay, R = separation_parameters(pos / UM, self._target_points, self._lengths,
+                                                  self.settings.min_separation, pr.P)  # fmt: skip
+                sep = [Ax.ravel(order="F"), Ay.ravel(order="F"), R]
             p = np.concatenate([x0, theta, self._targets, self._weights, pr.wires, gains, *sep])
             if not np.all(np.isfinite(p)):
                 raise ValueError("the observation is not finite")
             w0 = pr.initial_guess(plan, x0, theta, gains)
             if not np.all(np.isfinite(w0)):  # NaN in fatrop's KKT system stalls it for good
                 raise ValueError("the initial guess is not finite")
-            r = pr.solve(w0, p, self._lam)
+            r = pr.solve(w0, p, self._lam if self._lam_of is pr else None)
             extra["iterations"] = r["iterations"]
             if np.all(np.isfinite(r["w"])):
                 U = pr.split(r["w"])[0]
                 u_scaled = U[0]
                 cost = r["cost"] if math.isfinite(r["cost"]) else None
-                self._plan, self._lam = U, r["lam"]
+                self._plan, self._lam, self._lam_of = U, r["lam"], pr
                 status = "ok" if r["success"] else f"not converged ({r['status']}): last iterate"
             else:
                 status = f"failed ({r['status']}): non-finite solution"

@@ -80,7 +80,8 @@ def test_compiled_solver_gives_the_interpreted_answer(field_model, tmp_path, mon
 
 def test_one_library_per_structure(tmp_path, monkeypatch):
     """Wire parameters, poses and targets are parameters of the NLP: a scenario that differs only in
-    them loads the same compiled library; another wire count builds its own."""
+    them loads the same compiled libraries (the free problem's and the one that keeps wires apart);
+    another wire count builds its own."""
     monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(tmp_path))
     s = load_scenario("paper-mpc-4")
     wires = [{"zeta_par_V": 1.3 * w.zeta_par_V, "epsilon": 0.9 * w.epsilon} for w in s.wires]
@@ -88,13 +89,13 @@ def test_one_library_per_structure(tmp_path, monkeypatch):
     for scenario in (s, other):
         ctrl = MPCController()
         ctrl.reset(scenario)
-        assert ctrl.problem.compiled == "yes"
+        assert ctrl.problem.compiled == ctrl.apart.compiled == "yes"
         assert np.all(np.isfinite(ctrl.step(first_observation(scenario)).u_V))
     libraries = sorted((tmp_path / "nlp").glob("*.so"))
-    assert len(libraries) == 1, libraries
+    assert len(libraries) == 2, libraries
     ctrl = MPCController()
     ctrl.reset(load_scenario("paper-mpc-5"))
-    assert len(sorted((tmp_path / "nlp").glob("*.so"))) == 2
+    assert len(sorted((tmp_path / "nlp").glob("*.so"))) == 4
 
 
 def test_without_a_compiler_the_interpreted_solver_steps(tmp_path, monkeypatch):

@@ -426,7 +426,8 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 def summarise(rows: list[dict]) -> list[dict]:
-    """Per controller x family x wire count: cases, successes, rate and its interval, steps."""
+    """Per controller x family x wire count: cases, successes, rate and its interval, errors,
+    collisions (pairs closer than COLLISION_UM, summed over the cases), steps."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["controller"], r["family"], int(r["wires"])), []).append(r)
@@ -438,6 +439,7 @@ def summarise(rows: list[dict]) -> list[dict]:
         out.append({"controller": ctrl, "family": fam, "wires": wires, "cases": len(rs), "successes": len(ok),
                     "rate": len(ok) / len(rs), "rate_lo": lo, "rate_hi": hi,
                     "errors": sum(1 for r in rs if r["error"]),
+                    "collisions": sum(int(r["collisions"]) for r in rs if str(r.get("collisions", "")).isdigit()),
                     "steps_p10": float(np.percentile(steps, 10)) if steps.size else None,
                     "steps_median": float(np.median(steps)) if steps.size else None,
                     "steps_p90": float(np.percentile(steps, 90)) if steps.size else None})  # fmt: skip
@@ -445,8 +447,9 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def format_summary(summary: list[dict]) -> str:
-    head = "| controller | family | wires | cases | success | 95 % interval | errors | steps p10 / median / p90 |"
-    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    head = ("| controller | family | wires | cases | success | 95 % interval | errors | collisions | "
+            "steps p10 / median / p90 |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
 
     def f(v):
         return "-" if v is None else f"{v:.0f}"
@@ -454,7 +457,7 @@ def format_summary(summary: list[dict]) -> str:
     for s in summary:
         lines.append(f"| {s['controller']} | {s['family']} | {s['wires']} | {s['cases']} | "
                      f"{s['successes']} ({100 * s['rate']:.0f} %) | {100 * s['rate_lo']:.0f}-{100 * s['rate_hi']:.0f} % | "
-                     f"{s['errors']} | {f(s['steps_p10'])} / {f(s['steps_median'])} / {f(s['steps_p90'])} |")  # fmt: skip
+                     f"{s['errors']} | {s['collisions']} | {f(s['steps_p10'])} / {f(s['steps_median'])} / {f(s['steps_p90'])} |")  # fmt: skip
     return "\n".join(lines)
 
 
