@@ -28,7 +28,7 @@ import casadi as ca
 from plant_fmu.build import cache_dir as fmu_cache_dir
 from plant_fmu.build import in_directory
 
-__all__ = ["CompileError", "cache_dir", "compiled_nlpsol"]
+__all__ = ["CompileError", "cache_dir", "compiled_nlpsol", "compiled_nlpsols"]
 
 FLAGS = ("-O2", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 600.0
@@ -51,40 +51,81 @@ def compiled_nlpsol(name: str, plugin: str, solver: ca.Function, opts: dict) -> 
 
     Raises CompileError when there is no compiler or the build fails.
     """
+    result = compiled_nlpsols([(name, plugin, solver, opts)])[0]
+    if isinstance(result, CompileError):
+        raise result
+    return result
+
+
+def compiled_nlpsols(items: list[tuple[str, str, ca.Function, dict]]) -> list[ca.Function | CompileError]:
+    """Several solvers rebuilt from compiled functions, their libraries compiled side by side
+    (one compiler process each, so two problems cost the wall time of one on two cores).
+
+    Each item is (name, plugin, solver, opts); each result the compiled solver or the
+    CompileError that says why it could not be had.
+    """
     cc = _compiler()
     if cc is None:
-        raise CompileError("no C compiler found (set CC or install gcc)")
+        return [CompileError("no C compiler found (set CC or install gcc)") for _ in items]
+    results: list = [None] * len(items)
     try:
         with tempfile.TemporaryDirectory(prefix="nanowire-nlp-") as tmp:
-            with in_directory(tmp):
-                solver.generate_dependencies("nlp.c")
-            source = Path(tmp, "nlp.c").read_bytes()
-            key = hashlib.sha256(source + " ".join((cc, *FLAGS, ca.__version__)).encode()).hexdigest()
             directory = cache_dir()
             directory.mkdir(parents=True, exist_ok=True)
-            path = directory / f"{name}-{key[:16]}.so"
-            if not path.exists():
+            jobs = []  # (index, C source, library)
+            for k, (name, _plugin, solver, _opts) in enumerate(items):
+                try:
+                    sub = Path(tmp, str(k))
+                    sub.mkdir()
+                    with in_directory(sub):
+                        solver.generate_dependencies("nlp.c")
+                    source = (sub / "nlp.c").read_bytes()
+                    key = hashlib.sha256(source + " ".join((cc, *FLAGS, ca.__version__)).encode()).hexdigest()
+                    jobs.append((k, sub / "nlp.c", directory / f"{name}-{key[:16]}.so"))
+                except (OSError, RuntimeError) as exc:
+                    results[k] = CompileError(f"the NLP could not be generated: {exc}")
+            if any(not path.exists() for _, _, path in jobs):
                 with open(directory / ".lock", "w") as lock:
                     fcntl.flock(lock, fcntl.LOCK_EX)  # one build per key, whatever the processes
-                    if not path.exists():
-                        _build(cc, Path(tmp, "nlp.c"), path)
-        return ca.nlpsol(name, plugin, str(path), opts)
-    except (OSError, RuntimeError) as exc:  # cache not writable, generation or loading failed
-        if isinstance(exc, CompileError):
-            raise
-        raise CompileError(f"the NLP could not be compiled or loaded: {exc}") from None
+                    for k, error in _build_all(cc, [(k, c, path) for k, c, path in jobs if not path.exists()]):
+                        results[k] = error
+            for k, _, path in jobs:
+                if results[k] is None:
+                    name, plugin, _solver, opts = items[k]
+                    try:
+                        results[k] = ca.nlpsol(name, plugin, str(path), opts)
+                    except RuntimeError as exc:
+                        results[k] = CompileError(f"the compiled NLP could not be loaded: {exc}")
+    except OSError as exc:  # cache not writable
+        return [r if r is not None else CompileError(f"the NLP could not be compiled: {exc}") for r in results]
+    return results
 
 
-def _build(cc: str, source: Path, path: Path) -> None:
-    partial = path.with_suffix(f".{os.getpid()}.tmp")
-    try:
+def _build_all(cc: str, jobs: list[tuple[int, Path, Path]]) -> list[tuple[int, CompileError]]:
+    """Compile every (index, source, library) at once; the failures, by index."""
+    running, failed = [], []
+    for k, source, path in jobs:
+        partial = path.with_suffix(f".{os.getpid()}.tmp")
         try:
-            r = subprocess.run([cc, *FLAGS, str(source), "-o", str(partial), "-lm"],
-                               capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            raise CompileError(f"{cc} could not compile the NLP: {exc}") from None
-        if r.returncode != 0:
-            raise CompileError(f"{cc} failed on the NLP ({r.returncode}): {r.stderr.strip()[-500:]}")
-        os.replace(partial, path)  # atomic: a reader sees the whole library or none
-    finally:
-        partial.unlink(missing_ok=True)
+            proc = subprocess.Popen([cc, *FLAGS, str(source), "-o", str(partial), "-lm"],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        except OSError as exc:
+            failed.append((k, CompileError(f"{cc} could not compile the NLP: {exc}")))
+            continue
+        running.append((k, proc, partial, path))
+    for k, proc, partial, path in running:
+        try:
+            try:
+                _, err = proc.communicate(timeout=COMPILE_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
+                failed.append((k, CompileError(f"{cc} did not compile the NLP within {COMPILE_TIMEOUT_S:g} s")))
+                continue
+            if proc.returncode != 0:
+                failed.append((k, CompileError(f"{cc} failed on the NLP ({proc.returncode}): {err.strip()[-500:]}")))
+                continue
+            os.replace(partial, path)  # atomic: a reader sees the whole library or none
+        finally:
+            partial.unlink(missing_ok=True)
+    return failed

@@ -124,7 +124,7 @@ import numpy as np
 
 from controller_service.base import Command, Controller, Diagnostics, Observation
 from controller_service.childproc import become_child
-from controller_service.compiled import CompileError, compiled_nlpsol
+from controller_service.compiled import CompileError, compiled_nlpsols
 from controller_service.nominal import WIRE_PARAMETERS, NominalModel
 from plant_fmu import physics
 
@@ -312,7 +312,8 @@ class MPCProblem:
     stage 0 has no state variables (X_0 is a parameter) and (U_j, E_j) are its controls.
     """
 
-    def __init__(self, model: NominalModel, s: MPCSettings, separation: bool = False) -> None:
+    def __init__(self, model: NominalModel, s: MPCSettings, separation: bool = False,
+                 compile_now: bool = True) -> None:  # fmt: skip
         self.model, self.s = model, s
         n, m, N = model.n_wires, model.n_electrodes, s.horizon
         self.n, self.m, self.N = n, m, N
@@ -469,15 +470,20 @@ class MPCProblem:
             }
         self.solver = ca.nlpsol("mpc", self.solver_name, nlp, opts)
         self.compiled: str = "no (compile = false)"
-        if s.compile:
-            name = f"mpc_{self.solver_name}_{n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
-            try:
-                opts.pop("expand", None)
-                self.solver = compiled_nlpsol(name, self.solver_name, self.solver, opts)
-                self.compiled = "yes"
-            except CompileError as exc:  # the interpreted solver gives the same answers, slower
-                self.compiled = f"no: {exc}"
         self._child: _SolverChild | None = None
+        opts.pop("expand", None)
+        name = f"mpc_{self.solver_name}_{n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
+        self.to_compile = (name, self.solver_name, self.solver, opts) if s.compile else None
+        if compile_now:
+            compile_problems([self])
+
+    def use_compiled(self, result) -> None:
+        """Take the compiled solver (or keep the interpreted one, saying why: the same answers, slower)."""
+        if isinstance(result, CompileError):
+            self.compiled = f"no: {result}"
+        else:
+            self.solver, self.compiled, self._child = result, "yes", None
+        self.to_compile = None
 
     # ---- vectors -------------------------------------------------------------------------------
 
@@ -580,6 +586,13 @@ def _end_child(pid: int, conn) -> None:
         pass
 
 
+def compile_problems(problems: list["MPCProblem"]) -> None:
+    """Compile the problems' NLP functions together, their C compiled side by side."""
+    pending = [pr for pr in problems if pr.to_compile is not None]
+    for pr, result in zip(pending, compiled_nlpsols([pr.to_compile for pr in pending])):
+        pr.use_compiled(result)
+
+
 class _SolverChild:
     """A forked copy of this process that runs the solver; killed when a solve overruns."""
 
@@ -640,14 +653,15 @@ class MPCController(Controller):
     def reset(self, scenario) -> None:
         self.settings = MPCSettings.from_controller(self._own_settings(scenario))
         self.model = NominalModel(scenario)
-        self.problem = MPCProblem(self.model, self.settings)
+        self.problem = MPCProblem(self.model, self.settings, compile_now=False)
         # the same problem with the pairs kept apart, solved only on steps where a pair could come
         # within its separation over the horizon: elsewhere it would cost a third more for nothing
         self.apart = None
         if self.settings.min_separation > 0 and self.model.n_wires > 1:
-            self.apart = MPCProblem(self.model, self.settings, separation=True)
+            self.apart = MPCProblem(self.model, self.settings, separation=True, compile_now=False)
             mobility = np.abs(np.linalg.eigvalsh(self.model.mobility_tensors(np.zeros(self.model.n_wires)))).max(axis=1)
             self._reach_um = REACH_SAFETY * mobility * self.model.max_field() * self.problem.N * self.model.dt / UM
+        compile_problems([self.problem] + ([self.apart] if self.apart is not None else []))
         t = scenario.targets_m() / UM
         self._targets = np.concatenate([t[:, 0], t[:, 1]])
         if self.settings.weighting == "mobility":
