@@ -15,6 +15,9 @@ from twin.recording import read_recording
 
 # Channels that exist only in recordings (and the Foxglove view): never published on the bus.
 RECORDING_ONLY_SUFFIXES = ("/command/rejected", "/scene", "/log", "/errors")
+# A viewer subscribes channel by channel: the replay starts this long after the first, so that
+# the first messages of the others are not sent before they are wanted.
+SUBSCRIBE_GRACE_S = 0.5
 
 
 def select_topics(all_topics: list[str], wanted: list[str] | None, recording_only: bool = False) -> list[str]:
@@ -110,6 +113,7 @@ def replay_to_foxglove(path, live, rate: float = 1.0, loop: bool = False, topics
         on_ready()
     if not live.wait_for_viewer(viewer_timeout_s):
         raise TimeoutError(f"no Foxglove viewer subscribed within {viewer_timeout_s:g} s")
+    time.sleep(SUBSCRIBE_GRACE_S)
     return _timed(items, send, rate, loop, progress, stop)
 
 
