@@ -1,7 +1,7 @@
 """An NLP solver with its functions compiled to C: built once per problem structure, cached on disk.
 
 CasADi evaluates an NLP's functions (cost, constraints, their Jacobian and the Lagrangian's Hessian)
-in its virtual machine unless they are compiled. ``compiled_nlpsol`` writes them out as C
+in its virtual machine unless they are compiled. ``compiled_nlpsols`` writes them out as C
 (``Function.generate_dependencies``), compiles that with the system's C compiler into a shared
 library and loads the solver from it, so every evaluation is native code. The library is kept
 under the cache directory by the hash of its C source, the flags and the CasADi version: a
@@ -9,8 +9,9 @@ second run of the same structure (wire count, array, horizon, settings) loads it
 milliseconds. Everything that varies between scenarios of one structure (poses, targets, wire
 parameters, gains) must therefore be a parameter of the NLP, not a constant in its expressions.
 
-Without a C compiler, or when the build fails, ``compiled_nlpsol`` raises CompileError with the
-reason: the caller keeps its interpreted solver, which gives the same answers more slowly.
+Without a C compiler, or when the build fails, ``compiled_nlpsols`` gives a CompileError with the
+reason in that solver's place: the caller keeps its interpreted solver, which gives the same
+answers more slowly.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import casadi as ca
 from plant_fmu.build import cache_dir as fmu_cache_dir
 from plant_fmu.build import in_directory
 
-__all__ = ["CompileError", "cache_dir", "compiled_nlpsol", "compiled_nlpsols"]
+__all__ = ["CompileError", "cache_dir", "compiled_nlpsols"]
 
 FLAGS = ("-O2", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 600.0
@@ -44,17 +45,6 @@ def cache_dir() -> Path:
 
 def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-
-
-def compiled_nlpsol(name: str, plugin: str, solver: ca.Function, opts: dict) -> ca.Function:
-    """``solver`` (an nlpsol built with ``plugin`` and ``opts``) rebuilt from compiled functions.
-
-    Raises CompileError when there is no compiler or the build fails.
-    """
-    result = compiled_nlpsols([(name, plugin, solver, opts)])[0]
-    if isinstance(result, CompileError):
-        raise result
-    return result
 
 
 def compiled_nlpsols(items: list[tuple[str, str, ca.Function, dict]]) -> list[ca.Function | CompileError]:

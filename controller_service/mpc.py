@@ -82,12 +82,11 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
   the parameters (observed poses, targets, weights, wire parameters, gains) and a warm start:
   the previous plan shifted by one step, its fields and states re-simulated from the observed
   poses so that the guess is feasible.
-- Wires are kept apart (``min_separation``, default 1.5 wire lengths, 0 turns it off): every
-  predicted stage has |p_i - p_j|^2 >= r_ij^2 for the pairs in its slots, where r_ij is the
-  separation, but never more than the pair has now or than its targets are apart
-  (``separation_parameters``), so zero volts always satisfy it and arriving stays possible. The
-  constraint is the half-plane (p_i - p_j) . e_ij >= r_ij along the pair's present direction,
-  linear in the positions; the receding horizon turns e_ij as wires move round each other (two
+- Wires are kept apart (``min_separation``, default 1.5 wire lengths, 0 turns it off): at every
+  predicted stage each pair in a slot keeps (p_i - p_j) . e_ij >= r_ij, its separation along the
+  line between the two wires now, where r_ij is the separation but never more than the pair has
+  now or than its targets are apart (``separation_parameters``), so zero volts always satisfy it
+  and arriving stays possible. The half-plane is linear in the positions; the receding horizon turns e_ij as wires move round each other (two
   wires swapping places head-on pass 15.0 um apart instead of 2.5). The four nearest pairs have
   slots (``pair_slots``), chosen afresh every step. A slot's row spans every wire's position
   (which pair it holds is a parameter), and such rows cost the sparse solver fill-in: with n
@@ -236,6 +235,18 @@ def pair_slots(n: int) -> int:
     return min(n * (n - 1) // 2, PAIR_SLOTS)
 
 
+def pair_gaps(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair i < j of the (n, 2) positions: i, j, p_i - p_j (pairs, 2) and |p_i - p_j|."""
+    i, j = np.triu_indices(len(positions), 1)
+    gap = positions[i] - positions[j]
+    return i, j, gap, np.hypot(gap[:, 0], gap[:, 1])
+
+
+def separations(lengths: np.ndarray, i: np.ndarray, j: np.ndarray, min_separation: float) -> np.ndarray:
+    """The distance pairs (i, j) are to keep: min_separation times the longer wire's length."""
+    return min_separation * np.maximum(lengths[i], lengths[j])
+
+
 def separation_parameters(positions_um: np.ndarray, targets_um: np.ndarray, lengths_um: np.ndarray,
                           min_separation: float, slots: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """The pair slots' rows Ax, Ay (slots, n) and distances R (um) for this step.
@@ -249,16 +260,13 @@ def separation_parameters(positions_um: np.ndarray, targets_um: np.ndarray, leng
     where it is) nor more than its targets are apart (it could not arrive otherwise).
     """
     n = len(positions_um)
-    i, j = np.triu_indices(n, 1)
-    gap = positions_um[i] - positions_um[j]
-    now = np.hypot(*gap.T)
+    i, j, gap, now = pair_gaps(positions_um)
     order = np.argsort(now, kind="stable")[:slots]
     i, j, gap, now = i[order], j[order], gap[order], now[order]
     e = gap / np.where(now > 0, now, 1.0)[:, None]
     e[now == 0] = (1.0, 0.0)
     apart = np.hypot(*(targets_um[i] - targets_um[j]).T)
-    keep = min_separation * np.maximum(lengths_um[i], lengths_um[j])
-    R = np.minimum.reduce([keep, now, apart])
+    R = np.minimum.reduce([separations(lengths_um, i, j, min_separation), now, apart])
     Ax, Ay = np.zeros((len(order), n)), np.zeros((len(order), n))
     rows = np.arange(len(order))
     Ax[rows, i], Ax[rows, j] = e[:, 0], -e[:, 0]
@@ -679,9 +687,8 @@ class MPCController(Controller):
         """Could a pair come within its separation over the horizon, each at its fastest?"""
         if self.apart is None:
             return False
-        i, j = np.triu_indices(len(positions_um), 1)
-        now = np.hypot(*(positions_um[i] - positions_um[j]).T)
-        keep = self.settings.min_separation * np.maximum(self._lengths[i], self._lengths[j])
+        i, j, _, now = pair_gaps(positions_um)
+        keep = separations(self._lengths, i, j, self.settings.min_separation)
         return bool(np.any(now - self._reach_um[i] - self._reach_um[j] < keep))
 
     def step(self, observation: Observation) -> Command:

@@ -13,18 +13,12 @@ from typing import Any, Mapping
 
 import msgspec
 
-from twin.recording import _dumps
+from twin.recording import _dumps, _json_default
 from twin.scene import SceneChannels
 
 
-def _numpy_scalar(obj):
-    if hasattr(obj, "item"):
-        return obj.item()
-    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
-
-
-# the scene is large and made every step: the fast encoder
-_encode = msgspec.json.Encoder(enc_hook=_numpy_scalar).encode
+# the scene is large and made every step: the fast encoder, with the recorder's fallbacks (numpy)
+_encode = msgspec.json.Encoder(enc_hook=_json_default).encode
 
 
 class RunOutputs:

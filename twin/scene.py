@@ -347,10 +347,6 @@ class SceneChannels:
         self._framed = False  # the last State was drawn: its command is drawn too
         self._trails_changed = False
 
-    @property
-    def topics(self) -> tuple[str, str, str]:
-        return (self.keys.scene, self.keys.log, self.keys.errors)
-
     def _frame_due(self, t_ns: int) -> bool:
         last = self._last_frame_ns
         if last is None or t_ns - last >= self.min_gap_ns or t_ns < last:  # (a looped replay starts over)
