@@ -23,6 +23,9 @@ class Observation:
     x_m: np.ndarray
     y_m: np.ndarray
     theta_rad: np.ndarray
+    # Which wires the camera found in this frame (None: all). An undetected wire's pose is the
+    # last one measured; a controller that filters should predict it instead.
+    detected: np.ndarray | None = None
 
     @property
     def positions(self) -> np.ndarray:

@@ -124,14 +124,15 @@ import numpy as np
 from controller_service.base import Command, Controller, Diagnostics, Observation
 from controller_service.childproc import become_child
 from controller_service.compiled import CompileError, compiled_nlpsols
+from controller_service.estimation import ESTIMATED, KAPPA_RANGE, Observer
 from controller_service.nominal import WIRE_PARAMETERS, NominalModel
+from controller_service.registry import check_estimator, create_estimator
 from plant_fmu import physics
 
 __all__ = ["MPCController", "MPCProblem", "MPCSettings"]
 
 UM = 1e-6
 E_REF = 1e5  # V/m: the unit of the lifted field variables
-RK4_STABLE = 2.5  # |lambda| h below which classic RK4 is stable (the bound is 2.785)
 MU_INIT = 1e-3  # initial barrier parameter: the warm start is close to the solution
 # The pair separations reach the solver in units of 100 um: unscaled (squared distances in um^2,
 # thousands for pairs far apart, in a first version) fatrop's first step of paper-mpc-4 took 36
@@ -174,6 +175,7 @@ class MPCSettings:
     cost_scale: float = 1e-3  # the solver sees the cost times this (thousands of um^2)
     bound_push: float = 1e-5  # how far the solver moves the warm start off the voltage bounds
     min_separation: float = 1.5  # wire lengths (of the longer wire of a pair) kept between wires; 0: off
+    estimator: str = "none"  # a registered estimator: predict with its parameters and poses
 
     @classmethod
     def from_controller(cls, settings: dict) -> "MPCSettings":
@@ -202,6 +204,8 @@ class MPCSettings:
                 value = float(value)
                 if not (math.isfinite(value) and value >= 0):
                     raise ValueError(f"{where}: must be a finite number >= 0, got {value!r}")
+            elif key == "estimator":
+                check_estimator(value, where)
             elif value not in _CHOICES[key]:
                 choices = ", ".join(repr(c) for c in _CHOICES[key])
                 raise ValueError(f"{where}: must be one of {choices}, got {value!r}")
@@ -331,7 +335,8 @@ class MPCProblem:
         dt = model.dt
         self.substeps = s.substeps  # of the full model's RK4, chosen for stability if 0
         if self.full and not self.substeps:
-            self.substeps = max(1, math.ceil(model.heading_stiffness() * dt / RK4_STABLE))
+            # an estimator may raise kappa up to KAPPA_RANGE times nominal: stable for that too
+            self.substeps = model.stable_substeps(KAPPA_RANGE if s.estimator != "none" else 1.0)
         self.nx = nx = 3 * n if self.full else 2 * n
         self.lift = s.lift_field
         ne = 2 * n if self.lift else 0
@@ -512,9 +517,11 @@ class MPCProblem:
             out.append(g.ravel(order="F"))
         return np.concatenate(out)
 
-    def initial_guess(self, U, x0, theta0, gains) -> np.ndarray:
-        """Decision vector of the plan U (N, m), its fields and states simulated from x0."""
-        E, X = (np.asarray(v).T for v in self.simulate(np.asarray(U).T, x0, theta0, self.wires, gains))
+    def initial_guess(self, U, x0, theta0, gains, wires=None) -> np.ndarray:
+        """Decision vector of the plan U (N, m), its fields and states simulated from x0 (with the
+        wire parameters ``wires``, column-major, default the nominal ones)."""
+        wires = self.wires if wires is None else wires
+        E, X = (np.asarray(v).T for v in self.simulate(np.asarray(U).T, x0, theta0, wires, gains))
         E = E.reshape(self.N, self.nu - self.m)
         return np.hstack([U, E, X]).ravel()
 
@@ -667,21 +674,32 @@ class MPCController(Controller):
         self.apart = None
         if self.settings.min_separation > 0 and self.model.n_wires > 1:
             self.apart = MPCProblem(self.model, self.settings, separation=True, compile_now=False)
-            mobility = np.abs(np.linalg.eigvalsh(self.model.mobility_tensors(np.zeros(self.model.n_wires)))).max(axis=1)
-            self._reach_um = REACH_SAFETY * mobility * self.model.max_field() * self.problem.N * self.model.dt / UM
+            self._reach_per_mobility_um = REACH_SAFETY * self.model.max_field() * self.problem.N * self.model.dt / UM
         compile_problems([self.problem] + ([self.apart] if self.apart is not None else []))
+        self.observer = Observer(self.model, scenario, create_estimator(self.settings.estimator))
+        self._set_parameters(self.observer.parameters())
         t = scenario.targets_m() / UM
         self._targets = np.concatenate([t[:, 0], t[:, 1]])
-        if self.settings.weighting == "mobility":
-            w = np.mean(self.model.zeta_par) / self.model.zeta_par
-        else:
-            w = np.ones(self.model.n_wires)
-        self._weights = w
         self._target_points = t
         self._lengths = np.array([wire.length_um for wire in scenario.wires], dtype=float)
         self._plan = None  # the last plan's voltages / u_bound, (N, m)
         self._lam = None
         self._lam_of: MPCProblem | None = None  # the problem whose multipliers _lam are
+
+    def _set_parameters(self, values: np.ndarray) -> None:
+        """Predict with per-wire parameters values (4, n) in the order of ``ESTIMATED``: the wire
+        parameters of the NLP, the mobility weights and every wire's reach over the horizon."""
+        wires = self.model.wire_parameter_matrix()
+        for k, name in enumerate(ESTIMATED):
+            wires[WIRE_PARAMETERS.index(name)] = values[k]
+        self._wires = wires.ravel(order="F")
+        zp, zq = np.abs(values[0]), np.abs(values[1])
+        if self.settings.weighting == "mobility":
+            self._weights = np.mean(zp) / zp
+        else:
+            self._weights = np.ones(self.model.n_wires)
+        if self.apart is not None:
+            self._reach_um = self._reach_per_mobility_um * self.model.mobility * np.maximum(zp, zq)
 
     def _near(self, positions_um: np.ndarray) -> bool:
         """Could a pair come within its separation over the horizon, each at its fastest?"""
@@ -695,6 +713,13 @@ class MPCController(Controller):
         t0 = time.perf_counter()
         ub = self.model.u_bound
         pr = self.problem
+        asked = observation
+        try:
+            observation = self.observer.see(observation)
+            if self.observer.learning:
+                self._set_parameters(self.observer.parameters())
+        except Exception:  # a malformed observation: the step below says what is wrong with it
+            pass
         try:
             if self._near(np.column_stack([observation.x_m, observation.y_m]).astype(float) / UM):
                 pr = self.apart
@@ -720,10 +745,10 @@ class MPCController(Controller):
                 Ax, Ay, R = separation_parameters(pos / UM, self._target_points, self._lengths,
                                                   self.settings.min_separation, pr.P)  # fmt: skip
                 sep = [Ax.ravel(order="F"), Ay.ravel(order="F"), R]
-            p = np.concatenate([x0, theta, self._targets, self._weights, pr.wires, gains, *sep])
+            p = np.concatenate([x0, theta, self._targets, self._weights, self._wires, gains, *sep])
             if not np.all(np.isfinite(p)):
                 raise ValueError("the observation is not finite")
-            w0 = pr.initial_guess(plan, x0, theta, gains)
+            w0 = pr.initial_guess(plan, x0, theta, gains, self._wires)
             if not np.all(np.isfinite(w0)):  # NaN in fatrop's KKT system stalls it for good
                 raise ValueError("the initial guess is not finite")
             r = pr.solve(w0, p, self._lam if self._lam_of is pr else None)
@@ -747,6 +772,10 @@ class MPCController(Controller):
                 u_scaled, self._plan = np.zeros(pr.m), None
                 status += "; zero volts"
         u = np.clip(np.nan_to_num(np.asarray(u_scaled, dtype=float) * ub), -ub, ub)
+        self.observer.commanded(asked.step, u, 1.0)
+        estimate = self.observer.estimate()
+        if estimate is not None:
+            extra["estimate"] = estimate.to_message()
         diag = Diagnostics(
             solve_time_s=time.perf_counter() - t0, cost=cost, status=status, extra=extra
         )

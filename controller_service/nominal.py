@@ -31,6 +31,8 @@ Public API (SI throughout: m, rad, s, V)::
     model.pose_step(X, ex, ey, substeps, dt)  # X_next in a given field, AC + DC rotation
     model.max_field()                    # largest |E| the bounded voltages make in the region, V/m
     model.heading_stiffness()            # largest DC relaxation rate of a heading, 1/s
+    model.stable_substeps(kappa_factor)  # RK4 substeps per step that keep the headings stable
+    model.with_parameters(zeta_par=...)  # the same model with other per-wire parameters
 
 ``P`` is the stacked position vector ``[x_1..x_n, y_1..y_n]``, ``X = [P, theta_1..theta_n]`` the
 poses (the plant's state order), ``theta`` the n headings and ``U`` the m electrode voltages
@@ -52,13 +54,18 @@ The controllers' discrete models, the field B(p(j)) u(j) held over each step:
 
 from __future__ import annotations
 
+import copy
+import math
+
 import casadi as ca
 import numpy as np
 
 from plant_fmu import physics
 from plant_fmu.model import rk4_step
 
-__all__ = ["NominalModel", "WIRE_PARAMETERS"]
+__all__ = ["NominalModel", "RK4_STABLE", "WIRE_PARAMETERS"]
+
+RK4_STABLE = 2.5  # |lambda| h below which classic RK4 is stable (the bound is 2.785)
 
 WIRE_PARAMETERS = ("zeta_par", "zeta_perp", "epsilon", "kappa", "eps_fluid", "viscosity", "omega_ac", "ac_scale")
 
@@ -99,12 +106,21 @@ class NominalModel:
             "dB", [x, y],
             [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m)],
         ).map(self.n_wires)
-        th = ca.SX.sym("theta", n)
+        th, zp, zq = ca.SX.sym("theta", n), ca.SX.sym("zeta_par", n), ca.SX.sym("zeta_perp", n)
         # velocity per unit field along x and along y: the mobility tensor of every wire, n x 4
         one, zero = ca.DM.ones(n), ca.DM.zeros(n)
-        vxx, vyx = physics.velocity(th, one, zero, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity)
-        vxy, vyy = physics.velocity(th, zero, one, self.zeta_par, self.zeta_perp, self.eps_fluid, self.viscosity)
-        self._mobility_fn = ca.Function("mobility", [th], [ca.horzcat(vxx, vxy, vyx, vyy)])
+        vxx, vyx = physics.velocity(th, one, zero, zp, zq, self.eps_fluid, self.viscosity)
+        vxy, vyy = physics.velocity(th, zero, one, zp, zq, self.eps_fluid, self.viscosity)
+        self._mobility_fn = ca.Function("mobility", [th, zp, zq], [ca.horzcat(vxx, vxy, vyx, vyy)])
+
+    def with_parameters(self, zeta_par=None, zeta_perp=None, epsilon=None, kappa=None) -> "NominalModel":
+        """The same model predicting with other per-wire parameters (e.g. an estimator's), (n,) each."""
+        other = copy.copy(self)
+        for key, value in (("zeta_par", zeta_par), ("zeta_perp", zeta_perp), ("epsilon", epsilon), ("kappa", kappa)):
+            if value is not None:
+                setattr(other, key, np.broadcast_to(np.asarray(value, dtype=float), (self.n_wires,)).copy())
+        other.heading_rate = np.asarray(physics.ac_rotation_rate(other.epsilon, self.omega_ac, self.ac_scale), dtype=float)
+        return other
 
     # ---- field ---------------------------------------------------------------------------------
 
@@ -156,7 +172,7 @@ class NominalModel:
         """v = M_i E for a wire with heading theta_i, (..., n, 2, 2) for theta (..., n)."""
         th = np.asarray(theta, dtype=float)
         flat = th.reshape(-1, self.n_wires)
-        mob = np.asarray(self._mobility_fn.map(flat.shape[0])(flat.T))  # n x (4 rows)
+        mob = np.asarray(self._mobility_fn.map(flat.shape[0])(flat.T, self.zeta_par, self.zeta_perp))  # n x (4 rows)
         mob = mob.reshape(self.n_wires, flat.shape[0], 2, 2).transpose(1, 0, 2, 3)
         return mob.reshape(*th.shape, 2, 2)
 
@@ -235,6 +251,11 @@ class NominalModel:
         An explicit integrator of the headings needs its step below about 2.5 / this (RK4).
         """
         return float(self.mobility * np.max(self.kappa) * self.max_field() ** 2)
+
+    def stable_substeps(self, kappa_factor: float = 1.0) -> int:
+        """RK4 substeps per step that keep the headings stable with kappa up to kappa_factor times
+        its nominal value (an estimator may raise it)."""
+        return max(1, math.ceil(kappa_factor * self.heading_stiffness() * self.dt / RK4_STABLE))
 
 
 def max_norm_over_box(A: np.ndarray, bound: float) -> np.ndarray:

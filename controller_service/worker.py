@@ -55,11 +55,11 @@ def _worker_main(conn, name: str, parent_pid: int) -> None:
                 controller.reset(Scenario.from_dict(msg[1], source="the twin"))
                 conn.send(("ready", msg[2]))
             elif kind == "step":
-                _, step, t_s, x, y, th = msg
-                cmd = controller.step(Observation(step, t_s, x, y, th))
+                _, step, t_s, x, y, th, detected = msg
+                cmd = controller.step(Observation(step, t_s, x, y, th, detected))
                 d = cmd.diagnostics
                 conn.send(("command", step, np.asarray(cmd.u_V, dtype=float), float(cmd.ac_scale),
-                           (d.solve_time_s, d.cost, str(d.status)), cmd.plan_u_V))  # fmt: skip
+                           (d.solve_time_s, d.cost, str(d.status), d.extra.get("estimate")), cmd.plan_u_V))  # fmt: skip
         except Exception as exc:  # reported to the service, which falls back
             text = f"{type(exc).__name__}: {exc}"
             conn.send(("step_error", msg[1], text) if kind == "step" else ("reset_error", msg[2], text))
@@ -196,8 +196,9 @@ class SupervisedController:
             self._drain(0.0)
             if not self._ready:
                 return self._fallback(obs, "resetting", "controller resetting")
+        detected = None if obs.detected is None else np.asarray(obs.detected, dtype=bool)
         if not self._send(("step", obs.step, obs.t_s, np.asarray(obs.x_m), np.asarray(obs.y_m),
-                           np.asarray(obs.theta_rad))):  # fmt: skip
+                           np.asarray(obs.theta_rad), detected)):  # fmt: skip
             return self._fallback(obs, "died", "worker gone: replaced")
         self._busy_since, self._busy_step = time.monotonic(), obs.step
         while True:
@@ -251,8 +252,9 @@ class SupervisedController:
             return None  # a late answer to a step already covered by the fallback
         if kind == "step_error":
             return self._fallback_for(step, "failed", f"controller failed: {msg[2]}")
-        _, step, u, ac, (solve_s, cost, status), _plan = msg
-        return StepResult(Command(u, ac, Diagnostics(solve_s, cost, status)))
+        _, step, u, ac, (solve_s, cost, status, estimate), _plan = msg
+        extra = {} if estimate is None else {"estimate": estimate}
+        return StepResult(Command(u, ac, Diagnostics(solve_s, cost, status, extra)))
 
     def _keep_plan(self, step: int, plan) -> None:
         if plan is not None and np.ndim(plan) == 2 and np.shape(plan)[1] == self._m and np.all(np.isfinite(plan)):
