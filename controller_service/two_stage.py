@@ -61,6 +61,12 @@ makes only part of the common field at some wires (on the 2 x 3 array with four 
 share is well below one for most of them), the model leaves p_f for good, and the open-loop law
 does not reach the targets however large the voltage bound.
 
+Closed loop (``replan_every`` > 0, the default with an estimator). Every ``replan_every`` steps
+stage 1 is planned again from the observed poses, with the estimator's parameters when there is
+one, for the steps left of k but never fewer than k / 4, so that a late re-plan does not ask for
+the remaining way in a few steps; stage 2 tracks the new plan with the same model. This is the
+paper's law with the measurement fed back at the rate of its plans.
+
 Swapped in mid-run: when the first observation after ``reset`` is not step 0 or its poses differ
 from the scenario's start, stage 1 is planned again from the observed poses for the steps left of k
 (k - step); the same happens when observations skip steps. A repeated step gets the same command
@@ -83,6 +89,9 @@ plan_iterations     1          1..20: re-evaluations of the voltage weights (a >
 regularization      1e-12      r relative to the mean diagonal of the QP's Hessian
 qp_solver           qpoases    CasADi conic plugin: qpoases, or osqp (run at 1e-12 tolerances);
                                a plugin that cannot solve it makes every step "qp-failed"
+estimator           none       a registered estimator (``rls``): re-plans use its parameters
+replan_every        0 / 50     steps between re-plans of stage 1 from the observed poses (closed
+                               loop); 0: the paper's open loop; 50 when an estimator is set
 ==================  =========  =================================================================
 """
 
@@ -95,7 +104,9 @@ import casadi as ca
 import numpy as np
 
 from controller_service.base import Command, Controller, Diagnostics, Observation
+from controller_service.estimation import Observer
 from controller_service.nominal import NominalModel
+from controller_service.registry import check_estimator, create_estimator
 from controller_service.quiet import native_stdout_silenced
 
 __all__ = [
@@ -108,6 +119,7 @@ POSE_TOLERANCE_M = 1e-9  # a first observation this close to the start is the st
 ANGLE_TOLERANCE_RAD = 1e-9
 SATURATION_MARGIN = 1e-9  # relative: a voltage this close to the bound counts as saturated
 POSITION_MODES = ("predicted", "observed")
+REPLAN_EVERY = 50  # steps between closed-loop re-plans when an estimator is set
 
 # QP solvers by (wires, electrodes, plugin). The numbers are passed per call, so one solver serves
 # every run of the same structure.
@@ -147,6 +159,8 @@ class Settings:
     plan_iterations: int = 1
     regularization: float = 1e-12
     qp_solver: str = "qpoases"
+    estimator: str = "none"
+    replan_every: int = 0
 
     @classmethod
     def from_scenario(cls, scenario) -> "Settings":
@@ -159,7 +173,7 @@ class Settings:
         if c.get("name") != TwoStageController.name:
             c = {}
         known = ("k", "positions", "tracking_gain", "heading_phase", "voltage_weighting",
-                 "plan_iterations", "regularization", "qp_solver")  # fmt: skip
+                 "plan_iterations", "regularization", "qp_solver", "estimator", "replan_every")  # fmt: skip
         for key in c:
             if key != "name" and key not in known:
                 raise ValueError(
@@ -190,6 +204,9 @@ class Settings:
             raise ValueError(
                 f"controller.qp_solver: {solver!r} is not an available CasADi conic plugin"
             )
+        estimator = c.get("estimator", "none")
+        check_estimator(estimator)
+        default_replan = 0 if estimator == "none" else REPLAN_EVERY
         return cls(
             k=integer("k", scenario.run.max_steps, 1, float("inf")),
             positions=positions,
@@ -199,6 +216,8 @@ class Settings:
             plan_iterations=integer("plan_iterations", 1, 1, 20),
             regularization=number("regularization", 1e-12, 0.0, 1.0),
             qp_solver=solver,
+            estimator=estimator,
+            replan_every=integer("replan_every", default_replan, 0, float("inf")),
         )
 
 
@@ -305,6 +324,8 @@ class TwoStageController(Controller):
         self._start_pos = np.column_stack([x0[:n], x0[n : 2 * n]])
         self._start_theta = x0[2 * n :]
         self._qp = _qp_solver(n, m, self.settings.qp_solver)
+        self.observer = Observer(self.model, scenario, create_estimator(self.settings.estimator))
+        self.predict = self.model  # the model the plan is made with: the estimates', once re-planned
         self._weights = (self.model.zeta_par / np.max(np.abs(self.model.zeta_par))) ** 2
         self._zeros = np.zeros(m)
         self.plan = self._plan(self._start_pos, self._start_theta, start=0)
@@ -317,8 +338,10 @@ class TwoStageController(Controller):
 
     def _plan(self, p0: np.ndarray, theta0: np.ndarray, start: int) -> Plan:
         t0 = time.perf_counter()
-        st, model = self.settings, self.model
+        st, model = self.settings, self.predict
         steps = st.k - start
+        if st.replan_every:  # closed loop: a late re-plan still has a quarter of k to arrive in
+            steps = max(steps, st.k // 4, 1)
         if steps <= 0:
             n = model.n_wires
             return Plan(start, 0, np.zeros((0, n)), np.zeros((0, n, 2)), np.zeros(0),
@@ -345,7 +368,13 @@ class TwoStageController(Controller):
             )
         else:
             moved = obs.step != self._expected_step
-        if moved:
+        due = (self.settings.replan_every and self._expected_step is not None
+               and obs.step - self.plan.start >= self.settings.replan_every)  # fmt: skip
+        if moved or due:
+            if self.observer.learning:
+                values = self.observer.parameters()
+                self.predict = self.model.with_parameters(*values)
+                self._weights = (values[0] / np.max(np.abs(values[0]))) ** 2
             self.plan = self._plan(obs.positions, np.asarray(obs.theta_rad, dtype=float), obs.step)
             self._new_plan = True
             self._model_pos = np.array(obs.positions, dtype=float)
@@ -387,6 +416,8 @@ class TwoStageController(Controller):
     def step(self, observation: Observation) -> Command:
         if self._last is not None and observation.step == self._last[0]:
             return self._last[1]  # the same state again (e.g. republished after a switch)
+        asked = observation
+        observation = self.observer.see(observation)
         self._replan_if_needed(observation)
         self._expected_step = observation.step + 1
         plan = self.plan
@@ -398,8 +429,7 @@ class TwoStageController(Controller):
         if not 0 <= j < plan.steps:
             extra["stage"] = "hold"
             cmd = Command(self._zeros.copy(), 1.0, Diagnostics(status="hold", extra=extra))
-            self._last = (observation.step, cmd)
-            return cmd
+            return self._answered(asked, cmd)
 
         t0 = time.perf_counter()
         if self.settings.positions == "observed":
@@ -410,7 +440,7 @@ class TwoStageController(Controller):
         wanted = self._wanted_fields(j, pos)
         u, gain, status, cost = self.solve_stage2(th, pos, wanted)
         field = np.einsum("inm,m->in", gain, u)  # (n, 2) V/m, in the model
-        self._model_pos = pos + self.model.velocity_in_field(th, field[:, 0], field[:, 1]) * self.model.dt
+        self._model_pos = pos + self.predict.velocity_in_field(th, field[:, 0], field[:, 1]) * self.model.dt
         elapsed = time.perf_counter() - t0
 
         c, s = np.cos(th), np.sin(th)
@@ -426,8 +456,15 @@ class TwoStageController(Controller):
             at_y_m=pos[:, 1].tolist(),
         )
         diag = Diagnostics(solve_time_s=elapsed, cost=cost, status=status, extra=extra)
-        cmd = Command(u, 1.0, diag)
-        self._last = (observation.step, cmd)
+        return self._answered(asked, Command(u, 1.0, diag))
+
+    def _answered(self, obs: Observation, cmd: Command) -> Command:
+        """Remember the command (a repeated step gets it again) and tell the observer."""
+        self.observer.commanded(obs.step, cmd.u_V, cmd.ac_scale)
+        estimate = self.observer.estimate()
+        if estimate is not None:
+            cmd.diagnostics.extra["estimate"] = estimate.to_message()
+        self._last = (obs.step, cmd)
         return cmd
 
 
