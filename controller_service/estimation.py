@@ -46,9 +46,10 @@ import numpy as np
 
 from controller_service.base import Observation
 from controller_service.nominal import NominalModel
+from nanowire_core.scenario import Sensing
 from plant_fmu import physics
 
-__all__ = ["ESTIMATED", "Estimate", "Estimator", "NoEstimator", "Observer", "RLSEstimator", "Sensing"]
+__all__ = ["ESTIMATED", "Estimate", "Estimator", "NoEstimator", "Observer", "RLSEstimator", "sensing_of"]
 
 ESTIMATED = ("zeta_par", "zeta_perp", "epsilon", "kappa")
 GATE_CHI2 = 50.0  # r' S^-1 r beyond this (3 degrees of freedom: p < 1e-10 for Gaussian noise) is not used
@@ -57,23 +58,9 @@ KAPPA_RANGE = 2.0  # kappa at most this times nominal: the RK4 substeps are chos
 MODEL_ERROR = 0.02  # relative error of one predicted step beyond the parameters (field model, Euler)
 
 
-@dataclass(frozen=True)
-class Sensing:
-    """How the poses are measured (the scenario's [sensing] table; all zero: exactly)."""
-
-    position_noise_um: float = 0.0
-    heading_noise_deg: float = 0.0
-    latency_steps: int = 0
-    dropout: float = 0.0
-
-    @property
-    def exact(self) -> bool:
-        return not (self.position_noise_um or self.heading_noise_deg or self.latency_steps or self.dropout)
-
-    @classmethod
-    def of(cls, scenario) -> "Sensing":
-        s = getattr(scenario, "sensing", None)
-        return cls() if s is None else cls(s.position_noise_um, s.heading_noise_deg, s.latency_steps, s.dropout)
+def sensing_of(scenario) -> Sensing:
+    """The scenario's [sensing], or exact sensing when it has none."""
+    return getattr(scenario, "sensing", None) or Sensing()
 
 
 @dataclass
@@ -229,7 +216,7 @@ class Observer:
 
     def __init__(self, model: NominalModel, scenario, estimator: Estimator | None = None) -> None:
         self.model = model
-        self.sensing = Sensing.of(scenario)
+        self.sensing = sensing_of(scenario)
         self.estimator = estimator
         if estimator is not None:
             estimator.reset(model, scenario, self.sensing)

@@ -251,7 +251,8 @@ class ControllerService:
                     return
 
     def _answer(self, state, run: _Run) -> None:
-        obs = Observation(step=state.step, t_s=state.t_s, x_m=state.x_m, y_m=state.y_m, theta_rad=state.theta_rad)
+        obs = Observation(step=state.step, t_s=state.t_s, x_m=state.x_m, y_m=state.y_m, theta_rad=state.theta_rad,
+                          detected=state.detected)  # fmt: skip
         result = self.controller.step(obs, run.budget)
         cmd = result.command
         # What goes on the bus is checked like anything the twin receives: a controller's NaN or
@@ -268,7 +269,7 @@ class ControllerService:
         self.commands_sent += 1
         d = cmd.diagnostics
         cost = d.cost if d.cost is not None and np.isfinite(d.cost) else None
-        run.pub_diag.put(encode_json({
+        message = {
             "controller": self.name,
             "step": obs.step,
             "solve_time_s": float(d.solve_time_s) if np.isfinite(d.solve_time_s) else 0.0,
@@ -276,7 +277,16 @@ class ControllerService:
             "status": str(d.status)[:1000],
             "fallback": result.fallback,
             "worker_restarts": self.controller.restarts,
-        }))  # fmt: skip
+        }
+        estimate = d.extra.get("estimate")
+        if estimate is not None and not result.fallback:
+            message["estimate"] = estimate
+        try:
+            payload = encode_json(message)
+        except ValueError:  # a non-finite estimate: the diagnostics go without it
+            message.pop("estimate", None)
+            payload = encode_json(message)
+        run.pub_diag.put(payload)
 
 
 class _Run:

@@ -65,6 +65,11 @@ class Keys:
 
     # Derived from the messages above for recordings and the Foxglove view; never on the bus.
     @property
+    def truth(self) -> str:
+        """The plant's true poses, recorded beside States measured by a camera."""
+        return f"{self.prefix}/truth"
+
+    @property
     def scene(self) -> str:
         """foxglove.SceneUpdate: electrodes, wires, trails, targets and field arrows."""
         return f"{self.prefix}/scene"

@@ -1,7 +1,7 @@
 """The bus messages (UTF-8 JSON, SI units): strict decoders, encoders, and the checks a command
 must pass before it is applied.
 
-State:   {"step", "t_s", "x_m", "y_m", "theta_rad", "field_V_per_m": [[ex, ey], ...]}
+State:   {"step", "t_s", "x_m", "y_m", "theta_rad", "field_V_per_m": [[ex, ey], ...], ["detected"]}
 Command: {"controller", "step", "u_V": [rows*cols values], "ac_scale"}
 Event:   {"kind", "step", "t_s", "detail": {...}}
 
@@ -40,7 +40,7 @@ class Limits:
     command_bytes: int = 64 * 1024
     state_bytes: int = 1024 * 1024  # a State grows with the wires: 1 MiB holds thousands
     event_bytes: int = 64 * 1024
-    diagnostics_bytes: int = 4 * 1024
+    diagnostics_bytes: int = 32 * 1024  # with an estimate: 8 numbers per wire
     query_bytes: int = 4 * 1024
     scenario_bytes: int = 1024 * 1024
 
@@ -69,13 +69,14 @@ class _Command(msgspec.Struct, forbid_unknown_fields=True):
     ac_scale: float = 1.0
 
 
-class _State(msgspec.Struct, forbid_unknown_fields=True):
+class _State(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     step: Int53
     t_s: float
     x_m: list[float]
     y_m: list[float]
     theta_rad: list[float]
     field_V_per_m: list[tuple[float, float]]
+    detected: list[bool] | None = None  # with a camera: which wires this frame found
 
 
 class _EventDetail(msgspec.Struct):
@@ -91,6 +92,23 @@ class _Event(msgspec.Struct, forbid_unknown_fields=True):
     detail: _EventDetail
 
 
+PerWire = Annotated[list[float], msgspec.Meta(max_length=4096)]
+
+
+class _Estimate(msgspec.Struct, forbid_unknown_fields=True):
+    """An estimator's per-wire parameters and their standard deviations."""
+
+    updates: Int53
+    zeta_par: PerWire
+    zeta_perp: PerWire
+    epsilon: PerWire
+    kappa: PerWire
+    zeta_par_std: PerWire
+    zeta_perp_std: PerWire
+    epsilon_std: PerWire
+    kappa_std: PerWire
+
+
 class _Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
     controller: Name
     step: SignedInt53
@@ -99,6 +117,7 @@ class _Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
     status: Annotated[str, msgspec.Meta(max_length=1024)] = "ok"
     fallback: bool = False
     worker_restarts: Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)] = 0
+    estimate: _Estimate | None = None
 
 
 class _Select(msgspec.Struct, forbid_unknown_fields=True):
@@ -197,6 +216,7 @@ class StateMessage:
     x_m: np.ndarray
     y_m: np.ndarray
     theta_rad: np.ndarray
+    detected: np.ndarray | None = None
 
 
 def decode_state(payload: bytes, n_wires: int | None = None, limits: Limits = DEFAULT_LIMITS) -> StateMessage:
@@ -207,16 +227,21 @@ def decode_state(payload: bytes, n_wires: int | None = None, limits: Limits = DE
         raise MessageRejected("state: x_m, y_m, theta_rad and field_V_per_m must have one entry per wire")
     if n_wires is not None and n != n_wires:
         raise MessageRejected(f"state holds {n} wires, the scenario {n_wires}")
+    if s.detected is not None and len(s.detected) != n:
+        raise MessageRejected("state: detected must have one entry per wire")
     # Every decoded number is finite already: JSON has no NaN or infinity, and a number beyond
     # float64 is refused by the decoder.
-    return StateMessage(s.step, s.t_s, np.asarray(s.x_m), np.asarray(s.y_m), np.asarray(s.theta_rad))
+    detected = None if s.detected is None else np.asarray(s.detected, dtype=bool)
+    return StateMessage(s.step, s.t_s, np.asarray(s.x_m), np.asarray(s.y_m), np.asarray(s.theta_rad), detected)
 
 
-def encode_state(step: int, t_s: float, outputs: np.ndarray) -> bytes:
-    """State message from the plant outputs (5, n): x, y, theta, Ex, Ey."""
+def encode_state(step: int, t_s: float, outputs: np.ndarray, detected: np.ndarray | None = None) -> bytes:
+    """State message from the plant outputs (5, n): x, y, theta, Ex, Ey (and, measured by a
+    camera, which wires it detected)."""
     return _encoder.encode(
         _State(int(step), float(t_s), outputs[0].tolist(), outputs[1].tolist(), outputs[2].tolist(),
-               list(zip(outputs[3].tolist(), outputs[4].tolist())))  # fmt: skip
+               list(zip(outputs[3].tolist(), outputs[4].tolist())),
+               None if detected is None else [bool(v) for v in detected])  # fmt: skip
     )
 
 

@@ -191,6 +191,26 @@ class Run:
 
 
 @dataclass(frozen=True)
+class Sensing:
+    """How the twin measures the poses it publishes: a microscope camera's noise, its latency in
+    steps, and the probability that a wire is not detected in a frame (its last pose is held)."""
+
+    position_noise_um: float = 0.0
+    heading_noise_deg: float = 0.0
+    latency_steps: int = 0
+    dropout: float = 0.0
+
+    @property
+    def exact(self) -> bool:
+        """The measured poses are the plant's."""
+        return not (self.position_noise_um or self.heading_noise_deg or self.latency_steps or self.dropout)
+
+
+MAX_LATENCY_STEPS = 100
+MAX_DROPOUT = 0.9
+
+
+@dataclass(frozen=True)
 class Wire:
     x_um: float
     y_um: float
@@ -216,7 +236,7 @@ NOMINAL_KEYS: dict[str, tuple[str, float]] = {
 }
 
 _TOP_KEYS = (
-    "name", "description", "device", "fluid", "ac", "run", "controller", "wires", "nominal",
+    "name", "description", "device", "fluid", "ac", "run", "controller", "wires", "nominal", "sensing",
 )
 
 
@@ -440,6 +460,24 @@ def _parse_run(c: _Checker, raw: Any) -> Run:
     return Run(**v)
 
 
+def _parse_sensing(c: _Checker, raw: Any) -> Sensing | None:
+    if raw is None:
+        return None
+    t = c.table(raw, "sensing", "[sensing]")
+    c.keys(t, "sensing", _field_names(Sensing), ())
+    v = _defaults(Sensing)
+    for k in ("position_noise_um", "heading_noise_deg", "dropout"):
+        if k in t:
+            v[k] = c.number(t[k], f"sensing.{k}")
+    if "latency_steps" in t:
+        v["latency_steps"] = c.integer(t["latency_steps"], "sensing.latency_steps")
+    c.in_range(v["position_noise_um"], "sensing.position_noise_um", 0.0, 100.0)
+    c.in_range(v["heading_noise_deg"], "sensing.heading_noise_deg", 0.0, 90.0)
+    c.in_range(v["latency_steps"], "sensing.latency_steps", 0, MAX_LATENCY_STEPS)
+    c.in_range(v["dropout"], "sensing.dropout", 0.0, MAX_DROPOUT)
+    return Sensing(**v)
+
+
 def _parse_controller(c: _Checker, raw: Any) -> dict[str, Any]:
     t = c.table(raw, "controller", "[controller]")
     if "name" not in t:
@@ -566,6 +604,7 @@ class Scenario:
     controller: dict[str, Any]
     wires: tuple[Wire, ...]
     nominal: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    sensing: Sensing | None = None  # None: the published poses are the plant's own
     source: str = field(default="<dict>", compare=False)
 
     # ---- construction ------------------------------------------------------------------------
@@ -600,6 +639,7 @@ class Scenario:
         wires = tuple(_parse_wire(c, w, i) for i, w in enumerate(raw_wires))
         _check_positions(c, device, wires)
         nominal = _parse_nominal(c, d.get("nominal", {}), wires)
+        sensing = _parse_sensing(c, d.get("sensing"))
         return cls(
             name=name,
             description=description,
@@ -610,12 +650,13 @@ class Scenario:
             controller=controller,
             wires=wires,
             nominal=nominal,
+            sensing=sensing,
             source=str(source),
         )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict with the sections and keys of the TOML file, every default filled in."""
-        return {
+        d = {
             "name": self.name,
             "description": self.description,
             "device": dataclasses.asdict(self.device),
@@ -626,6 +667,9 @@ class Scenario:
             "wires": [dataclasses.asdict(w) for w in self.wires],
             "nominal": {k: list(v) for k, v in self.nominal.items()},
         }
+        if self.sensing is not None:
+            d["sensing"] = dataclasses.asdict(self.sensing)
+        return d
 
     def to_toml(self) -> str:
         """The scenario as a TOML file that loads back to an equal scenario."""

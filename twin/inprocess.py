@@ -10,6 +10,7 @@ import numpy as np
 from controller_service import registry
 from controller_service.base import Controller, Observation
 from nanowire_core.messages import check_voltages
+from twin.camera import camera_for
 from twin.plant import open_plant
 from twin.progress import RunProgress
 from twin.summary import RunSummary, all_within, position_errors_um
@@ -43,7 +44,8 @@ def run_in_process(
     With time_limit_s the run stops after that much wall time, the reset included
     (``RunResult.timed_out``). ``on_step(k, t_s, outputs, u)`` sees the plant's outputs before
     each step (and u None after the last); ``on_command(k, outputs, command)`` sees each command
-    as the controller returned it, before it is checked.
+    as the controller returned it, before it is checked. With a ``[sensing]`` camera the
+    controller sees measured poses; the hooks and ``states`` see the plant's.
     """
     t_start = time.perf_counter()
     ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
@@ -56,6 +58,7 @@ def run_in_process(
     states = [scenario.initial_state()]
     voltages, solve_times, rejected = [], [], []
     safe = np.zeros(m)
+    camera = camera_for(scenario)  # controllers see its measurements; states keep the truth
     t0 = time.perf_counter()
     k = 0
     bar = RunProgress(scenario, limit, progress)
@@ -70,7 +73,11 @@ def run_in_process(
                 if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
                     timed_out = True
                     break
-                obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
+                if camera is None:
+                    obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
+                else:
+                    seen, detected = camera.measure(out)
+                    obs = Observation(k, plant.time, seen[0], seen[1], seen[2], detected)
                 cmd = ctrl.step(obs)
                 if on_command is not None:
                     on_command(k, out, cmd)

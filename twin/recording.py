@@ -92,6 +92,7 @@ SCHEMAS: dict[str, dict] = {
                 "type": "array",
                 "items": {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2},
             },
+            "detected": {"type": "array", "items": {"type": "boolean"}},
         },
         "required": ["step", "t_s", "x_m", "y_m", "theta_rad", "field_V_per_m"],
     },
@@ -155,6 +156,14 @@ SCHEMAS: dict[str, dict] = {
             "solve_time_s": _NUMBER,
             "cost": {"type": ["number", "null"]},
             "status": {"type": "string"},
+            "estimate": {
+                "type": "object",
+                "description": "An estimator's per-wire zeta_par, zeta_perp (V), epsilon, kappa and "
+                               "their standard deviations (name_std); updates: measured steps learnt from.",
+                "properties": {k: _NUMBERS for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")}
+                | {f"{k}_std": _NUMBERS for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")}
+                | {"updates": {"type": "integer", "minimum": 0}},
+            },
         },
         "required": ["controller", "step", "solve_time_s", "cost", "status"],
     },
@@ -188,6 +197,11 @@ SCHEMAS: dict[str, dict] = {
         ],
     },
 }
+
+# With a camera ([sensing]) the State holds measured poses and the plant's own go here: recorded
+# for analysis and resimulation, never on the bus.
+SCHEMAS["truth"] = {**SCHEMAS["state"], "title": "nanowire.Truth",
+                    "description": "The plant's true poses of step k, when the State holds a camera's."}
 
 # The channels derived for Foxglove (twin.scene): its well-known scene and log types, and errors.
 SCHEMAS.update({"scene": _scene.SCENE_SCHEMA, "log": _scene.LOG_SCHEMA, "errors": _scene.ERRORS_SCHEMA})
@@ -681,6 +695,10 @@ class Recording:
     def states(self, twin: str | None = None) -> list[dict]:
         """The State messages, in order."""
         return self._of("state", twin)
+
+    def truths(self, twin: str | None = None) -> list[dict]:
+        """The plant's true poses, when a camera measured the States (else empty)."""
+        return self._of("truth", twin)
 
     def commands(self, twin: str | None = None) -> list[dict]:
         return self._of("command", twin)

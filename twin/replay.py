@@ -14,7 +14,7 @@ from nanowire_core.bus import JSON, Keys
 from twin.recording import read_recording
 
 # Channels that exist only in recordings (and the Foxglove view): never published on the bus.
-RECORDING_ONLY_SUFFIXES = ("/command/rejected", "/scene", "/log", "/errors")
+RECORDING_ONLY_SUFFIXES = ("/command/rejected", "/scene", "/log", "/errors", "/truth")
 # A viewer subscribes channel by channel: the replay starts this long after the first, so that
 # the first messages of the others are not sent before they are wanted.
 SUBSCRIBE_GRACE_S = 0.5
@@ -151,7 +151,8 @@ def resimulate(path) -> Resimulation:
     if not fmus:
         raise ValueError(f"{path}: the recording has no FMU attachment; it was recorded without one")
     scenario = Scenario.from_dict(rec.scenario, source=f"{path} (scenario metadata)")
-    states = {s["step"]: s for s in rec.states()}
+    # with a camera the States are measured: the plant is compared with its recorded truth
+    states = {s["step"]: s for s in (rec.truths() or rec.states())}
     commands = sorted(rec.commands(), key=lambda c: c["step"])
     dev_p = dev_th = dev_e = 0.0
     with tempfile.TemporaryDirectory() as tmp:

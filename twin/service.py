@@ -26,6 +26,7 @@ from nanowire_core.messages import (
     DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
     decode_select, encode_command, encode_json, encode_state,
 )  # fmt: skip
+from twin.camera import camera_for
 from twin.plant import open_plant
 from twin.summary import RunSummary, SolveTimes, all_within, position_errors_um
 
@@ -127,6 +128,7 @@ class TwinService:
         # the run's clocks and outcome, owned by the run thread
         self._plant = None
         self._outputs: np.ndarray | None = None
+        self._camera = camera_for(scenario)
         self._success = False
         self._done = False
         self._start_deadline = 0.0
@@ -519,7 +521,13 @@ class TwinService:
 
     def _publish_state(self) -> None:
         self._t_s = self._plant.time
-        self._last_state = encode_state(self.step, self._t_s, self._outputs)
+        if self._camera is None:
+            self._last_state = encode_state(self.step, self._t_s, self._outputs)
+        else:  # controllers see what the camera measured; the truth is recorded beside it
+            seen, detected = self._camera.measure(self._outputs)
+            self._last_state = encode_state(self.step, self._t_s, seen, detected)
+            if self.recorder is not None:
+                self.recorder.write_raw(self.keys.truth, encode_state(self.step, self._t_s, self._outputs))
         self._put_raw(self.keys.state, self._last_state)
 
     def _apply(self, u, ac_scale: float, controller: str) -> None:
