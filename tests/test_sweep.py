@@ -77,6 +77,38 @@ def test_expansion_is_deterministic_valid_and_every_case_reruns_from_its_toml(tm
                 assert abs(zn / w.zeta_par_V - 1) <= 0.2 + 1e-6, "mismatch within the fraction"
 
 
+def test_families_drawn_alike_share_their_wires_and_a_sensing_table_reaches_the_scenario(tmp_path):
+    text = """
+seed = 5
+controllers = ["mpc"]
+[[family]]
+name = "plain"
+cases = 3
+wires = [2, 4]
+[[family]]
+name = "off"
+draws = "plain"
+cases = 3
+wires = [2, 4]
+mismatch = 0.4
+sensing = { position_noise_um = 0.5, latency_steps = 1 }
+[[family]]
+name = "other"
+cases = 3
+wires = [2, 4]
+"""
+    cases = {c.scenario["name"]: c.scenario for c in expand(load_spec(_spec(tmp_path, text)))}
+    for i in range(3):
+        plain, off, other = (cases[f"{f}-{i:04d}"] for f in ("plain", "off", "other"))
+        assert plain["wires"] == off["wires"], "same starts, targets and wires"
+        assert off["nominal"] and not plain["nominal"]
+        assert Scenario.from_dict(off).sensing.latency_steps == 1 and "sensing" not in plain
+        assert other["wires"] != plain["wires"]
+    bad = text.replace("latency_steps = 1", "latency_steps = -1")
+    with pytest.raises(SpecError, match="sensing.latency_steps"):
+        expand(load_spec(_spec(tmp_path, bad)))
+
+
 def test_wilson_interval():
     lo, hi = wilson(8, 10)
     assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)

@@ -23,6 +23,8 @@ A spec (TOML) names base scenarios and/or generated families, and the controller
     noise = true
     tolerance_um = 5.0
     max_steps = 3000
+    draws = "random-2x3"          # optional: draw as that family does (same wires, starts, targets)
+    sensing = { position_noise_um = 0.5, heading_noise_deg = 3, latency_steps = 1, dropout = 0.02 }
 
 Every scenario with every controller is one case. Each case's scenario, with its controller, is
 written to ``DIR/cases/<case>.toml`` (``twin run DIR/cases/<case>.toml --in-process`` reruns it
@@ -47,8 +49,10 @@ import numpy as np
 RESULT_COLUMNS = [
     "case", "family", "scenario", "controller", "rows", "cols", "wires", "mismatch", "noise", "seed",
     "success", "steps", "floor_steps", "steps_per_floor", "max_final_error_um", "final_error_um",
-    "collisions", "solve_median_ms", "solve_p95_ms", "wall_s", "error",
+    "collisions", "solve_median_ms", "solve_p95_ms", "estimate_error_300_pct", "estimate_error_pct", "wall_s",
+    "error",
 ]  # fmt: skip
+ESTIMATE_CHECK_STEP = 300  # the estimates' error is reported after this many steps, and at the end
 DEFAULT_BASE = "paper-mpc-4"
 MIN_SEPARATION_UM = 20.0  # between generated starts, and between targets (the scenario's floor is 10)
 COLLISION_UM = 10.0
@@ -87,6 +91,8 @@ class Family:
     noise: bool = False
     tolerance_um: float | None = None
     max_steps: int | None = None
+    draws: str | None = None  # draw as the family of this name does (the same wires and moves)
+    sensing: dict | None = None  # the scenarios' [sensing] table
 
 
 @dataclass
@@ -134,9 +140,15 @@ def _family(t: Any, i: int, path: Path) -> Family:
     if not isinstance(t.get("name"), str) or not t["name"]:
         raise SpecError(f'{path}: {key}.name: missing; add name = "my-family"')
     kw: dict[str, Any] = {"name": t["name"]}
-    for k in ("base",):
+    for k in ("base", "draws"):
         if k in t:
-            kw[k] = str(t[k])
+            if not isinstance(t[k], str) or not t[k]:
+                raise SpecError(f"{path}: {key}.{k}: expected a name, got {t[k]!r}")
+            kw[k] = t[k]
+    if "sensing" in t:
+        if not isinstance(t["sensing"], dict):
+            raise SpecError(f"{path}: {key}.sensing: expected a table like {{ position_noise_um = 0.5 }}")
+        kw["sensing"] = dict(t["sensing"])
     for k in ("cases", "rows", "cols", "max_steps"):
         if k in t:
             v = t[k]
@@ -249,7 +261,8 @@ def family_scenario(fam: Family, index: int, seed: int) -> dict:
     """The index-th scenario of a family, drawn from its own seeded generator."""
     from nanowire_core.scenario import load_scenario
 
-    rng = np.random.default_rng([seed, int.from_bytes(hashlib.sha256(fam.name.encode()).digest()[:4], "big"), index])
+    drawn_as = fam.draws or fam.name
+    rng = np.random.default_rng([seed, int.from_bytes(hashlib.sha256(drawn_as.encode()).digest()[:4], "big"), index])
     base = load_scenario(fam.base).to_dict()
     dev = dict(base["device"])
     dev["rows"] = fam.rows or dev["rows"]
@@ -275,8 +288,11 @@ def family_scenario(fam: Family, index: int, seed: int) -> dict:
         run["tolerance_um"] = fam.tolerance_um
     if fam.max_steps is not None:
         run["max_steps"] = fam.max_steps
-    return {**base, "name": f"{fam.name}-{index:04d}", "description": f"family {fam.name}, case {index}",
-            "device": dev, "run": run, "wires": wires, "nominal": nominal if fam.mismatch else {}}  # fmt: skip
+    out = {**base, "name": f"{fam.name}-{index:04d}", "description": f"family {fam.name}, case {index}",
+           "device": dev, "run": run, "wires": wires, "nominal": nominal if fam.mismatch else {}}  # fmt: skip
+    if fam.sensing is not None:
+        out["sensing"] = dict(fam.sensing)
+    return out
 
 
 def _with_controller(scenario: dict, ctrl: ControllerSpec) -> dict:
@@ -301,7 +317,10 @@ def expand(spec: Spec) -> list[Case]:
         except ValueError as exc:  # a family that cannot be drawn, or draws a scenario that is not valid
             raise SpecError(f"{spec.path}: family[{i}] ({fam.name}): {exc}") from None
     for family, d, mismatch in bases:
-        Scenario.from_dict(d, source=d["name"])  # a generated scenario is valid, or the spec is wrong
+        try:  # a generated scenario is valid, or the spec is wrong
+            Scenario.from_dict(d, source=d["name"])
+        except ValueError as exc:
+            raise SpecError(f"{spec.path}: {family}: {exc}") from None
         for ctrl in spec.controllers:
             # a file name a shell takes as it is: settings become a short digest
             tag = ctrl.name if not ctrl.settings else f"{ctrl.name}-{hashlib.sha256(ctrl.label.encode()).hexdigest()[:8]}"
@@ -361,12 +380,14 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
         recorder, on_step = None, None
         if record_dir is not None:
             recorder, on_step = _case_recorder(Path(record_dir) / f"{case.id}.mcap", scenario, fmu)
+        estimates = _EstimateErrors(scenario)
         try:
             result = run_in_process(scenario, case.controller.name, fmu_path=fmu, time_limit_s=time_limit_s,
-                                    on_step=on_step)  # fmt: skip
+                                    on_step=on_step, on_command=estimates)  # fmt: skip
         finally:
             if recorder is not None:
                 recorder.close()
+        row.update(estimates.columns())
         s = result.summary
         floor = physical_floor(scenario)
         row.update(success=s.success, steps=s.steps, floor_steps=round(floor, 2),
@@ -380,6 +401,30 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
         row["error"] = f"{type(exc).__name__}: {exc}"[:500]
     row["wall_s"] = round(time.perf_counter() - t0, 3)
     return row
+
+
+class _EstimateErrors:
+    """An estimator's largest relative error in zeta_par, zeta_perp and epsilon over the wires,
+    in per cent, after ESTIMATE_CHECK_STEP steps and at the end (blank without an estimator)."""
+
+    KEYS = (("zeta_par", "zeta_par_V"), ("zeta_perp", "zeta_perp_V"), ("epsilon", "epsilon"))
+
+    def __init__(self, scenario) -> None:
+        self.truth = {k: scenario.wire_values(w) for k, w in self.KEYS}
+        self.at_check: float | str = ""
+        self.last: float | str = ""
+
+    def __call__(self, k: int, outputs, command) -> None:
+        e = command.diagnostics.extra.get("estimate")
+        if e is None:
+            return
+        err = max(float(np.max(np.abs(np.asarray(e[k_]) / self.truth[k_] - 1))) for k_, _ in self.KEYS)
+        self.last = round(100 * err, 3)
+        if k == ESTIMATE_CHECK_STEP:
+            self.at_check = self.last
+
+    def columns(self) -> dict:
+        return {"estimate_error_300_pct": self.at_check, "estimate_error_pct": self.last}
 
 
 def _case_recorder(path: Path, scenario, fmu):
@@ -442,14 +487,21 @@ def summarise(rows: list[dict]) -> list[dict]:
                     "collisions": sum(int(r["collisions"]) for r in rs if str(r.get("collisions", "")).isdigit()),
                     "steps_p10": float(np.percentile(steps, 10)) if steps.size else None,
                     "steps_median": float(np.median(steps)) if steps.size else None,
-                    "steps_p90": float(np.percentile(steps, 90)) if steps.size else None})  # fmt: skip
+                    "steps_p90": float(np.percentile(steps, 90)) if steps.size else None,
+                    "estimate_300_max_pct": _largest(rs, "estimate_error_300_pct")})  # fmt: skip
     return out
 
 
+def _largest(rows: list[dict], column: str) -> float | None:
+    values = [float(r[column]) for r in rows if str(r.get(column, "")) not in ("", "None")]
+    return max(values) if values else None
+
+
 def format_summary(summary: list[dict]) -> str:
+    estimates = any(s.get("estimate_300_max_pct") is not None for s in summary)
     head = ("| controller | family | wires | cases | success | 95 % interval | errors | collisions | "
-            "steps p10 / median / p90 |")
-    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+            "steps p10 / median / p90 |" + (" estimate error @300, max |" if estimates else ""))
+    lines = [head, "|---|---|---|---|---|---|---|---|---|" + ("---|" if estimates else "")]
 
     def f(v):
         return "-" if v is None else f"{v:.0f}"
@@ -457,7 +509,9 @@ def format_summary(summary: list[dict]) -> str:
     for s in summary:
         lines.append(f"| {s['controller']} | {s['family']} | {s['wires']} | {s['cases']} | "
                      f"{s['successes']} ({100 * s['rate']:.0f} %) | {100 * s['rate_lo']:.0f}-{100 * s['rate_hi']:.0f} % | "
-                     f"{s['errors']} | {s['collisions']} | {f(s['steps_p10'])} / {f(s['steps_median'])} / {f(s['steps_p90'])} |")  # fmt: skip
+                     f"{s['errors']} | {s['collisions']} | {f(s['steps_p10'])} / {f(s['steps_median'])} / {f(s['steps_p90'])} |"
+                     + (f" {'-' if s.get('estimate_300_max_pct') is None else format(s['estimate_300_max_pct'], '.1f') + ' %'} |"
+                        if estimates else ""))  # fmt: skip
     return "\n".join(lines)
 
 
