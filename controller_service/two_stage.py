@@ -107,6 +107,7 @@ from controller_service.base import Command, Controller, Diagnostics, Observatio
 from controller_service.estimation import Observer
 from controller_service.nominal import NominalModel
 from controller_service.registry import check_estimator, create_estimator
+from plant_fmu import physics
 from controller_service.quiet import native_stdout_silenced
 
 __all__ = [
@@ -272,11 +273,10 @@ def stage2_rows(gain: np.ndarray, headings: np.ndarray, u_bound: float):
 
     gain (..., n, 2, m) V/m per V and headings (..., n) give a_par, a_perp (..., n, m).
     """
-    c, s = np.cos(headings)[..., None], np.sin(headings)[..., None]
+    a_par, a_perp = physics.field_along_across(np.asarray(headings, dtype=float)[..., None],
+                                               gain[..., 0, :], gain[..., 1, :])  # fmt: skip
     scale = u_bound / FIELD_SCALE
-    a_par = (c * gain[..., 0, :] + s * gain[..., 1, :]) * scale
-    a_perp = (-s * gain[..., 0, :] + c * gain[..., 1, :]) * scale
-    return a_par, a_perp
+    return a_par * scale, a_perp * scale
 
 
 def unit_field_voltages(a_par: np.ndarray, a_perp: np.ndarray, weights: np.ndarray,
@@ -443,14 +443,14 @@ class TwoStageController(Controller):
         self._model_pos = pos + self.predict.velocity_in_field(th, field[:, 0], field[:, 1]) * self.model.dt
         elapsed = time.perf_counter() - t0
 
-        c, s = np.cos(th), np.sin(th)
+        along, across = physics.field_along_across(np.asarray(th, dtype=float), field[:, 0], field[:, 1])
         extra.update(
             stage="track",
             plan_step=j,
             e0_V_per_m=float(plan.e0[j]),
             wanted_V_per_m=wanted.tolist(),
-            along_V_per_m=(c * field[:, 0] + s * field[:, 1]).tolist(),
-            across_V_per_m=(-s * field[:, 0] + c * field[:, 1]).tolist(),
+            along_V_per_m=along.tolist(),
+            across_V_per_m=across.tolist(),
             heading_rad=th.tolist(),
             at_x_m=pos[:, 0].tolist(),
             at_y_m=pos[:, 1].tolist(),

@@ -79,8 +79,14 @@ def permittivity(relative_permittivity):
 
 
 def field_along_across(theta, ex, ey):
-    """The field's components along a wire with heading theta and across it (90 degrees on)."""
-    c, s = ca.cos(theta), ca.sin(theta)
+    """The field's components along a wire with heading theta and across it (90 degrees on).
+
+    Also for numpy arrays of any shape that broadcast (the two-stage controller's rows per step).
+    """
+    if isinstance(theta, np.ndarray):
+        c, s = np.cos(theta), np.sin(theta)
+    else:
+        c, s = ca.cos(theta), ca.sin(theta)
     return c * ex + s * ey, c * ey - s * ex
 
 
