@@ -23,8 +23,8 @@ recursive least-squares (Kalman) step with the residual x'_measured - F(x_measur
     S = H P H' + R,   K = P H' S^-1,   theta += K r,   P = (I - K H) P (I - K H)' + K R K'
 
 R is the step's noise: the plant's Brownian motion over dt (``physics.brownian_coefficients``) and
-the camera's noise at both ends. Regressing consecutive measurements (not filtered poses) keeps the
-camera's noise from biasing the estimates: it telescopes over a run. A residual beyond
+the camera's noise at both ends. With a camera the step starts from the observer's filtered pose: a noisy
+measured heading at the start would read as a DC torque that did not happen. A residual beyond
 ``GATE_CHI2`` (a command the twin did not apply, a wire swapped for another in the camera's view)
 is not learnt from. The prior is the nominal value with a standard deviation of ``prior`` times
 it, and estimates stay within ``[1 / RANGE, RANGE]`` times the nominal value (kappa at most
@@ -92,9 +92,11 @@ class Estimator(ABC):
 
     @abstractmethod
     def learn(self, before: np.ndarray, after: np.ndarray, fields: np.ndarray, ac_scale: float,
-              wires: np.ndarray) -> None:  # fmt: skip
+              wires: np.ndarray, before_var: np.ndarray | None = None) -> None:  # fmt: skip
         """One measured step of the wires in ``wires`` (bool mask, n): poses (n, 3) [x, y, theta]
-        before and after it, in m and rad, in the fields (n, 2) V/m the model says were applied."""
+        before and after it, in m and rad, in the fields (n, 2) V/m the model says were applied.
+        ``before_var`` (n, 3): the variance of the poses before, when they are filtered ones
+        (None: measured, with the camera's noise)."""
 
     @abstractmethod
     def estimate(self) -> Estimate:
@@ -109,7 +111,7 @@ class NoEstimator(Estimator):
     def reset(self, model: NominalModel, scenario, sensing: Sensing) -> None:
         self._values = _nominal(model)
 
-    def learn(self, before, after, fields, ac_scale, wires) -> None:
+    def learn(self, before, after, fields, ac_scale, wires, before_var=None) -> None:
         pass
 
     def estimate(self) -> Estimate:
@@ -120,17 +122,21 @@ def _nominal(model: NominalModel) -> np.ndarray:
     return np.vstack([np.broadcast_to(getattr(model, k), (model.n_wires,)) for k in ESTIMATED]).astype(float)
 
 
-def step_noise(model: NominalModel, scenario, sensing: Sensing) -> np.ndarray:
-    """Per-wire variances (n, 3) of one step's x, y, theta from the plant's Brownian motion (when
-    the scenario has noise) and one measurement's camera noise."""
+def step_noise(model: NominalModel, scenario) -> np.ndarray:
+    """Per-wire variances (n, 3) that one step adds to x, y, theta: the plant's Brownian motion
+    (when the scenario has noise), with a floor for exact runs."""
     p = scenario.plant_parameters(nominal=True)
     var = np.zeros((model.n_wires, 3))
     if scenario.run.noise:
         d_t, d_r = physics.brownian_coefficients(p["length"], p["diameter"], model.viscosity, p["temperature"])
         d_t, d_r = physics.as_array(d_t), physics.as_array(d_r)
         var += np.column_stack([2 * d_t * model.dt, 2 * d_t * model.dt, 2 * d_r * model.dt])
-    var += np.array([(sensing.position_noise_um * 1e-6) ** 2] * 2 + [math.radians(sensing.heading_noise_deg) ** 2])
-    return np.maximum(var, np.array([1e-18, 1e-18, 1e-10]))  # a floor: exact sensing, no noise
+    return np.maximum(var, np.array([1e-18, 1e-18, 1e-10]))
+
+
+def camera_noise(sensing: Sensing) -> np.ndarray:
+    """Variances (3,) of one measured x, y, theta."""
+    return np.array([(sensing.position_noise_um * 1e-6) ** 2] * 2 + [math.radians(sensing.heading_noise_deg) ** 2])
 
 
 def substeps_for(model: NominalModel, kappa_factor: float = KAPPA_RANGE) -> int:
@@ -163,16 +169,15 @@ class RLSEstimator(Estimator):
         self.theta = self.nominal.copy()  # (4, n)
         sd = self.prior * np.abs(self.nominal) + 1e-9
         self.P = np.einsum("in,ij->nij", sd**2, np.eye(4))  # (n, 4, 4)
-        self.noise = step_noise(model, scenario, sensing)
-        self.camera = np.array([(sensing.position_noise_um * 1e-6) ** 2] * 2
-                               + [math.radians(sensing.heading_noise_deg) ** 2])  # fmt: skip
+        self.noise = step_noise(model, scenario)
+        self.camera = camera_noise(sensing)
         self.lo = self.nominal / RANGE
         self.hi = self.nominal * RANGE
         self.hi[3] = self.nominal[3] * KAPPA_RANGE
         self.step_fn = wire_step_function(model, substeps_for(model))
         self.updates = np.zeros(n, dtype=int)
 
-    def learn(self, before, after, fields, ac_scale, wires) -> None:
+    def learn(self, before, after, fields, ac_scale, wires, before_var=None) -> None:
         wires = np.asarray(wires, dtype=bool) & np.all(np.isfinite(before), axis=1) & np.all(np.isfinite(after), axis=1)
         wires &= np.all(np.isfinite(fields), axis=1)
         if not np.any(wires):
@@ -182,9 +187,11 @@ class RLSEstimator(Estimator):
         H = np.asarray(jac).T.reshape(-1, 4, 3).transpose(0, 2, 1)  # (n, 3, 4)
         r = np.nan_to_num(after) - pred
         r[:, 2] = _wrap(r[:, 2])
-        # the step's noise, the camera's at both ends, and what the model misses of the step itself
+        # the step's noise, the camera's at the end, the start's (a filtered pose's variance, or
+        # the camera's again), and what the model misses of the step itself
         moved = np.abs(pred - np.nan_to_num(before))
-        R = self.noise + self.camera + (MODEL_ERROR * moved) ** 2
+        start = self.camera if before_var is None else np.nan_to_num(np.asarray(before_var, dtype=float))
+        R = self.noise + self.camera + start + (MODEL_ERROR * moved) ** 2
         Rm = np.einsum("ni,ij->nij", R, np.eye(3))
         S = H @ self.P @ H.transpose(0, 2, 1) + Rm
         Sinv = np.linalg.inv(S)
@@ -225,9 +232,8 @@ class Observer:
         self._commands: dict[int, tuple[np.ndarray, float]] = {}
         self._last_measured: tuple[int, np.ndarray, np.ndarray] | None = None  # step, poses, detected
         n = model.n_wires
-        self._noise = step_noise(model, scenario, self.sensing)
-        self._camera = np.maximum(np.array([(self.sensing.position_noise_um * 1e-6) ** 2] * 2
-                                           + [math.radians(self.sensing.heading_noise_deg) ** 2]), 1e-20)  # fmt: skip
+        self._noise = step_noise(model, scenario)
+        self._camera = np.maximum(camera_noise(self.sensing), 1e-20)
         self._post: np.ndarray | None = None  # filtered poses (n, 3) at the measurement's step
         self._post_cov = np.zeros((n, 3))
         self._post_step = -1
@@ -270,12 +276,19 @@ class Observer:
     # ---- learning ----
 
     def _learn(self, step: int, poses: np.ndarray, detected: np.ndarray) -> None:
+        """Learn from the step into this measurement. With a camera the step starts from the
+        filtered pose before it: a noisy measured heading there would read as a torque that did
+        not happen (the DC alignment pulls a heading back within a step), and bias kappa and the
+        rest; the filtered one is close to the truth and independent of this measurement's noise."""
         last = self._last_measured
         if last is None or last[0] != step - 1 or (step - 1) not in self._commands:
             return
         u, ac = self._commands[step - 1]
-        both = detected & last[2]
-        self.estimator.learn(last[1], poses, self._fields(last[1], u), ac, both)
+        if self.filtering and self._post is not None and self._post_step == step - 1:
+            before, var, seen = self._post, self._post_cov, np.ones(len(poses), dtype=bool)
+        else:
+            before, var, seen = last[1], None, last[2]
+        self.estimator.learn(before, poses, self._fields(before, u), ac, detected & seen, var)
 
     def _fields(self, poses: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The field (n, 2) the model says voltages u make at the wires' positions."""
