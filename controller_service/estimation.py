@@ -211,7 +211,8 @@ class RLSEstimator(Estimator):
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    with np.errstate(invalid="ignore"):  # a non-finite angle stays non-finite; its wire is not used
+        return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 class Observer:
@@ -261,9 +262,15 @@ class Observer:
         """The observation the controller should act on: the poses it believes now."""
         if not self.active:
             return obs
-        poses = np.column_stack([obs.x_m, obs.y_m, obs.theta_rad]).astype(float)
-        detected = np.ones(len(poses), dtype=bool) if obs.detected is None else np.asarray(obs.detected, dtype=bool)
-        detected &= np.all(np.isfinite(poses), axis=1)
+        n = self.model.n_wires
+        try:
+            poses = np.column_stack([obs.x_m, obs.y_m, obs.theta_rad]).astype(float)
+            detected = np.ones(n, dtype=bool) if obs.detected is None else np.asarray(obs.detected, dtype=bool)
+        except (TypeError, ValueError):
+            return obs  # not poses at all: the controller's own checks say what is wrong
+        if poses.shape != (n, 3) or detected.shape != (n,):
+            return obs
+        detected = detected & np.all(np.isfinite(poses), axis=1)
         measured_step = obs.step - self.latency  # the step these poses were taken at
         if self.learning:
             self._learn(measured_step, poses, detected)

@@ -145,6 +145,15 @@ def test_observer_with_a_camera_never_raises_and_keeps_finite_poses(poses, detec
 _OBSERVER: dict = {}
 
 
+def test_observer_leaves_malformed_observations_to_the_controller():
+    sc = load_scenario("paper-mpc-4").with_changes(sensing=SENSING)
+    ob = Observer(NominalModel(sc), sc, RLSEstimator())
+    for bad in (Observation(1, 0.1, np.zeros(3), np.zeros(4), np.zeros(4)),
+                Observation(1, 0.1, np.zeros(4), np.zeros(4), np.zeros(4), np.array([True, False])),
+                Observation(1, 0.1, np.zeros(4), np.zeros(4), ["a", "b", "c", "d"])):  # fmt: skip
+        assert ob.see(bad) is bad
+
+
 # ---- the camera and [sensing] ----
 
 
