@@ -296,3 +296,10 @@ def test_bus_run_with_camera_records_truth_and_estimates(tmp_path):
                          env=ENV, timeout=120)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["identical"] is True
+    from twin.plot import load_run, plot_recording
+
+    run = load_run(rec)
+    assert run.measured and np.allclose(run.x[:, 0], [t["x_m"][0] * 1e6 for t in sorted(truths.values(),
+                                                                                       key=lambda t: t["step"])])
+    assert run.estimates.shape == (len(diags), 4, 1) and np.all(run.estimate_std >= 0)
+    assert plot_recording(rec, tmp_path / "cam.png").stat().st_size > 10_000

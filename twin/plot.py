@@ -12,6 +12,9 @@ import numpy as np
 from plant_fmu import physics
 from twin.recording import read_recording
 
+ESTIMATED = ("zeta_par", "zeta_perp", "epsilon", "kappa")
+TRUTH_KEYS = ("zeta_par_V", "zeta_perp_V", "epsilon", "kappa")
+
 FILM_FORMATS = (".gif", ".mp4")
 
 
@@ -31,6 +34,10 @@ class Run:
     theta: np.ndarray
     command_steps: np.ndarray  # (c,)
     u: np.ndarray  # (c, m)
+    measured: bool = False  # the States were a camera's: x, y, theta are the recorded truth
+    estimate_steps: np.ndarray | None = None  # (e,) steps with an estimator's diagnostics
+    estimates: np.ndarray | None = None  # (e, 4, n): zeta_par, zeta_perp, epsilon, kappa
+    estimate_std: np.ndarray | None = None  # (e, 4, n)
 
 
 def load_run(path) -> Run:
@@ -50,7 +57,8 @@ def load_run(path) -> Run:
         raise RecordingError(f"{path}: the recording's scenario is not valid: {exc}{hint}") from None
     n, m = scenario.n_wires, scenario.n_electrodes
     try:
-        states = sorted(rec.states(), key=lambda s: s["step"])
+        truths = rec.truths()
+        states = sorted(truths or rec.states(), key=lambda s: s["step"])
         if not states:
             raise RecordingError(f"{path}: no states recorded; nothing to plot{hint}")
         commands = sorted(rec.commands(), key=lambda c: c["step"])
@@ -63,7 +71,14 @@ def load_run(path) -> Run:
             theta=np.array([s["theta_rad"] for s in states], dtype=float).reshape(-1, n),
             command_steps=np.array([c["step"] for c in commands], dtype=int),
             u=np.array([c["u_V"] for c in commands], dtype=float).reshape(-1, m),
+            measured=bool(truths),
         )
+        est = sorted((d for d in rec.diagnostics() if isinstance(d.get("estimate"), dict)), key=lambda d: d["step"])
+        if est:
+            run.estimate_steps = np.array([d["step"] for d in est], dtype=int)
+            run.estimates = np.array([[d["estimate"][k] for k in ESTIMATED] for d in est], dtype=float).reshape(-1, 4, n)
+            run.estimate_std = np.array([[d["estimate"][f"{k}_std"] for k in ESTIMATED] for d in est],
+                                        dtype=float).reshape(-1, 4, n)  # fmt: skip
     except RecordingError:
         raise
     except (ValueError, KeyError, IndexError, TypeError) as exc:  # messages that do not fit its scenario
@@ -135,7 +150,8 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
     n, ub = scenario.n_wires, d.u_bound_V
     colors = plt.cm.tab10(np.arange(n) % 10)
 
-    fig, axes = plt.subplots(2, 2, figsize=(15, 10), gridspec_kw={"width_ratios": [1.15, 1]})
+    rows = 3 if run.estimates is not None else 2
+    fig, axes = plt.subplots(rows, 2, figsize=(15, 5 * rows), gridspec_kw={"width_ratios": [1.15, 1]})
     ax = axes[0, 0]
     _draw_chip(ax, scenario)
     for i in range(n):
@@ -143,7 +159,8 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
         ax.plot(run.x[0, i], run.y[0, i], "*", color=colors[i], ms=12)
         ax.plot(targets[i, 0], targets[i, 1], "o", mfc="none", color=colors[i], ms=10, mew=1.5)
         ax.add_patch(Circle(tuple(targets[i]), scenario.run.tolerance_um, fill=False, ls=":", color=colors[i]))
-    ax.set_title("trajectories (* start, o target, dotted: tolerance); DC electrodes numbered, AC quadrupole")
+    ax.set_title("trajectories (* start, o target, dotted: tolerance); DC electrodes numbered, AC quadrupole"
+                 + ("\nthe plant's true poses (the controllers saw a camera's)" if run.measured else ""))
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
 
     ax = axes[0, 1]
@@ -195,6 +212,9 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
     else:
         ax.set_title("no command to show the field of")
 
+    if run.estimates is not None:
+        _plot_estimates(axes[2], run, colors)
+
     fig.suptitle(_title(run))
     fig.tight_layout()
     output = Path(output)
@@ -202,6 +222,27 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
     fig.savefig(output, dpi=110)
     plt.close(fig)
     return output
+
+
+def _plot_estimates(axes, run: Run, colors) -> None:
+    """Each estimate over its true value (the scenario's wires), with one standard deviation."""
+    truth = np.vstack([run.scenario.wire_values(k) for k in TRUTH_KEYS])  # (4, n)
+    for ax, params in zip(axes, ((0, 1), (2, 3))):
+        for p, style in zip(params, ("-", "--")):
+            ratio = run.estimates[:, p, :] / truth[p]
+            band = run.estimate_std[:, p, :] / truth[p]
+            for i in range(ratio.shape[1]):
+                ax.plot(run.estimate_steps, ratio[:, i], style, color=colors[i], lw=1.1,
+                        label=f"wire {i + 1}" if p == params[0] else None)  # fmt: skip
+                ax.fill_between(run.estimate_steps, ratio[:, i] - band[:, i], ratio[:, i] + band[:, i],
+                                color=colors[i], alpha=0.12, lw=0)  # fmt: skip
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.set_ylim(0.5, 1.5)
+        ax.set_xlabel("step")
+        ax.set_ylabel("estimate / true value")
+        names = [ESTIMATED[p] for p in params]
+        ax.set_title(f"estimates: {names[0]} (solid), {names[1]} (dashed); band: one standard deviation")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
 
 
 def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_steps: int = 200) -> Path:
