@@ -56,6 +56,52 @@ def disk_field(dx, dy, z, a):
     return g * dx, g * dy
 
 
+# ---- charge modes of one disk (docs/physics.md section 1.2) ------------------------------------
+#
+# The isolated disk's charge density is proportional to 1 / sqrt(a^2 - rho^2). A disk among others
+# also carries induced charge; the moment method writes each disk's density as a sum of modes
+# f(x, y) / sqrt(a^2 - rho^2) with f = 1, dx, dy (the uniform mode and the two tilts), whose
+# exterior potentials are closed forms (the ellipsoid method with one semi-axis -> 0):
+#
+#   phi_1 = 2 pi theta,  phi_x = pi a^3 dx A1,  phi_y = pi a^3 dy A1,  A1 = (theta - a T / q) / a^3
+#
+# with theta = atan2(a, T) (= asin(2a/S)), q = S^2 / 4 and T = sqrt(q - a^2) the oblate
+# spheroidal coordinate sqrt(lambda). Potentials here are the integral of density / distance over
+# the disk (the 1 / (4 pi eps0) is absorbed into the amplitudes, which are in volts per f): on the
+# disk the modes' potentials are pi^2, (pi^2 / 2) dx and (pi^2 / 2) dy.
+
+DISK_MODES = ("uniform", "tilt_x", "tilt_y")
+
+
+def disk_mode_terms(r2, z, a):
+    """(s, q, T, theta) of the disk modes at rho^2 = r2 and height z, from ``disk_terms``."""
+    s, s2 = disk_terms(r2, z, a)
+    q = 0.25 * s2
+    t = ca.sqrt(ca.fmax(q - a * a, 0.0))
+    return s, q, t, ca.atan2(a, t)
+
+
+def disk_mode_potentials(dx, dy, z, a):
+    """Potentials of the unit modes (DISK_MODES) of a disk at offset (dx, dy) and height z."""
+    _, q, t, th = disk_mode_terms(dx * dx + dy * dy, z, a)
+    a1 = (th - a * t / q) / a**3
+    return [2.0 * math.pi * th, math.pi * a**3 * dx * a1, math.pi * a**3 * dy * a1]
+
+
+def disk_mode_fields(dx, dy, z, a):
+    """In-plane fields (E_x, E_y) of the unit modes (DISK_MODES) at offset (dx, dy), height z > 0.
+
+    E = -grad phi with dT/dx = T dx / s: no 1/rho anywhere, finite on the axis. The uniform mode
+    divided by pi^2 is ``disk_field``.
+    """
+    s, q, t, th = disk_mode_terms(dx * dx + dy * dy, z, a)
+    g0 = 2.0 * math.pi * a * t / (q * s)
+    a1 = (th - a * t / q) / a**3
+    h1 = math.pi * a**3 * 2.0 * t / (q * q * s)
+    c1 = math.pi * a**3 * a1
+    return [(g0 * dx, g0 * dy), (h1 * dx * dx - c1, h1 * dx * dy), (h1 * dx * dy, h1 * dy * dy - c1)]
+
+
 def electrode_centres(rows: int, cols: int, pitch) -> list[tuple]:
     """Centres of the electrodes, row-major (index j = row * cols + col), x along columns."""
     return [(col * pitch, row * pitch) for row in range(rows) for col in range(cols)]
