@@ -56,6 +56,7 @@ GATE_CHI2 = 50.0  # r' S^-1 r beyond this (3 degrees of freedom: p < 1e-10 for G
 RANGE = 3.0  # estimates stay within nominal / RANGE .. nominal * RANGE
 KAPPA_RANGE = 2.0  # kappa at most this times nominal: the RK4 substeps are chosen for it
 MODEL_ERROR = 0.02  # relative error of one predicted step beyond the parameters (field model, Euler)
+RESTART_SIGMA = 5.0  # a wire's pose filter restarts from a measurement this many sigma off its prediction
 
 
 def sensing_of(scenario) -> Sensing:
@@ -146,11 +147,13 @@ def substeps_for(model: NominalModel, kappa_factor: float = KAPPA_RANGE) -> int:
 
 def wire_step_function(model: NominalModel, substeps: int) -> ca.Function:
     """(pose (3, n), field (2, n), parameters (4, n), ac_scale) -> (pose one step on (3, n),
-    d pose / d parameters (12, n), column-major 3 x 4 per wire), from ``NominalModel.pose_step``."""
+    d pose / d parameters (12, n), column-major 3 x 4 per wire, and d pose_k / d pose_k (3, n)),
+    from ``NominalModel.pose_step``."""
     x, e, th, s_ac = ca.SX.sym("x", 3), ca.SX.sym("e", 2), ca.SX.sym("p", 4), ca.SX.sym("ac")
     wires = (th[0], th[1], th[2], th[3], model.eps_fluid, model.viscosity, model.omega_ac, s_ac)
     nxt = model.pose_step(x, e[0], e[1], substeps, wires=wires)
-    f = ca.Function("wire_step", [x, e, th, s_ac], [nxt, ca.vec(ca.jacobian(nxt, th))])
+    f = ca.Function("wire_step", [x, e, th, s_ac],
+                    [nxt, ca.vec(ca.jacobian(nxt, th)), ca.diag(ca.jacobian(nxt, x))])  # fmt: skip
     return f.map(model.n_wires)
 
 
@@ -182,7 +185,7 @@ class RLSEstimator(Estimator):
         wires &= np.all(np.isfinite(fields), axis=1)
         if not np.any(wires):
             return
-        pred, jac = self.step_fn(np.nan_to_num(before).T, np.nan_to_num(fields).T, self.theta, float(ac_scale))
+        pred, jac, _ = self.step_fn(np.nan_to_num(before).T, np.nan_to_num(fields).T, self.theta, float(ac_scale))
         pred = np.asarray(pred).T  # (n, 3)
         H = np.asarray(jac).T.reshape(-1, 4, 3).transpose(0, 2, 1)  # (n, 3, 4)
         r = np.nan_to_num(after) - pred
@@ -304,15 +307,20 @@ class Observer:
 
     # ---- the poses ----
 
-    def _predict(self, poses: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, poses: np.ndarray, step: int, cov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Poses one step on from ``step`` with the voltages commanded then (zero if none), and
-        the variance (n, 3) that step adds."""
+        their variance (n, 3): ``cov`` carried through the step (per coordinate, by the step's
+        own derivative: the DC alignment shrinks a heading's uncertainty towards the field, and
+        grows it near the orientation across the field, from which a heading may turn either
+        way) plus what the step adds."""
         u, ac = self._commands.get(step, (np.zeros(self.model.n_electrodes), 1.0))
         est = self.estimator.estimate() if self.estimator is not None else None
         theta = est.values if est is not None else _nominal(self.model)
-        nxt, jac = self._step_fn(poses.T, self._fields(poses, u).T, theta, ac)
+        nxt, jac, dpose = self._step_fn(poses.T, self._fields(poses, u).T, theta, ac)
         nxt = np.asarray(nxt).T
         var = self._noise + (MODEL_ERROR * np.abs(nxt - poses)) ** 2
+        if cov is not None:
+            var = var + np.asarray(dpose).T ** 2 * cov
         if est is not None and est.updates < 10_000:
             H = np.asarray(jac).T.reshape(-1, 4, 3).transpose(0, 2, 1)
             var = var + np.einsum("nij,jn->ni", H**2, est.std**2)
@@ -327,13 +335,16 @@ class Observer:
         else:
             x, cov = self._post, self._post_cov
             for k in range(self._post_step, step):  # normally one step
-                x, var = self._predict(x, k)
-                cov = cov + var
+                x, cov = self._predict(x, k, cov)
             gain = cov / (cov + self._camera)
             r = poses - x
             r[:, 2] = _wrap(r[:, 2])
+            # a measurement far outside the prediction (a heading that turned the other way round
+            # the field, a wire the model lost) restarts that wire's filter from the measurement
+            lost = detected & np.any(r**2 > RESTART_SIGMA**2 * (cov + self._camera), axis=1)
             upd = np.where(detected[:, None], x + gain * np.nan_to_num(r), x)
             cov = np.where(detected[:, None], (1 - gain) * cov, cov)
+            upd[lost], cov[lost] = poses[lost], self._camera
             self._post, self._post_cov, self._post_step = upd, cov, step
         x = self._post
         for k in range(step, now):
