@@ -341,7 +341,8 @@ class Observer:
             r[:, 2] = _wrap(r[:, 2])
             # a measurement far outside the prediction (a heading that turned the other way round
             # the field, a wire the model lost) restarts that wire's filter from the measurement
-            lost = detected & np.any(r**2 > RESTART_SIGMA**2 * (cov + self._camera), axis=1)
+            with np.errstate(over="ignore", invalid="ignore"):  # a measurement of 1e300 m is lost too
+                lost = detected & np.any(~(r**2 <= RESTART_SIGMA**2 * (cov + self._camera)), axis=1)
             upd = np.where(detected[:, None], x + gain * np.nan_to_num(r), x)
             cov = np.where(detected[:, None], (1 - gain) * cov, cov)
             upd[lost], cov[lost] = poses[lost], self._camera
