@@ -303,3 +303,29 @@ def test_bus_run_with_camera_records_truth_and_estimates(tmp_path):
                                                                                        key=lambda t: t["step"])])
     assert run.estimates.shape == (len(diags), 4, 1) and np.all(run.estimate_std >= 0)
     assert plot_recording(rec, tmp_path / "cam.png").stat().st_size > 10_000
+
+
+def test_the_scene_of_a_camera_run_shows_the_plants_poses():
+    from nanowire_core.bus import Keys
+    from twin.outputs import RunOutputs
+
+    class Collect:
+        def __init__(self):
+            self.got = []
+
+        def write_raw(self, topic, payload, t_ns=None, publish_ns=None):
+            self.got.append((topic, json.loads(payload)))
+
+    sc = load_scenario("paper-mpc-4").with_changes(sensing=SENSING)
+    keys = Keys()
+    sink = Collect()
+    out = RunOutputs(sc, keys, [sink], truth=True)
+    true = np.vstack([np.full(4, 1e-4), np.full(4, 2e-4), np.zeros(4), np.zeros((2, 4))])
+    seen = true.copy()
+    seen[0] += 5e-6
+    out.write_raw(keys.truth, encode_state(0, 0.0, true))
+    out.write_raw(keys.state, encode_state(0, 0.0, seen, np.ones(4, dtype=bool)))
+    errors = [m for t, m in sink.got if t == keys.errors]
+    assert len(errors) == 1, "one errors message per step, from the truth"
+    want = np.hypot(1e-4 - sc.targets_m()[:, 0], 2e-4 - sc.targets_m()[:, 1]) * 1e6
+    assert np.allclose(errors[0]["error_um"], want, atol=1e-3)

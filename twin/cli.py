@@ -204,7 +204,10 @@ def cmd_serve(args) -> int:
     recorder = live = None
     keys = Keys(args.twin_id)
     if args.foxglove is not None:
-        live = _start_foxglove(args, _live_topics(keys, names))
+        from twin.camera import camera_for
+
+        truth = [keys.truth] if camera_for(scenario) is not None else []
+        live = _start_foxglove(args, _live_topics(keys, names) + truth)
     if not args.no_record:
         from twin.recording import Recorder, default_path
 
@@ -213,9 +216,11 @@ def cmd_serve(args) -> int:
                             "twin_id": args.twin_id}, fmu_path=fmu, flush_interval_s=0.5)  # fmt: skip
     outputs = None
     if recorder is not None or live is not None:
+        from twin.camera import camera_for
         from twin.outputs import RunOutputs
 
-        outputs = RunOutputs(scenario, keys, [recorder, live], scene=not args.no_scene)
+        outputs = RunOutputs(scenario, keys, [recorder, live], scene=not args.no_scene,
+                             truth=camera_for(scenario) is not None)  # fmt: skip
     if secure:
         print(f"twin: secure mode: users, passwords and access rules from {args.secure}", file=sys.stderr)
     elif not args.zenoh_config:

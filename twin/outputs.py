@@ -25,13 +25,17 @@ class RunOutputs:
     """Fan-out of a run's messages to its sinks, with the scene channels derived on the way.
 
     Sinks need ``write_raw(topic, payload, log_time_ns, publish_time_ns)``; ``maybe_flush`` is
-    passed to those that have it. With ``scene`` False nothing is derived.
+    passed to those that have it. With ``scene`` False nothing is derived; with ``truth`` the
+    scene is drawn from the recorded truth (a camera measured the States), not the States.
     """
 
-    def __init__(self, scenario, keys, sinks: list, scene: bool = True):
+    def __init__(self, scenario, keys, sinks: list, scene: bool = True, truth: bool = False):
         self.sinks = [s for s in sinks if s is not None]
         self.scene = SceneChannels(scenario, keys) if scene else None
-        self._derived_from = {keys.state, keys.command, keys.events}
+        # with a camera the twin records the plant's poses on truth: the scene shows those
+        self._poses = keys.truth if truth else keys.state
+        self._state = keys.state
+        self._derived_from = {self._poses, keys.command, keys.events}
 
     def write_raw(self, topic: str, payload: bytes, log_time_ns: int | None = None,
                   publish_time_ns: int | None = None) -> None:  # fmt: skip
@@ -44,7 +48,8 @@ class RunOutputs:
             except ValueError:
                 return
             if isinstance(message, dict):
-                for derived_topic, derived in self.scene.derive(topic, message, t_ns):
+                source = self._state if topic == self._poses else topic
+                for derived_topic, derived in self.scene.derive(source, message, t_ns):
                     data = _encode(derived)
                     for sink in self.sinks:
                         sink.write_raw(derived_topic, data, t_ns)
