@@ -116,3 +116,32 @@ def test_field_is_linear_in_the_voltages_and_si_scaling_is_consistent():
     assert np.allclose(si, units_of_a, rtol=1e-12)
     u, v = np.random.default_rng(1).uniform(-200, 200, (2, 6))
     assert np.allclose(si @ (u + 2 * v), si @ u + 2 * (si @ v), rtol=1e-12, atol=1e-9)
+
+
+def test_the_moment_method_agrees_with_an_independent_boundary_element_solve():
+    """Panels on every disk, collocation, nothing shared with the modes but the geometry: the
+    three-mode field agrees to the panels' own error, which shrinks as they are refined, and the
+    superposition of isolated disks does not."""
+    from plant_fmu.reference_bem import ArrayBEM
+
+    rows, cols, p, h = 2, 3, 4.0, 4.0 / 3.0  # in radii: 300 um pitch, 100 um height, 75 um radius
+    rng = np.random.default_rng(5)
+    n = 600
+    x, y = rng.uniform(-p, cols * p, n), rng.uniform(-p, rows * p, n)
+    U = rng.uniform(-1, 1, (rows * cols, n))
+    F = mode_fields_function(rows, cols, p, 1.0, h)
+    moment = np.einsum("cnk,kj->jcn", np.asarray(F.map(n)(x, y)).reshape(2, n, -1), coupling_matrix(rows, cols, p))
+    xs, ys = ca.SX.sym("x"), ca.SX.sym("y")
+    old = ca.Function("old", [xs, ys], [physics.field_gain(xs, ys, rows, cols, p, 1.0, h)])
+    superposed = np.asarray(old.map(n)(x, y)).reshape(2, n, -1).transpose(2, 0, 1)
+
+    def errors(E, ref):
+        e, eb = np.einsum("jcn,jn->cn", E, U), np.einsum("jcn,jn->cn", ref, U)
+        d, nb = np.hypot(*(e - eb)), np.hypot(*eb)
+        return np.median(d / nb), np.percentile(d / np.sqrt(np.mean(nb**2)), 90)
+
+    coarse, fine = (ArrayBEM(rows, cols, p, 1.0, rings).fields(x, y, h) for rings in (6, 8))
+    m_coarse, m_fine = errors(moment, coarse), errors(moment, fine)
+    assert m_fine[0] < m_coarse[0], "the gap is the panels' error: it shrinks as they are refined"
+    assert m_fine[0] < 0.006 and m_fine[1] < 0.012, m_fine
+    assert errors(superposed, fine)[0] > 0.15
