@@ -58,27 +58,30 @@ def _on_disk(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=32)
-def coupling_matrix(rows: int, cols: int, pitch_over_radius: float) -> np.ndarray:
+def coupling_matrix(rows: int, cols: int, pitch_over_radius: float, modes: int = 3) -> np.ndarray:
     """X (M K x M) in units of the radius: column j holds every disk's mode amplitudes with
-    electrode j at 1 V and the others at 0 V, rows (disk, mode) disk-major.
+    electrode j at 1 V and the others at 0 V, rows (disk, mode) disk-major. ``modes`` K: 3 (the
+    uniform mode and the tilts) or 1 (the uniform mode alone, each disk's charge rescaled).
 
     Scale to SI with ``si_coupling``. A single disk gives [1 / pi^2, 0, 0].
     """
-    K = len(physics.DISK_MODES)
+    if modes not in (1, 3):
+        raise ValueError(f"modes must be 1 or 3, got {modes!r}")
+    K = modes
     centres = np.array(physics.electrode_centres(rows, cols, float(pitch_over_radius)), dtype=float)
     M = len(centres)
     xq, yq, wq = _disk_quadrature()
-    density = np.vstack([np.ones_like(xq), xq, yq])  # f_p at the points
+    density = np.vstack([np.ones_like(xq), xq, yq])[:K]  # f_p at the points
     test = density * wq  # (K, Q)
     pots = _unit_potentials().map(xq.size)
     G = np.zeros((M * K, M * K))
     for i in range(M):
         for k in range(M):
             if i == k:
-                phi = _on_disk(xq, yq)
+                phi = _on_disk(xq, yq)[:K]
             else:
                 dx, dy = xq + centres[i, 0] - centres[k, 0], yq + centres[i, 1] - centres[k, 1]
-                phi = np.asarray(pots(dx, dy))
+                phi = np.asarray(pots(dx, dy))[:K]
             G[i * K:(i + 1) * K, k * K:(k + 1) * K] = test @ phi.T
     B = np.zeros((M * K, M))
     for j in range(M):
@@ -86,19 +89,20 @@ def coupling_matrix(rows: int, cols: int, pitch_over_radius: float) -> np.ndarra
     return np.linalg.solve(G, B)
 
 
-def si_coupling(rows: int, cols: int, pitch: float, radius: float) -> np.ndarray:
+def si_coupling(rows: int, cols: int, pitch: float, radius: float, modes: int = 3) -> np.ndarray:
     """``coupling_matrix`` for lengths in metres: the tilt rows per metre (their f is dx, dy)."""
-    X = coupling_matrix(rows, cols, round(float(pitch) / float(radius), 12))
-    scale = np.tile([1.0, 1.0 / radius, 1.0 / radius], rows * cols)
+    X = coupling_matrix(rows, cols, round(float(pitch) / float(radius), 12), modes)
+    scale = np.tile([1.0, 1.0 / radius, 1.0 / radius][:modes], rows * cols)
     return X * scale[:, None]
 
 
-def mode_fields_function(rows: int, cols: int, pitch: float, radius: float, height: float) -> ca.Function:
+def mode_fields_function(rows: int, cols: int, pitch: float, radius: float, height: float,
+                         modes: int = 3) -> ca.Function:  # fmt: skip
     """(x, y) -> F (2 x M K): every disk's mode fields at a point (m, V/m per unit amplitude)."""
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
     ex, ey = [], []
     for cx, cy in physics.electrode_centres(rows, cols, pitch):
-        for fx, fy in physics.disk_mode_fields(x - cx, y - cy, height, radius):
+        for fx, fy in physics.disk_mode_fields(x - cx, y - cy, height, radius)[:modes]:
             ex.append(fx)
             ey.append(fy)
     return ca.Function("mode_fields", [x, y], [ca.vertcat(ca.horzcat(*ex), ca.horzcat(*ey))])
