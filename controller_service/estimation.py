@@ -174,9 +174,11 @@ class RLSEstimator(Estimator):
         self.P = np.einsum("in,ij->nij", sd**2, np.eye(4))  # (n, 4, 4)
         self.noise = step_noise(model, scenario)
         self.camera = camera_noise(sensing)
-        self.lo = self.nominal / RANGE
-        self.hi = self.nominal * RANGE
-        self.hi[3] = self.nominal[3] * KAPPA_RANGE
+        # a zeta or epsilon may be negative (the wire's charge, its sense of rotation): the range
+        # keeps the sign, and a parameter whose nominal value is 0 stays 0
+        wide = np.vstack([self.nominal[:3] * RANGE, self.nominal[3:] * KAPPA_RANGE])
+        self.lo = np.minimum(self.nominal / RANGE, wide)
+        self.hi = np.maximum(self.nominal / RANGE, wide)
         self.step_fn = wire_step_function(model, substeps_for(model))
         self.updates = np.zeros(n, dtype=int)
 

@@ -3,6 +3,7 @@ with the plant FMU in process and a run across processes on the bus."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -329,3 +330,27 @@ def test_the_scene_of_a_camera_run_shows_the_plants_poses():
     assert len(errors) == 1, "one errors message per step, from the truth"
     want = np.hypot(1e-4 - sc.targets_m()[:, 0], 2e-4 - sc.targets_m()[:, 1]) * 1e6
     assert np.allclose(errors[0]["error_um"], want, atol=1e-3)
+
+
+def test_rls_keeps_the_sign_of_negative_parameters():
+    """A negative zeta (a negatively charged wire) or epsilon (the other sense of rotation) is
+    learnt within its own range, not clipped to the other sign."""
+    sc = load_scenario("paper-mpc-4")
+    sc = sc.with_changes(wires=[{**dataclasses.asdict(w), "zeta_par_V": -w.zeta_par_V, "epsilon": -w.epsilon}
+                                for w in sc.wires])  # fmt: skip
+    model = NominalModel(sc)
+    est = RLSEstimator()
+    est.reset(model, sc, _exact())
+    true = np.vstack([getattr(model, k) for k in ESTIMATED]) * 1.3
+    step = wire_step_function(model, 4)
+    rng = np.random.default_rng(2)
+    pose = np.column_stack([sc.targets_m(), np.zeros(4)])
+    for _ in range(200):
+        fields = rng.normal(0.0, 3e4, (4, 2))
+        nxt = np.asarray(step(pose.T, fields.T, true, 1.0)[0]).T
+        nxt[:, :2] += rng.normal(0.0, 2e-9, (4, 2))
+        est.learn(pose, nxt, fields, 1.0, np.ones(4, dtype=bool))
+        pose = nxt
+    got = est.estimate().values
+    assert np.all(got[0] < 0) and np.all(got[2] < 0)
+    assert np.abs(got / true - 1).max() < 0.02
