@@ -8,6 +8,7 @@ never holds a run up: the server keeps a bounded backlog per client and drops wh
 from __future__ import annotations
 
 import threading
+import time
 from typing import Iterable
 
 import foxglove
@@ -15,6 +16,7 @@ import foxglove
 from twin.recording import MESSAGE_ENCODING, SCHEMA_ENCODING, _dumps, schema_for
 
 DEFAULT_PORT = 8765
+CLOSE_DRAIN_S = 0.5  # the server sends from its queues in its own threads: time for them to empty
 
 
 class FoxgloveError(RuntimeError):
@@ -80,6 +82,10 @@ class FoxgloveLive:
         return self._listener.event.wait(timeout_s)
 
     def close(self) -> None:
+        """Stop the server; with a viewer, after CLOSE_DRAIN_S, so that the messages it still
+        queues (the end of a run or a replay) reach the viewer before the connection closes."""
+        if self._listener.event.is_set():
+            time.sleep(CLOSE_DRAIN_S)
         self.server.stop()
 
     def __enter__(self) -> "FoxgloveLive":
