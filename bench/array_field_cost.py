@@ -5,7 +5,7 @@ moment method's modes, one per disk and three, side by side.
 The moment method enters as the mode amplitudes alpha = X u, computed once per step for all
 wires (outside the per-wire loop), so the per-wire function takes alpha (M K values) where
 today's takes u (M values). Each function is mapped serially over 2,000 wires, generated as C,
-compiled with the system's compiler (-O2) and timed; medians of interleaved repeats.
+compiled as the MPC's functions are (the system's compiler, -O2) and timed; medians of interleaved repeats.
 Usage: python bench/array_field_cost.py [--repeats N]
 """
 
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -25,6 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from controller_service.compiled import FLAGS, _compiler  # noqa: E402
 from plant_fmu import physics  # noqa: E402
 from plant_fmu.coupling import si_coupling  # noqa: E402
 
@@ -56,10 +56,10 @@ def wire_function(rows: int, cols: int, modes: int | None) -> ca.Function:
 
 
 def compiled(f: ca.Function, directory: Path) -> ca.Function:
-    cc = shutil.which("cc") or shutil.which("gcc")
+    """f generated as C and compiled as the MPC's functions are (its compiler and flags)."""
     src = f.generate(f"{f.name()}_{id(f)}.c", {"with_header": False})
     so = directory / (Path(src).stem + ".so")
-    subprocess.run([cc, "-O2", "-fPIC", "-shared", src, "-o", str(so), "-lm"], check=True)
+    subprocess.run([_compiler(), *FLAGS, src, "-o", str(so), "-lm"], check=True)
     Path(src).unlink()
     return ca.external(f.name(), str(so))
 

@@ -28,7 +28,7 @@ measured heading at the start would read as a DC torque that did not happen. A r
 ``GATE_CHI2`` (a command the twin did not apply, a wire swapped for another in the camera's view)
 is not learnt from. The prior is the nominal value with a standard deviation of ``prior`` times
 it, and estimates stay within ``[1 / RANGE, RANGE]`` times the nominal value (kappa at most
-RANGE times it), so that the controllers' fixed RK4 substeps stay stable.
+KAPPA_RANGE times it), so that the controllers' fixed RK4 substeps stay stable.
 
 A parameter only becomes known when the run excites it: zeta_perp needs a field across the wire,
 kappa a field at an angle to it; until then its uncertainty stays at the prior.
@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import ClassVar
 
 import casadi as ca
@@ -140,15 +141,11 @@ def camera_noise(sensing: Sensing) -> np.ndarray:
     return np.array([(sensing.position_noise_um * 1e-6) ** 2] * 2 + [math.radians(sensing.heading_noise_deg) ** 2])
 
 
-def substeps_for(model: NominalModel, kappa_factor: float = KAPPA_RANGE) -> int:
-    """RK4 substeps per step that keep the headings stable for kappa up to kappa_factor x nominal."""
-    return model.stable_substeps(kappa_factor)
-
-
+@lru_cache(maxsize=8)
 def wire_step_function(model: NominalModel, substeps: int) -> ca.Function:
     """(pose (3, n), field (2, n), parameters (4, n), ac_scale) -> (pose one step on (3, n),
     d pose / d parameters (12, n), column-major 3 x 4 per wire, and d pose_k / d pose_k (3, n)),
-    from ``NominalModel.pose_step``."""
+    from ``NominalModel.pose_step``; one per model, shared by its estimator and pose filter."""
     x, e, th, s_ac = ca.SX.sym("x", 3), ca.SX.sym("e", 2), ca.SX.sym("p", 4), ca.SX.sym("ac")
     wires = (th[0], th[1], th[2], th[3], model.eps_fluid, model.viscosity, model.omega_ac, s_ac)
     nxt = model.pose_step(x, e[0], e[1], substeps, wires=wires)
@@ -179,7 +176,7 @@ class RLSEstimator(Estimator):
         wide = np.vstack([self.nominal[:3] * RANGE, self.nominal[3:] * KAPPA_RANGE])
         self.lo = np.minimum(self.nominal / RANGE, wide)
         self.hi = np.maximum(self.nominal / RANGE, wide)
-        self.step_fn = wire_step_function(model, substeps_for(model))
+        self.step_fn = wire_step_function(model, model.stable_substeps(KAPPA_RANGE))
         self.updates = np.zeros(n, dtype=int)
 
     def learn(self, before, after, fields, ac_scale, wires, before_var=None) -> None:
@@ -243,7 +240,7 @@ class Observer:
         self._post: np.ndarray | None = None  # filtered poses (n, 3) at the measurement's step
         self._post_cov = np.zeros((n, 3))
         self._post_step = -1
-        self._step_fn = wire_step_function(model, substeps_for(model)) if self.filtering else None
+        self._step_fn = wire_step_function(model, model.stable_substeps(KAPPA_RANGE)) if self.filtering else None
         self.learning = estimator is not None and not isinstance(estimator, NoEstimator)
 
     @property
@@ -257,11 +254,15 @@ class Observer:
     def estimate(self) -> Estimate | None:
         return self.estimator.estimate() if self.learning else None
 
-    def commanded(self, step: int, u_V: np.ndarray, ac_scale: float) -> None:
-        """The voltages the controller answered at ``step`` (applied from step to step + 1)."""
+    def commanded(self, step: int, u_V: np.ndarray, ac_scale: float, extra: dict | None = None) -> None:
+        """The voltages the controller answered at ``step`` (applied from step to step + 1); the
+        estimates, if any, go into ``extra`` (its diagnostics) as ``"estimate"``."""
         self._commands[int(step)] = (np.asarray(u_V, dtype=float).copy(), float(ac_scale))
         for k in [k for k in self._commands if k < step - self.latency - 4]:
             del self._commands[k]
+        estimate = self.estimate()
+        if extra is not None and estimate is not None:
+            extra["estimate"] = estimate.to_message()
 
     def see(self, obs: Observation) -> Observation:
         """The observation the controller should act on: the poses it believes now."""
@@ -323,7 +324,7 @@ class Observer:
         var = self._noise + (MODEL_ERROR * np.abs(nxt - poses)) ** 2
         if cov is not None:
             var = var + np.asarray(dpose).T ** 2 * cov
-        if est is not None and est.updates < 10_000:
+        if est is not None:
             H = np.asarray(jac).T.reshape(-1, 4, 3).transpose(0, 2, 1)
             var = var + np.einsum("nij,jn->ni", H**2, est.std**2)
         return nxt, var

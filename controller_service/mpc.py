@@ -772,10 +772,7 @@ class MPCController(Controller):
                 u_scaled, self._plan = np.zeros(pr.m), None
                 status += "; zero volts"
         u = np.clip(np.nan_to_num(np.asarray(u_scaled, dtype=float) * ub), -ub, ub)
-        self.observer.commanded(asked.step, u, 1.0)
-        estimate = self.observer.estimate()
-        if estimate is not None:
-            extra["estimate"] = estimate.to_message()
+        self.observer.commanded(asked.step, u, 1.0, extra)
         diag = Diagnostics(
             solve_time_s=time.perf_counter() - t0, cost=cost, status=status, extra=extra
         )

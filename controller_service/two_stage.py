@@ -106,9 +106,9 @@ import numpy as np
 from controller_service.base import Command, Controller, Diagnostics, Observation
 from controller_service.estimation import Observer
 from controller_service.nominal import NominalModel
+from controller_service.quiet import native_stdout_silenced
 from controller_service.registry import check_estimator, create_estimator
 from plant_fmu import physics
-from controller_service.quiet import native_stdout_silenced
 
 __all__ = [
     "Plan", "Settings", "TwoStageController", "plan_stage1", "stage2_rows",
@@ -326,7 +326,6 @@ class TwoStageController(Controller):
         self._qp = _qp_solver(n, m, self.settings.qp_solver)
         self.observer = Observer(self.model, scenario, create_estimator(self.settings.estimator))
         self.predict = self.model  # the model the plan is made with: the estimates', once re-planned
-        self._weights = (self.model.zeta_par / np.max(np.abs(self.model.zeta_par))) ** 2
         self._zeros = np.zeros(m)
         self.plan = self._plan(self._start_pos, self._start_theta, start=0)
         self._new_plan = True
@@ -351,7 +350,7 @@ class TwoStageController(Controller):
             for _ in range(st.plan_iterations):
                 gain = model.gains(plan.trajectory[:-1])  # (K, n, 2, m)
                 a_par, a_perp = stage2_rows(gain, plan.headings, model.u_bound)
-                z = unit_field_voltages(a_par, a_perp, self._weights, st.regularization)
+                z = unit_field_voltages(a_par, a_perp, _tracking_weights(model), st.regularization)
                 volts = np.max(np.abs(z), axis=1)
                 floor = 1e-3 * max(float(np.median(volts)), 1e-12)
                 cost = np.maximum(volts, floor) ** st.voltage_weighting
@@ -372,9 +371,7 @@ class TwoStageController(Controller):
                and obs.step - self.plan.start >= self.settings.replan_every)  # fmt: skip
         if moved or due:
             if self.observer.learning:
-                values = self.observer.parameters()
-                self.predict = self.model.with_parameters(*values)
-                self._weights = (values[0] / np.max(np.abs(values[0]))) ** 2
+                self.predict = self.model.with_parameters(*self.observer.parameters())
             self.plan = self._plan(obs.positions, np.asarray(obs.theta_rad, dtype=float), obs.step)
             self._new_plan = True
             self._model_pos = np.array(obs.positions, dtype=float)
@@ -397,7 +394,7 @@ class TwoStageController(Controller):
         gain = model.gains(pos)  # (n, 2, m)
         a_par, a_perp = stage2_rows(gain, headings, model.u_bound)
         t = wanted / FIELD_SCALE
-        w = self._weights
+        w = _tracking_weights(self.predict)
         hess = a_par.T @ (w[:, None] * a_par)
         reg = self.settings.regularization * max(np.trace(hess) / model.n_electrodes, 1e-30)
         hess = 2.0 * (hess + reg * np.eye(model.n_electrodes))
@@ -460,12 +457,14 @@ class TwoStageController(Controller):
 
     def _answered(self, obs: Observation, cmd: Command) -> Command:
         """Remember the command (a repeated step gets it again) and tell the observer."""
-        self.observer.commanded(obs.step, cmd.u_V, cmd.ac_scale)
-        estimate = self.observer.estimate()
-        if estimate is not None:
-            cmd.diagnostics.extra["estimate"] = estimate.to_message()
+        self.observer.commanded(obs.step, cmd.u_V, cmd.ac_scale, cmd.diagnostics.extra)
         self._last = (obs.step, cmd)
         return cmd
+
+
+def _tracking_weights(model: NominalModel) -> np.ndarray:
+    """w_i of the stage-2 QP: zeta_par,i^2, normalised, so that it weighs displacement errors."""
+    return (model.zeta_par / np.max(np.abs(model.zeta_par))) ** 2
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:

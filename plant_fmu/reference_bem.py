@@ -29,43 +29,29 @@ class ArrayBEM:
     """Panels on every disk of a rows x cols array (pitch, radius in any unit of length)."""
 
     def __init__(self, rows: int, cols: int, pitch: float, radius: float, rings: int = 12) -> None:
-        self.radius = radius
         self.centres = np.array([(c * pitch, r * pitch) for r in range(rows) for c in range(cols)], dtype=float)
         edges = radius * np.sin(np.linspace(0.0, np.pi / 2, rings + 1))  # graded towards the rim
         g, gw = np.polynomial.legendre.leggauss(2)
-        cx, cy, area, hu, hv, qx, qy, qw = [], [], [], [], [], [], [], []
+        cx, cy, hu, hv, qx, qy, qw = [], [], [], [], [], [], []
         for r0, r1 in zip(edges[:-1], edges[1:]):
-            dr = r1 - r0
-            sectors = max(6, int(np.ceil(2 * np.pi * 0.5 * (r0 + r1) / dr)))  # panels about square
+            dr, rm = r1 - r0, 0.5 * (r0 + r1)
+            sectors = max(6, int(np.ceil(2 * np.pi * rm / dr)))  # panels about square
             dphi = 2 * np.pi / sectors
-            phi0 = np.arange(sectors) * dphi
-            rm = 0.5 * (r0 + r1)
-            cx.append(rm * np.cos(phi0 + dphi / 2))
-            cy.append(rm * np.sin(phi0 + dphi / 2))
-            area.append(np.full(sectors, 0.5 * (r1**2 - r0**2) * dphi))
+            mid = (np.arange(sectors) + 0.5) * dphi
+            cx.append(rm * np.cos(mid))
+            cy.append(rm * np.sin(mid))
             hu.append(np.full(sectors, dr / 2))
             hv.append(np.full(sectors, rm * dphi / 2))
-            # 2 x 2 Gauss points per panel in (rho, phi), weights with the area element rho
-            rr = rm + g * dr / 2
-            pp = phi0[:, None] + dphi / 2 + g[None, :] * dphi / 2
-            for a_ in range(2):
-                for b_ in range(2):
-                    qx.append(rr[a_] * np.cos(pp[:, b_]))
-                    qy.append(rr[a_] * np.sin(pp[:, b_]))
-                    qw.append(gw[a_] * gw[b_] * rr[a_] * (dr / 2) * (dphi / 2) * np.ones(sectors))
+            # 2 x 2 Gauss points per panel in (rho, phi), rows of (4, sectors), with the area element rho
+            rho = np.repeat(rm + g * dr / 2, 2)[:, None]
+            phi = mid[None, :] + np.tile(g, 2)[:, None] * dphi / 2
+            weight = (np.repeat(gw, 2) * np.tile(gw, 2))[:, None] * rho * (dr / 2) * (dphi / 2)
+            qx.append(rho * np.cos(phi))
+            qy.append(rho * np.sin(phi))
+            qw.append(np.broadcast_to(weight, phi.shape))
         self._cx, self._cy = np.concatenate(cx), np.concatenate(cy)
-        self._area = np.concatenate(area)
         self._hu, self._hv = np.concatenate(hu), np.concatenate(hv)
-        per_ring = [len(c) for c in cx]
-        # Gauss points: stored as (4, panels) in the panels' order
-        qx_, qy_, qw_ = (np.zeros((4, self._cx.size)) for _ in range(3))
-        k, start = 0, 0
-        for n in per_ring:
-            for j in range(4):
-                qx_[j, start:start + n], qy_[j, start:start + n], qw_[j, start:start + n] = qx[k], qy[k], qw[k]
-                k += 1
-            start += n
-        self._qx, self._qy, self._qw = qx_, qy_, qw_
+        self._qx, self._qy, self._qw = (np.concatenate(q, axis=1) for q in (qx, qy, qw))
         self.panels_per_disk = self._cx.size
         self._sigma = self._solve()
 

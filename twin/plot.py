@@ -10,10 +10,8 @@ import casadi as ca
 import numpy as np
 
 from plant_fmu import physics
+from controller_service.estimation import ESTIMATED
 from twin.recording import read_recording
-
-ESTIMATED = ("zeta_par", "zeta_perp", "epsilon", "kappa")
-TRUTH_KEYS = ("zeta_par_V", "zeta_perp_V", "epsilon", "kappa")
 
 FILM_FORMATS = (".gif", ".mp4")
 
@@ -226,7 +224,8 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
 
 def _plot_estimates(axes, run: Run, colors) -> None:
     """Each estimate over its true value (the scenario's wires), with one standard deviation."""
-    truth = np.vstack([run.scenario.wire_values(k) for k in TRUTH_KEYS])  # (4, n)
+    true = run.scenario.plant_parameters()
+    truth = np.vstack([true[k] for k in ESTIMATED])  # (4, n)
     for ax, params in zip(axes, ((0, 1), (2, 3))):
         for p, style in zip(params, ("-", "--")):
             ratio = run.estimates[:, p, :] / truth[p]

@@ -407,10 +407,11 @@ class _EstimateErrors:
     """An estimator's largest relative error in zeta_par, zeta_perp and epsilon over the wires,
     in per cent, after ESTIMATE_CHECK_STEP steps and at the end (blank without an estimator)."""
 
-    KEYS = (("zeta_par", "zeta_par_V"), ("zeta_perp", "zeta_perp_V"), ("epsilon", "epsilon"))
+    KEYS = ("zeta_par", "zeta_perp", "epsilon")
 
     def __init__(self, scenario) -> None:
-        self.truth = {k: scenario.wire_values(w) for k, w in self.KEYS}
+        true = scenario.plant_parameters()
+        self.truth = {k: true[k] for k in self.KEYS}
         self.at_check: float | str = ""
         self.last: float | str = ""
 
@@ -418,7 +419,7 @@ class _EstimateErrors:
         e = command.diagnostics.extra.get("estimate")
         if e is None:
             return
-        err = max(float(np.max(np.abs(np.asarray(e[k_]) / self.truth[k_] - 1))) for k_, _ in self.KEYS)
+        err = max(float(np.max(np.abs(np.asarray(e[k_]) / self.truth[k_] - 1))) for k_ in self.KEYS)
         self.last = round(100 * err, 3)
         if k == ESTIMATE_CHECK_STEP:
             self.at_check = self.last
