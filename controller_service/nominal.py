@@ -60,7 +60,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from plant_fmu import physics
+from plant_fmu import coupling, physics
 from plant_fmu.model import rk4_step
 
 __all__ = ["NominalModel", "RK4_STABLE", "WIRE_PARAMETERS"]
@@ -84,6 +84,8 @@ class NominalModel:
         self.ac_scale = float(ac_scale)
         self.targets = np.asarray(scenario.targets_m(), dtype=float)
         self.bounds = tuple(b * 1e-6 for b in d.bounds_um())  # x_min, x_max, y_min, y_max
+        self.field = scenario.field_model(nominal=True)
+        self._field_geometry = scenario.field_geometry(nominal=True)
         self.pitch = float(p["pitch"])
         self.radius = float(p["electrode_radius"])
         self.height = float(p["height"])
@@ -125,8 +127,9 @@ class NominalModel:
     # ---- field ---------------------------------------------------------------------------------
 
     def gain(self, x, y):
-        """Field per volt of every electrode at (x, y): 2 x m, the columns E_j of Eq. 2."""
-        return physics.field_gain(x, y, self.rows, self.cols, self.pitch, self.radius, self.height)
+        """Field per volt of every electrode at (x, y): 2 x m, the columns E_j of Eq. 2, under the
+        scenario's nominal field model (the array solved together unless it says otherwise)."""
+        return coupling.array_field_gain(x, y, **self._field_geometry)
 
     def gains(self, positions) -> np.ndarray:
         """B(p) at positions (..., 2) in m, e.g. every wire's (n, 2): numpy (..., 2, m)."""

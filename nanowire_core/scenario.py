@@ -11,6 +11,11 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     electrode_radius_um                  # 0 < radius < pitch / 2
     height_um                            # suspension height of the wires, > 0
     u_bound_V                            # electrode voltage bound, > 0
+    field = "array"                      # optional: "array" (the conductors solved together) or
+                                         # "superposition" (isolated disks summed, the old model)
+    ac_electrodes = false                # optional: the four AC electrodes as conductors at 0 V DC
+    ac_electrode_radius_um = 150.0       # ... as disks of this radius,
+    ac_electrode_gap_um = 75.0           # ... their edges this far beyond the wires' region
 
     [fluid]                              # optional, default mineral oil (docs/physics.md section 6)
     viscosity_Pa_s = 0.217, relative_permittivity = 2.17, temperature_K = 298.0
@@ -39,6 +44,8 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     [nominal]                            # optional: what the controller believes, one per wire
     zeta_par_V = [...], epsilon = [...]  # keys: zeta_par_V, zeta_perp_V, epsilon, kappa, length_um,
                                          # diameter_um; a missing key defaults to the truth
+    field = "superposition"              # optional: the controllers' field model (default: the
+                                         # device's; "superposition" ignores the AC electrodes)
 
 Positions are relative to the centre of electrode (row 0, col 0); x along columns, y along rows.
 Starts and targets must lie inside the array's bounding box extended by one pitch on every side, the
@@ -124,6 +131,9 @@ class ScenarioError(ValueError):
 # --------------------------------------------------------------------------------------------
 
 
+FIELD_MODELS = ("array", "superposition")
+
+
 @dataclass(frozen=True)
 class Device:
     rows: int
@@ -132,6 +142,10 @@ class Device:
     electrode_radius_um: float
     height_um: float
     u_bound_V: float
+    field: str = "array"
+    ac_electrodes: bool = False
+    ac_electrode_radius_um: float = 150.0
+    ac_electrode_gap_um: float = 75.0
 
     @property
     def n_electrodes(self) -> int:
@@ -386,15 +400,24 @@ class _Checker:
 # --------------------------------------------------------------------------------------------
 
 
+def _parse_field_model(c: _Checker, value: Any, key: str) -> str:
+    value = c.string(value, key)
+    if value not in FIELD_MODELS:
+        c.fail(key, f"unknown field model {value!r}", f"use one of: {', '.join(FIELD_MODELS)}")
+    return value
+
+
 def _parse_device(c: _Checker, raw: Any) -> Device:
     t = c.table(raw, "device", "[device]")
     names = _field_names(Device)
-    c.keys(t, "device", names, names)
+    optional = tuple(_defaults(Device))
+    required = tuple(k for k in names if k not in optional)
+    c.keys(t, "device", names, required)
     rows = c.integer(t["rows"], "device.rows")
     c.in_range(rows, "device.rows", 1, MAX_ARRAY_SIDE)
     cols = c.integer(t["cols"], "device.cols")
     c.in_range(cols, "device.cols", 1, MAX_ARRAY_SIDE)
-    vals = {k: c.number(t[k], f"device.{k}") for k in names[2:]}
+    vals = {k: c.number(t[k], f"device.{k}") for k in required[2:]}
     for k in ("pitch_um", "height_um", "u_bound_V"):
         c.positive(vals[k], f"device.{k}")
     r, p = vals["electrode_radius_um"], vals["pitch_um"]
@@ -403,7 +426,16 @@ def _parse_device(c: _Checker, raw: Any) -> Device:
             "device.electrode_radius_um",
             f"must be > 0 and < pitch_um / 2 = {p / 2:g} (electrodes may not touch), got {r:g}",
         )
-    return Device(rows=rows, cols=cols, **vals)
+    extra = _defaults(Device)
+    if "field" in t:
+        extra["field"] = _parse_field_model(c, t["field"], "device.field")
+    if "ac_electrodes" in t:
+        extra["ac_electrodes"] = c.boolean(t["ac_electrodes"], "device.ac_electrodes")
+    for k in ("ac_electrode_radius_um", "ac_electrode_gap_um"):
+        if k in t:
+            extra[k] = c.number(t[k], f"device.{k}")
+        c.positive(extra[k], f"device.{k}")
+    return Device(rows=rows, cols=cols, **vals, **extra)
 
 
 def _parse_fluid(c: _Checker, raw: Any) -> Fluid:
@@ -604,6 +636,7 @@ class Scenario:
     controller: dict[str, Any]
     wires: tuple[Wire, ...]
     nominal: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    nominal_field: str | None = None  # [nominal] field; None: the device's
     sensing: Sensing | None = None  # None: the published poses are the plant's own
     source: str = field(default="<dict>", compare=False)
 
@@ -638,7 +671,12 @@ class Scenario:
             c.fail("wires", "at least one wire is needed", "add a [[wires]] table")
         wires = tuple(_parse_wire(c, w, i) for i, w in enumerate(raw_wires))
         _check_positions(c, device, wires)
-        nominal = _parse_nominal(c, d.get("nominal", {}), wires)
+        raw_nominal = d.get("nominal", {})
+        nominal_field = None
+        if isinstance(raw_nominal, Mapping) and "field" in raw_nominal:
+            nominal_field = _parse_field_model(c, raw_nominal["field"], "nominal.field")
+            raw_nominal = {k: v for k, v in raw_nominal.items() if k != "field"}
+        nominal = _parse_nominal(c, raw_nominal, wires)
         sensing = _parse_sensing(c, d.get("sensing"))
         return cls(
             name=name,
@@ -650,6 +688,7 @@ class Scenario:
             controller=controller,
             wires=wires,
             nominal=nominal,
+            nominal_field=nominal_field,
             sensing=sensing,
             source=str(source),
         )
@@ -667,6 +706,8 @@ class Scenario:
             "wires": [dataclasses.asdict(w) for w in self.wires],
             "nominal": {k: list(v) for k, v in self.nominal.items()},
         }
+        if self.nominal_field is not None:
+            d["nominal"]["field"] = self.nominal_field
         if self.sensing is not None:
             d["sensing"] = dataclasses.asdict(self.sensing)
         return d
@@ -705,7 +746,7 @@ class Scenario:
         """The plant's structure (rows, cols, number of wires): what fixes one FMU."""
         from plant_fmu.model import Structure
 
-        return Structure(self.device.rows, self.device.cols, self.n_wires)
+        return Structure(self.device.rows, self.device.cols, self.n_wires, self.device.ac_electrodes)
 
     # ---- SI for the plant and the controllers ------------------------------------------------
 
@@ -732,8 +773,25 @@ class Scenario:
             pitch=self.device.pitch_um * UM,
             electrode_radius=self.device.electrode_radius_um * UM,
             omega_ac=self.ac.omega_rad_s,
+            ac_electrode_radius=self.device.ac_electrode_radius_um * UM,
+            ac_electrode_gap=self.device.ac_electrode_gap_um * UM,
         )
         return out
+
+    def field_geometry(self, nominal: bool = False) -> dict[str, Any]:
+        """The keywords of ``plant_fmu.coupling.array_field_gain`` (SI) for the plant's field or,
+        with ``nominal``, the controllers'."""
+        d = self.device
+        ac = (d.ac_electrode_radius_um * UM, d.ac_electrode_gap_um * UM) if d.ac_electrodes else (None, None)
+        return dict(rows=d.rows, cols=d.cols, pitch=d.pitch_um * UM, radius=d.electrode_radius_um * UM,
+                    height=d.height_um * UM, field=self.field_model(nominal), ac_radius=ac[0], ac_gap=ac[1])  # fmt: skip
+
+    def field_model(self, nominal: bool = False) -> str:
+        """How the DC field is computed: the plant's ([device] field) or the controllers'
+        ([nominal] field, falling back to the device's)."""
+        if nominal and self.nominal_field is not None:
+            return self.nominal_field
+        return self.device.field
 
     def initial_state(self) -> np.ndarray:
         """[x_1..x_n, y_1..y_n, theta_1..theta_n] in m and rad."""

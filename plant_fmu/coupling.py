@@ -2,20 +2,23 @@
 
 Superposing isolated-disk solutions leaves a neighbour that should sit at 0 V at about 0.16 V per
 volt of its neighbour (300 um pitch, 75 um radius). Here every disk carries the modes of
-``physics.DISK_MODES`` (its charge density f / sqrt(a^2 - rho^2), f = 1, dx, dy), and the mode
+``physics.DISK_MODES`` (its charge density f / sqrt(b^2 - rho^2), f = 1, dx, dy), and the mode
 amplitudes alpha are chosen so that each disk's potential, tested against every mode of that disk,
-is its own electrode's voltage:
+is its own conductor's voltage:
 
     G alpha = B u,   G[(i, p), (k, m)] = int_disk_i sigma_p phi_m^(k) dA,   B[(i, p), j] = delta_ij int sigma_p dA
 
-so alpha = X u with X = G^-1 B, computed once per geometry: it depends only on the array's shape
-and pitch / radius (not on the height, nor on the fluid). Electrode j's unit-voltage field is then
-E_j(r) = sum_k sum_m X[(k, m), j] F_m(r - c_k), F the modes' closed-form fields: still linear in the
-voltages and a closed form at every point.
+so alpha = X u with X = G^-1 B, computed once per geometry: it depends only on the disks' centres
+and radii in units of the electrode radius (not on the height, nor on the fluid). The first M
+disks are the driven electrodes; any further disk is a conductor held at 0 V (an AC electrode).
+Electrode j's unit-voltage field is E_j(r) = sum_k sum_m X[(k, m), j] F_m(r - c_k), F the modes'
+closed-form fields (``physics.coupled_field_gain``): linear in the voltages, a closed form at every
+point.
 
-The integrals over a disk use rho = a sin(v), which cancels the density's 1 / sqrt(a^2 - rho^2):
-Gauss-Legendre in v and the trapezoidal rule in the angle (exact for the angular harmonics here).
-Lengths are in units of the radius inside, so G is well scaled; X's tilt rows come out per metre.
+X is one CasADi function (``coupling_function``) that the plant FMU's C is generated from and that
+Python evaluates for the controllers, so both compute it the same way. The integrals over a disk
+use rho = b sin(v), which cancels the density's 1 / sqrt(b^2 - rho^2): Gauss-Legendre in v and the
+trapezoidal rule in the angle (exact for the angular harmonics here).
 """
 
 from __future__ import annotations
@@ -28,10 +31,16 @@ import numpy as np
 
 from plant_fmu import physics
 
-__all__ = ["coupling_matrix", "mode_fields_function"]
+__all__ = ["FIELD_MODELS", "array_field_gain", "chip_coupling", "coupling_function", "coupling_matrix", "si_coupling",
+           "superposition_coupling", "mode_fields_function"]
 
-N_RADIAL = 16  # Gauss points in v (rho = a sin v); the matrix is converged to 1e-15 at 16 x 32
+# How the plant and the controllers compute the DC field (the FMU's field_model is the index):
+# isolated disks superposed (the old model), or the chip's conductors solved together.
+FIELD_MODELS = ("superposition", "array")
+
+N_RADIAL = 16  # Gauss points in v (rho = b sin v); the matrix is converged to 1e-15 at 16 x 32
 N_ANGLE = 32
+MODES = len(physics.DISK_MODES)
 
 
 def _disk_quadrature() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -45,64 +54,137 @@ def _disk_quadrature() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return (rho * np.cos(PHI)).ravel(), (rho * np.sin(PHI)).ravel(), w
 
 
-@lru_cache(maxsize=1)
-def _unit_potentials() -> ca.Function:
-    """(dx, dy) -> potentials of the unit-radius modes at z = 0 (outside the disk), mapped form."""
-    x, y = ca.SX.sym("x"), ca.SX.sym("y")
-    return ca.Function("modes", [x, y], [ca.vertcat(*physics.disk_mode_potentials(x, y, 0.0, 1.0))])
+def _tests(K: int, b) -> tuple:
+    """Disk of radius b: its quadrature points (x, y) and the test rows f_p w (K, Q), CasADi."""
+    xq, yq, wq = _disk_quadrature()
+    x, y = b * ca.DM(xq).T, b * ca.DM(yq).T
+    rows = [ca.DM(wq).T, x * ca.DM(wq).T, y * ca.DM(wq).T][:K]
+    return x, y, b * ca.vertcat(*rows)  # the weight's rho = b sin v brings one factor b
 
 
-def _on_disk(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """The modes' potentials on their own unit disk (K, points): pi^2, (pi^2/2) x, (pi^2/2) y."""
-    return np.vstack([np.full_like(x, math.pi**2), 0.5 * math.pi**2 * x, 0.5 * math.pi**2 * y])
+@lru_cache(maxsize=4)
+def _point_potentials(K: int) -> ca.Function:
+    """(x, y, b) -> the first K unit-mode potentials of a disk of radius b at (x, y), z = 0."""
+    x, y, b = ca.SX.sym("x"), ca.SX.sym("y"), ca.SX.sym("b")
+    pots = physics.disk_mode_potentials(x, y, 0.0, b)[:K]
+    return ca.Function("mode_potentials", [x, y, b], [ca.vertcat(*pots)])
+
+
+@lru_cache(maxsize=4)
+def _pair_block(K: int) -> ca.Function:
+    """(dx, dy, b_i, b_k) -> G's K x K block: disk i (centre at (dx, dy) from disk k's) tested
+    against disk k's mode potentials."""
+    dx, dy, bi, bk = (ca.MX.sym(n) for n in ("dx", "dy", "bi", "bk"))
+    x, y, test = _tests(K, bi)
+    phi = _point_potentials(K).map(N_RADIAL * N_ANGLE, "serial")(x + dx, y + dy, bk)  # K x Q
+    return ca.Function("pair_block", [dx, dy, bi, bk], [ca.mtimes(test, phi.T)])
+
+
+def _self_block(K: int, b):
+    """A disk against its own modes: their potentials on it are pi^2, (pi^2/2) x and (pi^2/2) y."""
+    x, y, test = _tests(K, b)
+    on = ca.vertcat(math.pi**2 * ca.DM.ones(1, x.numel()), 0.5 * math.pi**2 * x, 0.5 * math.pi**2 * y)[:K, :]
+    return ca.mtimes(test, on.T)
 
 
 @lru_cache(maxsize=32)
-def coupling_matrix(rows: int, cols: int, pitch_over_radius: float, modes: int = 3) -> np.ndarray:
-    """X (M K x M) in units of the radius: column j holds every disk's mode amplitudes with
-    electrode j at 1 V and the others at 0 V, rows (disk, mode) disk-major. ``modes`` K: 3 (the
-    uniform mode and the tilts) or 1 (the uniform mode alone, each disk's charge rescaled).
+def coupling_function(n_disks: int, n_driven: int, modes: int = MODES) -> ca.Function:
+    """(cx, cy, b) -> X (n_disks K x n_driven), every length in units of the electrode radius.
+
+    cx, cy, b: the disks' centres and radii (n_disks each), the driven electrodes first. Column j
+    holds every disk's mode amplitudes with electrode j at 1 V and every other conductor at 0 V,
+    rows (disk, mode) disk-major. ``modes`` K: 3 (the uniform mode and the tilts) or 1 (the uniform
+    mode alone).
+    """
+    if modes not in (1, MODES):
+        raise ValueError(f"modes must be 1 or {MODES}, got {modes!r}")
+    if not 1 <= n_driven <= n_disks:
+        raise ValueError(f"need 1 <= n_driven <= n_disks, got {n_driven} of {n_disks}")
+    K, D = modes, n_disks
+    cx, cy, b = ca.MX.sym("cx", D), ca.MX.sym("cy", D), ca.MX.sym("b", D)
+    pairs = [(i, k) for i in range(D) for k in range(D) if i != k]
+    blocks = {}
+    if pairs:
+        ii, kk = [i for i, _ in pairs], [k for _, k in pairs]
+        out = _pair_block(K).map(len(pairs), "serial")(
+            (cx[ii] - cx[kk]).T, (cy[ii] - cy[kk]).T, b[ii].T, b[kk].T)  # K x (K pairs)
+        blocks = {pair: out[:, n * K:(n + 1) * K] for n, pair in enumerate(pairs)}
+    G = ca.blockcat([[_self_block(K, b[i]) if i == k else blocks[i, k] for k in range(D)] for i in range(D)])
+    charge = [2.0 * math.pi * b[j] for j in range(n_driven)]  # int 1 / sqrt(b^2 - rho^2) dA; tilts: 0
+    B = ca.MX(D * K, n_driven)
+    for j in range(n_driven):
+        B[j * K, j] = charge[j]
+    return ca.Function("coupling", [cx, cy, b], [ca.solve(G, B, "qr")], ["cx", "cy", "b"], ["X"])
+
+
+def grid_disks(rows: int, cols: int, pitch_over_radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres and radii of a rows x cols array in units of the electrode radius, row-major."""
+    c = np.array(physics.electrode_centres(rows, cols, float(pitch_over_radius)), dtype=float)
+    return c[:, 0], c[:, 1], np.ones(len(c))
+
+
+@lru_cache(maxsize=32)
+def coupling_matrix(rows: int, cols: int, pitch_over_radius: float, modes: int = MODES) -> np.ndarray:
+    """X (M K x M) of a rows x cols array in units of the radius (``coupling_function``).
 
     Scale to SI with ``si_coupling``. A single disk gives [1 / pi^2, 0, 0].
     """
-    if modes not in (1, 3):
-        raise ValueError(f"modes must be 1 or 3, got {modes!r}")
-    K = modes
-    centres = np.array(physics.electrode_centres(rows, cols, float(pitch_over_radius)), dtype=float)
-    M = len(centres)
-    xq, yq, wq = _disk_quadrature()
-    density = np.vstack([np.ones_like(xq), xq, yq])[:K]  # f_p at the points
-    test = density * wq  # (K, Q)
-    pots = _unit_potentials().map(xq.size)
-    G = np.zeros((M * K, M * K))
-    for i in range(M):
-        for k in range(M):
-            if i == k:
-                phi = _on_disk(xq, yq)[:K]
-            else:
-                dx, dy = xq + centres[i, 0] - centres[k, 0], yq + centres[i, 1] - centres[k, 1]
-                phi = np.asarray(pots(dx, dy))[:K]
-            G[i * K:(i + 1) * K, k * K:(k + 1) * K] = test @ phi.T
-    B = np.zeros((M * K, M))
-    for j in range(M):
-        B[j * K:(j + 1) * K, j] = test.sum(axis=1)
-    return np.linalg.solve(G, B)
+    M = rows * cols
+    return np.asarray(coupling_function(M, M, modes)(*grid_disks(rows, cols, pitch_over_radius)))
 
 
-def si_coupling(rows: int, cols: int, pitch: float, radius: float, modes: int = 3) -> np.ndarray:
-    """``coupling_matrix`` for lengths in metres: the tilt rows per metre (their f is dx, dy)."""
+def si_scale(radius, n_disks: int, modes: int = MODES):
+    """Row factors that turn X in radius units into SI: the tilt rows per metre (their f is dx, dy)."""
+    return ca.repmat(ca.vertcat(1.0, 1.0 / radius, 1.0 / radius)[:modes], n_disks, 1)
+
+
+def si_coupling(rows: int, cols: int, pitch: float, radius: float, modes: int = MODES) -> np.ndarray:
+    """``coupling_matrix`` for lengths in metres."""
     X = coupling_matrix(rows, cols, round(float(pitch) / float(radius), 12), modes)
-    scale = np.tile([1.0, 1.0 / radius, 1.0 / radius][:modes], rows * cols)
-    return X * scale[:, None]
+    return X * np.asarray(si_scale(float(radius), rows * cols, modes)).ravel()[:, None]
+
+
+def chip_coupling(rows: int, cols: int, pitch, radius, ac_radius=None, ac_gap=None, modes: int = MODES):
+    """X in SI for the chip's conductors (``physics.chip_disks``): the array, and the four AC
+    electrodes at 0 V when ac_radius is given. CasADi: numbers give a DM, MX symbols an MX."""
+    centres, radii = physics.chip_disks(rows, cols, pitch, radius, ac_radius, ac_gap)
+    D, M = len(centres), rows * cols
+    cx, cy = (ca.vertcat(*[c[k] for c in centres]) / radius for k in (0, 1))
+    X = coupling_function(D, M, modes)(cx, cy, ca.vertcat(*radii) / radius)
+    return X * ca.repmat(si_scale(radius, D, modes), 1, M)
+
+
+@lru_cache(maxsize=64)
+def _numeric_coupling(rows: int, cols: int, pitch: float, radius: float, ac_radius, ac_gap) -> np.ndarray:
+    return np.asarray(chip_coupling(rows, cols, pitch, radius, ac_radius, ac_gap))
+
+
+def array_field_gain(x, y, rows: int, cols: int, pitch: float, radius: float, height: float,
+                     field: str = "array", ac_radius: float | None = None, ac_gap: float | None = None):  # fmt: skip
+    """Field per volt of every electrode at (x, y), 2 x M, under a field model of FIELD_MODELS for a
+    chip of given (numeric) geometry: what the controllers predict with and the plots draw. With
+    "superposition" the AC electrodes play no part (an isolated disk knows no other conductor)."""
+    if field not in FIELD_MODELS:
+        raise ValueError(f"field must be one of {FIELD_MODELS}, got {field!r}")
+    if field == "superposition":
+        return physics.field_gain(x, y, rows, cols, pitch, radius, height)
+    X = _numeric_coupling(rows, cols, float(pitch), float(radius), ac_radius, ac_gap)
+    centres, radii = physics.chip_disks(rows, cols, pitch, radius, ac_radius, ac_gap)
+    return physics.coupled_field_gain(x, y, centres, radii, height, ca.DM(X))
+
+
+def superposition_coupling(n_disks: int, n_driven: int, modes: int = MODES) -> np.ndarray:
+    """The X that reproduces superposition of isolated disks: each electrode's own uniform mode at
+    1 / pi^2 per volt, nothing induced anywhere (``physics.disk_field`` is that mode over pi^2)."""
+    X = np.zeros((n_disks * modes, n_driven))
+    X[np.arange(n_driven) * modes, np.arange(n_driven)] = 1.0 / math.pi**2
+    return X
 
 
 def mode_fields_function(rows: int, cols: int, pitch: float, radius: float, height: float,
-                         modes: int = 3) -> ca.Function:  # fmt: skip
+                         modes: int = MODES) -> ca.Function:  # fmt: skip
     """(x, y) -> F (2 x M K): every disk's mode fields at a point (m, V/m per unit amplitude)."""
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
-    ex, ey = [], []
-    for cx, cy in physics.electrode_centres(rows, cols, pitch):
-        for fx, fy in physics.disk_mode_fields(x - cx, y - cy, height, radius)[:modes]:
-            ex.append(fx)
-            ey.append(fy)
-    return ca.Function("mode_fields", [x, y], [ca.vertcat(ca.horzcat(*ex), ca.horzcat(*ey))])
+    centres = physics.electrode_centres(rows, cols, pitch)
+    F = physics.mode_fields(x, y, centres, [radius] * len(centres), height, modes)
+    return ca.Function("mode_fields", [x, y], [F])

@@ -5,7 +5,10 @@ Everything physical is a parameter vector ``P`` whose layout is given here once 
 generated C (through ``config.h``) and the Python reference integration.
 
 State ``X = [x_1..x_n, y_1..y_n, theta_1..theta_n]`` (m, rad), input ``U`` the electrode voltages
-(row-major, V), ``s_ac`` the AC amplitude relative to nominal.
+(row-major, V), ``s_ac`` the AC amplitude relative to nominal. ``C`` is the chip's coupling (every
+conductor's charge-mode amplitudes per volt of each electrode, ``plant_fmu.coupling``): the FMU
+computes it once, at initialisation, with ``PlantModel.coupling`` from P and its field model, and
+every other function takes it as an argument.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from plant_fmu import physics
+from plant_fmu import coupling, physics
 
 # Per-wire parameter blocks, in P order, each n long.
 WIRE_PARAMS = ("zeta_par", "zeta_perp", "epsilon", "kappa", "length", "diameter")
@@ -31,22 +34,41 @@ GLOBAL_PARAMS = (
     "pitch",
     "electrode_radius",
     "omega_ac",
+    "ac_electrode_radius",
+    "ac_electrode_gap",
 )
+
+# Global parameters a structure without AC electrodes does not read: their defaults, which any
+# parameter mapping may leave out.
+OPTIONAL_PARAMS = {"ac_electrode_radius": 150e-6, "ac_electrode_gap": 75e-6}
 
 
 @dataclass(frozen=True)
 class Structure:
-    """What fixes an FMU: the array size and the number of wires."""
+    """What fixes an FMU: the array size, the number of wires and whether the four AC electrodes
+    are conductors of the DC problem (held at 0 V DC)."""
 
     rows: int
     cols: int
     n_wires: int
+    ac_electrodes: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rows", "cols", "n_wires"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1 or value > 99:
                 raise ValueError(f"{name} must be an integer in 1..99, got {value!r}")
+        if not isinstance(self.ac_electrodes, bool):
+            raise ValueError(f"ac_electrodes must be a bool, got {self.ac_electrodes!r}")
+
+    @property
+    def n_disks(self) -> int:
+        """Conductors of the DC problem: the electrodes, then the AC electrodes if present."""
+        return self.n_electrodes + (len(physics.AC_ELECTRODES) if self.ac_electrodes else 0)
+
+    @property
+    def coupling_shape(self) -> tuple[int, int]:
+        return (self.n_disks * coupling.MODES, self.n_electrodes)
 
     @property
     def n_electrodes(self) -> int:
@@ -62,7 +84,7 @@ class Structure:
 
     @property
     def tag(self) -> str:
-        return f"r{self.rows}c{self.cols}w{self.n_wires}"
+        return f"r{self.rows}c{self.cols}w{self.n_wires}" + ("q" if self.ac_electrodes else "")
 
     def param_offset(self, name: str) -> int:
         if name in WIRE_PARAMS:
@@ -81,7 +103,7 @@ def pack_params(structure: Structure, values: dict) -> np.ndarray:
         off = structure.param_offset(name)
         p[off : off + n] = block
     for name in GLOBAL_PARAMS:
-        p[structure.param_offset(name)] = float(values[name])
+        p[structure.param_offset(name)] = float(values[name] if name in values else OPTIONAL_PARAMS[name])
     return p
 
 
@@ -101,7 +123,8 @@ STIFF_H_RATE = 0.2
 MAX_SUBSTEPS = 100_000
 
 # What one wire's dynamics read besides its own state and parameters (s_ac is an input).
-_WIRE_GLOBALS = ("pitch", "electrode_radius", "height", "relative_permittivity", "viscosity", "omega_ac", "s_ac")
+_WIRE_GLOBALS = ("pitch", "electrode_radius", "ac_electrode_radius", "ac_electrode_gap", "height",
+                 "relative_permittivity", "viscosity", "omega_ac", "s_ac")
 
 
 class PlantModel:
@@ -120,18 +143,22 @@ class PlantModel:
             return P[off : off + self.structure.n_wires]
         return P[off]
 
+    def _disks(self, glob) -> tuple[list, list]:
+        s = self.structure
+        ac = (glob["ac_electrode_radius"], glob["ac_electrode_gap"]) if s.ac_electrodes else (None, None)
+        return physics.chip_disks(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac)
+
     def _wire(self, with_stiffness: bool) -> ca.Function:
-        """One wire: (x, y, theta), its (zeta_par, zeta_perp, epsilon, kappa), the voltages and the
-        fluid and geometry -> (vx, vy, omega, Ex, Ey[, stiffness]). Mapped over the wires, it makes
-        the plant's C a loop over wires rather than one unrolled expression per wire; common
-        subexpressions (the geometry's squares, shared by every electrode) are computed once."""
+        """One wire: (x, y, theta), its (zeta_par, zeta_perp, epsilon, kappa), the conductors'
+        mode amplitudes alpha = C U and the fluid and geometry -> (vx, vy, omega, Ex, Ey[,
+        stiffness]). Mapped over the wires, it makes the plant's C a loop over wires rather than
+        one unrolled expression per wire; alpha is computed once per call, outside the loop."""
         s = self.structure
         xyt, wp = ca.SX.sym("xyt", 3), ca.SX.sym("wp", 4)
-        U, g = ca.SX.sym("U", s.n_electrodes), ca.SX.sym("g", len(_WIRE_GLOBALS))
+        alpha, g = ca.SX.sym("alpha", s.coupling_shape[0]), ca.SX.sym("g", len(_WIRE_GLOBALS))
         glob = dict(zip(_WIRE_GLOBALS, ca.vertsplit(g)))
-        gain = physics.field_gain(xyt[0], xyt[1], s.rows, s.cols, glob["pitch"], glob["electrode_radius"],
-                                  glob["height"])  # fmt: skip
-        e = ca.mtimes(gain, U)
+        centres, radii = self._disks(glob)
+        e = ca.mtimes(physics.mode_fields(xyt[0], xyt[1], centres, radii, glob["height"]), alpha)
         eps_f = physics.permittivity(glob["relative_permittivity"])
         mu = glob["viscosity"]
         vx, vy = physics.velocity(xyt[2], e[0], e[1], wp[0], wp[1], eps_f, mu)
@@ -140,7 +167,7 @@ class PlantModel:
         if with_stiffness:  # how fast the heading relaxes (1/s): what an explicit step must resolve
             out.append(ca.fabs(ca.jacobian(om, xyt[2])))
         name = "plant_wire_stiffness" if with_stiffness else "plant_wire"
-        return ca.Function(name, [xyt, wp, U, g], [ca.vertcat(*out)], ["xyt", "wp", "U", "g"], ["out"],
+        return ca.Function(name, [xyt, wp, alpha, g], [ca.vertcat(*out)], ["xyt", "wp", "alpha", "g"], ["out"],
                            {"cse": True})  # fmt: skip
 
     @cached_property
@@ -149,7 +176,7 @@ class PlantModel:
         return self._wire(True)
 
     def _wires(self, with_stiffness: bool = False) -> ca.Function:
-        # serial map: a loop in C; U and the globals are shared by every wire
+        # serial map: a loop in C; alpha and the globals are shared by every wire
         f = self.wire if with_stiffness else self._wire_motion
         return f.map(f.name() + "s", "serial", self.structure.n_wires, [2, 3], [])
 
@@ -157,50 +184,68 @@ class PlantModel:
     def _wire_motion(self) -> ca.Function:
         return self._wire(False)
 
-    def _wire_outputs(self, X, U, s_ac, P, with_stiffness: bool = False):
+    def _wire_outputs(self, X, U, s_ac, P, C, with_stiffness: bool = False):
         """(5 or 6, n): vx, vy, omega, Ex, Ey [and the heading's stiffness] of every wire."""
         n = self.structure.n_wires
         xyt = ca.reshape(X, n, 3).T
         wp = ca.vertcat(*[ca.reshape(self._param(k, P), 1, n) for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")])
         g = ca.vertcat(*[s_ac if k == "s_ac" else self._param(k, P) for k in _WIRE_GLOBALS])
-        return self._wires(with_stiffness)(xyt, wp, U, g)
+        return self._wires(with_stiffness)(xyt, wp, ca.mtimes(C, U), g)
 
-    def _rhs_expr(self, X, U, s_ac, P):
-        out = self._wire_outputs(X, U, s_ac, P)
+    def _rhs_expr(self, X, U, s_ac, P, C):
+        out = self._wire_outputs(X, U, s_ac, P, C)
         return ca.vertcat(out[0, :].T, out[1, :].T, out[2, :].T)
 
     @cached_property
     def _mx(self):
         s = self.structure
         return (ca.MX.sym("X", s.n_states), ca.MX.sym("U", s.n_electrodes), ca.MX.sym("s_ac"),
-                ca.MX.sym("P", s.n_params), ca.MX.sym("h"))  # fmt: skip
+                ca.MX.sym("P", s.n_params), ca.MX.sym("h"), ca.MX.sym("C", *s.coupling_shape))  # fmt: skip
+
+    @cached_property
+    def coupling(self) -> ca.Function:
+        """(P, field_model) -> C: the coupling of FIELD_MODELS[field_model] for P's geometry.
+
+        The array solved together (1) or isolated disks superposed (0), the AC electrodes among
+        the conductors when the structure has them; computed once, at the FMU's initialisation.
+        """
+        s = self.structure
+        P, model = ca.MX.sym("P", s.n_params), ca.MX.sym("field_model")
+        glob = {k: self._param(k, P) for k in GLOBAL_PARAMS}
+        ac = (glob["ac_electrode_radius"], glob["ac_electrode_gap"]) if s.ac_electrodes else (None, None)
+        solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac)
+        superposed = ca.DM(coupling.superposition_coupling(s.n_disks, s.n_electrodes))
+        C = ca.if_else(model == coupling.FIELD_MODELS.index("array"), solved, superposed)
+        return ca.Function("plant_coupling", [P, model], [C], ["P", "field_model"], ["C"])
 
     @cached_property
     def rhs(self) -> ca.Function:
-        X, U, s_ac, P, _ = self._mx
-        return ca.Function("plant_rhs", [X, U, s_ac, P], [self._rhs_expr(X, U, s_ac, P)],
-                           ["X", "U", "s_ac", "P"], ["Xdot"])  # fmt: skip
+        X, U, s_ac, P, _, C = self._mx
+        return ca.Function("plant_rhs", [X, U, s_ac, P, C], [self._rhs_expr(X, U, s_ac, P, C)],
+                           ["X", "U", "s_ac", "P", "C"], ["Xdot"])  # fmt: skip
 
     @cached_property
     def rk4(self) -> ca.Function:
         """One classic RK4 substep of length h with U and s_ac held."""
-        X, U, s_ac, P, h = self._mx
-        x_next = rk4_step(lambda x: self._rhs_expr(x, U, s_ac, P), X, h)
-        return ca.Function("plant_rk4", [X, U, s_ac, P, h], [x_next], ["X", "U", "s_ac", "P", "h"], ["X_next"])
+        X, U, s_ac, P, h, C = self._mx
+        x_next = rk4_step(lambda x: self._rhs_expr(x, U, s_ac, P, C), X, h)
+        return ca.Function("plant_rk4", [X, U, s_ac, P, h, C], [x_next], ["X", "U", "s_ac", "P", "h", "C"],
+                           ["X_next"])  # fmt: skip
 
     @cached_property
     def stiffness(self) -> ca.Function:
         """The largest heading relaxation rate |d omega_i / d theta_i| over the wires, 1/s."""
-        X, U, s_ac, P, _ = self._mx
-        out = self._wire_outputs(X, U, s_ac, P, with_stiffness=True)
-        return ca.Function("plant_stiffness", [X, U, s_ac, P], [ca.mmax(out[5, :])], ["X", "U", "s_ac", "P"],
-                           ["rate"])  # fmt: skip
+        X, U, s_ac, P, _, C = self._mx
+        out = self._wire_outputs(X, U, s_ac, P, C, with_stiffness=True)
+        return ca.Function("plant_stiffness", [X, U, s_ac, P, C], [ca.mmax(out[5, :])],
+                           ["X", "U", "s_ac", "P", "C"], ["rate"])  # fmt: skip
 
     @cached_property
     def fields(self) -> ca.Function:
-        X, U, _, P, _ = self._mx
-        out = self._wire_outputs(X, U, ca.MX(1.0), P)
-        return ca.Function("plant_fields", [X, U, P], [out[3, :].T, out[4, :].T], ["X", "U", "P"], ["Ex", "Ey"])
+        X, U, _, P, _, C = self._mx
+        out = self._wire_outputs(X, U, ca.MX(1.0), P, C)
+        return ca.Function("plant_fields", [X, U, P, C], [out[3, :].T, out[4, :].T], ["X", "U", "P", "C"],
+                           ["Ex", "Ey"])  # fmt: skip
 
     @cached_property
     def noise_scales(self) -> ca.Function:
@@ -219,15 +264,15 @@ class PlantModel:
     def fields_jvp(self) -> ca.Function:
         """d(Ex, Ey) for a change dU of the voltages at the current poses: the FMU's directional
         derivative of its field outputs with respect to its input u (linear in U: exact)."""
-        X, U, _, P, _ = self._mx
+        X, U, _, P, _, C = self._mx
         dU = ca.MX.sym("dU", self.structure.n_electrodes)
-        out = self._wire_outputs(X, U, ca.MX(1.0), P)
+        out = self._wire_outputs(X, U, ca.MX(1.0), P, C)
         ex, ey = out[3, :].T, out[4, :].T
-        return ca.Function("plant_fields_jvp", [X, U, P, dU], [ca.jtimes(ex, U, dU), ca.jtimes(ey, U, dU)],
-                           ["X", "U", "P", "dU"], ["dEx", "dEy"])  # fmt: skip
+        return ca.Function("plant_fields_jvp", [X, U, P, dU, C], [ca.jtimes(ex, U, dU), ca.jtimes(ey, U, dU)],
+                           ["X", "U", "P", "dU", "C"], ["dEx", "dEy"])  # fmt: skip
 
     def functions(self) -> list[ca.Function]:
-        return [self.rk4, self.fields, self.fields_jvp, self.noise_scales, self.stiffness]
+        return [self.rk4, self.fields, self.fields_jvp, self.noise_scales, self.stiffness, self.coupling]
 
 
 def integrate_reference(
@@ -238,15 +283,17 @@ def integrate_reference(
     dt: float,
     substeps: int,
     ac_scale: float = 1.0,
+    field_model: str = "array",
 ) -> np.ndarray:
     """Noise-free trajectory from the CasADi RK4 itself: X after each of len(voltages) steps."""
     model = PlantModel(structure)
+    C = model.coupling(params, coupling.FIELD_MODELS.index(field_model))
     x = np.asarray(x0, dtype=float)
     out = np.empty((len(voltages), structure.n_states))
     for k, u in enumerate(voltages):
-        n = substeps_for(float(model.stiffness(x, u, ac_scale, params)), dt, substeps)
+        n = substeps_for(float(model.stiffness(x, u, ac_scale, params, C)), dt, substeps)
         for _ in range(n):
-            x = physics.as_array(model.rk4(x, u, ac_scale, params, dt / n))
+            x = physics.as_array(model.rk4(x, u, ac_scale, params, dt / n, C))
         out[k] = x
     return out
 

@@ -102,9 +102,56 @@ def disk_mode_fields(dx, dy, z, a):
     return [(g0 * dx, g0 * dy), (h1 * dx * dx - c1, h1 * dx * dy), (h1 * dx * dy, h1 * dy * dy - c1)]
 
 
+def mode_fields(x, y, centres, radii, height, modes: int = 3):
+    """2 x (D modes): the in-plane unit-mode fields of every disk (centres (x, y), radii) at (x, y),
+    columns (disk, mode) disk-major as in ``plant_fmu.coupling``."""
+    ex, ey = [], []
+    for (cx, cy), b in zip(centres, radii):
+        for fx, fy in disk_mode_fields(x - cx, y - cy, height, b)[:modes]:
+            ex.append(fx)
+            ey.append(fy)
+    return ca.vertcat(ca.horzcat(*ex), ca.horzcat(*ey))
+
+
+def coupled_field_gain(x, y, centres, radii, height, coupling, modes: int = 3):
+    """Field per unit voltage of every driven electrode at (x, y), 2 x M, with the array solved
+    together: the disks' mode fields times the coupling X (D modes x M, SI; ``plant_fmu.coupling``).
+
+    With X of ``coupling.superposition_coupling`` this is ``field_gain``.
+    """
+    return ca.mtimes(mode_fields(x, y, centres, radii, height, modes), coupling)
+
+
 def electrode_centres(rows: int, cols: int, pitch) -> list[tuple]:
     """Centres of the electrodes, row-major (index j = row * cols + col), x along columns."""
     return [(col * pitch, row * pitch) for row in range(rows) for col in range(cols)]
+
+
+def region_bounds(rows: int, cols: int, pitch) -> tuple:
+    """(x_min, x_max, y_min, y_max) the wires may use: the array plus one pitch on every side."""
+    return (-pitch, cols * pitch, -pitch, rows * pitch)
+
+
+AC_ELECTRODES = ("west", "south", "east", "north")
+
+
+def ac_electrode_centres(rows: int, cols: int, pitch, ac_radius, ac_gap) -> list[tuple]:
+    """Centres of the four AC electrodes as disks of radius ac_radius, on the array's two middle
+    lines, their edges ac_gap beyond the region of ``region_bounds`` (AC_ELECTRODES order)."""
+    x0, x1, y0, y1 = region_bounds(rows, cols, pitch)
+    xm, ym, off = 0.5 * (cols - 1) * pitch, 0.5 * (rows - 1) * pitch, ac_gap + ac_radius
+    return [(x0 - off, ym), (xm, y0 - off), (x1 + off, ym), (xm, y1 + off)]
+
+
+def chip_disks(rows: int, cols: int, pitch, radius, ac_radius=None, ac_gap=None) -> tuple[list, list]:
+    """(centres, radii) of every conductor of the chip: the array's electrodes row-major, then,
+    when ac_radius is given, the four AC electrodes (held at 0 V DC)."""
+    centres = electrode_centres(rows, cols, pitch)
+    radii = [radius] * len(centres)
+    if ac_radius is not None:
+        centres += ac_electrode_centres(rows, cols, pitch, ac_radius, ac_gap)
+        radii += [ac_radius] * len(AC_ELECTRODES)
+    return centres, radii
 
 
 def field_gain(x, y, rows: int, cols: int, pitch, radius, height):

@@ -13,7 +13,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from plant_fmu.model import GLOBAL_PARAMS, MAX_SUBSTEPS, STIFF_H_RATE, WIRE_PARAMS, Structure
+from plant_fmu.model import GLOBAL_PARAMS, MAX_SUBSTEPS, OPTIONAL_PARAMS, STIFF_H_RATE, WIRE_PARAMS, Structure
 
 FMI2_VR_STRIDE = 1000
 
@@ -67,6 +67,12 @@ VARIABLES: tuple[Variable, ...] = (
     Variable("noise", 28, "Boolean", "parameter", "1", None, "Brownian motion on"),
     Variable("seed", 29, "UInt64", "parameter", "1", None, "seed of the noise generator"),
     Variable("substeps", 30, "Int32", "parameter", "1", None, "RK4 substeps per communication step"),
+    Variable("field_model", 31, "Int32", "parameter", "1", None,
+             "DC field: 1 the conductors solved together, 0 isolated disks superposed"),
+    Variable("ac_electrode_radius", 32, "Float64", "parameter", "1", "m",
+             "radius of the AC electrodes as disks at 0 V DC (FMUs built with them)"),
+    Variable("ac_electrode_gap", 33, "Float64", "parameter", "1", "m",
+             "gap from the wires' region to the AC electrodes' edges (FMUs built with them)"),
 )
 
 BY_NAME = {v.name: v for v in VARIABLES}
@@ -111,6 +117,8 @@ def default_start_values(s: Structure) -> dict[str, np.ndarray | float | bool | 
         "noise": False,
         "seed": 1,
         "substeps": 10,
+        "field_model": 1,
+        **OPTIONAL_PARAMS,
     }
 
 
@@ -137,6 +145,7 @@ def config_header(s: Structure, token: str) -> str:
         f"#define N_ELECTRODES {s.n_electrodes}",
         f"#define N_STATES {s.n_states}",
         f"#define N_PARAMS {s.n_params}",
+        f"#define N_COUPLING {s.coupling_shape[0] * s.coupling_shape[1]}",
         f'#define INSTANTIATION_TOKEN "{token}"',
     ]
     lines += [f"#define VR_{v.name.upper()} {v.vr}" for v in VARIABLES]
@@ -148,6 +157,7 @@ def config_header(s: Structure, token: str) -> str:
     lines.append(f"#define DEFAULT_NOISE {int(bool(start['noise']))}")
     lines.append(f"#define DEFAULT_SEED {int(start['seed'])}ULL")
     lines.append(f"#define DEFAULT_SUBSTEPS {int(start['substeps'])}")
+    lines.append(f"#define DEFAULT_FIELD_MODEL {int(start['field_model'])}")
     lines.append(f"#define STIFF_H_RATE {STIFF_H_RATE!r}")
     lines.append(f"#define MAX_SUBSTEPS {MAX_SUBSTEPS}")
     lines.append("#endif")

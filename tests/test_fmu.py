@@ -82,7 +82,8 @@ def test_field_outputs_equal_physics(fmu_2x3):
     with PlantRunner(fmu_2x3) as plant:
         plant.initialize(params)
         out = plant.step(u, 0.1).copy()
-    ex, ey = PlantModel(s).fields(out[:3].ravel(), u, pack_params(s, params))
+    model, P = PlantModel(s), pack_params(s, params)
+    ex, ey = model.fields(out[:3].ravel(), u, P, model.coupling(P, 1))
     np.testing.assert_allclose(out[3], as_array(ex), rtol=1e-12)
     np.testing.assert_allclose(out[4], as_array(ey), rtol=1e-12)
 
@@ -235,11 +236,12 @@ def test_weak_fields_take_exactly_the_substeps_asked_for():
         plant.initialize(params)
         for u in voltages:
             got = plant.step(u, 0.1)[:3].ravel().copy()
-    rk4, P = PlantModel(s).rk4, pack_params(s, params)
+    model, P = PlantModel(s), pack_params(s, params)
+    C = model.coupling(P, 1)
     x = np.concatenate([params["x0"], params["y0"], params["theta0"]])
     for u in voltages:
         for _ in range(substeps):
-            x = as_array(rk4(x, u, 1.0, P, 0.1 / substeps))
+            x = as_array(model.rk4(x, u, 1.0, P, 0.1 / substeps, C))
     np.testing.assert_allclose(got, x, rtol=1e-12, atol=0)
 
 

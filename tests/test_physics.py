@@ -258,8 +258,9 @@ def test_single_disk_on_axis_finite_and_continuous(z):
     np.testing.assert_allclose(jac_near, jac, rtol=0, atol=1e-10 * jac[0, 0])
 
 
+@pytest.mark.parametrize("field_model", [0, 1], ids=["superposition", "array"])
 @pytest.mark.parametrize("rows, cols", [(2, 3), (3, 3)])
-def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols):
+def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols, field_model):
     structure = Structure(rows, cols, rows * cols)
     model = PlantModel(structure)
     n = structure.n_wires
@@ -273,10 +274,11 @@ def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols):
 
     X, U = ca.SX.sym("X", structure.n_states), ca.SX.sym("U", structure.n_electrodes)
     s_ac, P = ca.SX.sym("s_ac"), ca.SX.sym("P", structure.n_params)
-    xdot = model.rhs(X, U, s_ac, P)
+    C = model.coupling(P0, field_model)
+    xdot = model.rhs(X, U, s_ac, P, C)
     jac_x = ca.jacobian(xdot, X)
     jac_u = ca.jacobian(xdot, U)
-    ex, ey = model.fields(X, U, P)
+    ex, ey = model.fields(X, U, P, C)
     hessians = []
     for i in range(n):
         xy_i = ca.vertcat(X[i], X[n + i])
@@ -290,13 +292,17 @@ def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols):
     # The fields are real, not a NaN-free zero: the neighbours put a field at every centre.
     assert np.all(np.hypot(out[3], out[4]) > 1e3)
 
-    # Each wire sits on the axis of its own electrode, where that electrode's field is zero.
+    # Above an electrode's centre its own field is zero where nothing breaks the symmetry: for an
+    # isolated disk at every electrode; solved together, at the middle of a 3 x 3 array (the
+    # neighbours' induced charges pull elsewhere).
     own = np.zeros(structure.n_electrodes)
-    for j in range(n):
+    middle = [(rows // 2) * cols + cols // 2] if rows % 2 and cols % 2 else []
+    for j in range(n) if field_model == 0 else middle:
         own[:] = 0.0
         own[j] = 1.0
         e_own = f(X0, own, 1.0, P0)
-        assert float(e_own[3][j]) == 0.0 and float(e_own[4][j]) == 0.0
+        scale = np.hypot(num(e_own[3]), num(e_own[4])).max()
+        assert abs(float(e_own[3][j])) <= 1e-12 * scale and abs(float(e_own[4][j])) <= 1e-12 * scale
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 real plant FMU.
 
 Stage 1 is checked against an integration of the paper's discrete model (Eq. 7) written here from
-``plant_fmu.physics``; stage 2 against the field ``physics.field_gain`` gives for the voltages it
+``plant_fmu.physics``; stage 2 against the nominal field (``coupling.array_field_gain``) for the voltages it
 commands; the closed co-simulation loop against the FMU built from the same physics.
 """
 
@@ -15,7 +15,7 @@ import pytest
 from controller_service.base import Observation
 from controller_service.registry import create
 from controller_service.two_stage import TwoStageController
-from plant_fmu import physics
+from plant_fmu import coupling, physics
 from twin.inprocess import run_in_process
 from nanowire_core.scenario import load_scenario
 
@@ -56,10 +56,8 @@ def stage1_model(scenario, e0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def gain_function(scenario) -> ca.Function:
-    p = scenario.plant_parameters(nominal=True)
-    d = scenario.device
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
-    g = physics.field_gain(x, y, d.rows, d.cols, p["pitch"], p["electrode_radius"], p["height"])
+    g = coupling.array_field_gain(x, y, **scenario.field_geometry(nominal=True))
     return ca.Function("B", [x, y], [g])
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
+from plant_fmu.coupling import FIELD_MODELS
 from plant_fmu.model import Structure
 from plant_fmu.variables import BY_NAME
 
@@ -25,8 +26,9 @@ _OUTPUTS = ("x", "y", "theta", "Ex", "Ey")
 _FLOAT_PARAMS = (
     "zeta_par", "zeta_perp", "epsilon", "kappa", "length", "diameter", "x0", "y0", "theta0",
     "viscosity", "relative_permittivity", "temperature", "height", "pitch", "electrode_radius",
-    "omega_ac", "u_bound",
+    "omega_ac", "u_bound", "ac_electrode_radius", "ac_electrode_gap",
 )  # fmt: skip
+_INT32_PARAMS = ("substeps", "field_model")
 
 
 class PlantError(RuntimeError):
@@ -115,10 +117,10 @@ class PlantRunner:
                 vr = _vr_array((name,))
                 self._check(fmu._functions["fmi3SetUInt64"](self._inst, vr, 1, (ctypes.c_uint64 * 1)(int(value)), 1),
                             "set seed")  # fmt: skip
-            elif name == "substeps":
+            elif name in _INT32_PARAMS:
                 vr = _vr_array((name,))
                 self._check(fmu._functions["fmi3SetInt32"](self._inst, vr, 1, (ctypes.c_int32 * 1)(int(value)), 1),
-                            "set substeps")  # fmt: skip
+                            f"set {name}")  # fmt: skip
             else:
                 raise PlantError(f"unknown plant parameter {name!r}")
         self._check(fmu._functions["fmi3ExitInitializationMode"](self._inst), "exitInitializationMode")
@@ -180,10 +182,10 @@ class PlantRunner:
 
 def _structure_from_identifier(identifier: str, n_wires: int, n_electrodes: int) -> Structure:
     """The structure from the model identifier (see plant_fmu.build.model_identifier)."""
-    m = re.fullmatch(r"NanowirePlant_r(\d+)c(\d+)w(\d+)", identifier)
+    m = re.fullmatch(r"NanowirePlant_r(\d+)c(\d+)w(\d+)(q?)", identifier)
     if not m:
-        raise PlantError(f"{identifier!r} is not a nanowire plant FMU (model identifier NanowirePlant_r<R>c<C>w<N>)")
-    s = Structure(int(m[1]), int(m[2]), int(m[3]))
+        raise PlantError(f"{identifier!r} is not a nanowire plant FMU (model identifier NanowirePlant_r<R>c<C>w<N>[q])")
+    s = Structure(int(m[1]), int(m[2]), int(m[3]), bool(m[4]))
     if s.n_electrodes != n_electrodes or s.n_wires != n_wires:
         raise PlantError(f"FMU {identifier}: variable sizes (u {n_electrodes}, x {n_wires}) do not match its name")
     return s
@@ -198,6 +200,7 @@ def scenario_parameters(scenario) -> dict:
         x0=x0[:n], y0=x0[n : 2 * n], theta0=x0[2 * n :],
         u_bound=scenario.device.u_bound_V,
         noise=scenario.run.noise, seed=scenario.run.seed, substeps=scenario.run.substeps,
+        field_model=FIELD_MODELS.index(scenario.field_model()),
     )  # fmt: skip
     return p
 

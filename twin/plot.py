@@ -9,7 +9,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from plant_fmu import physics
+from plant_fmu import coupling
 from controller_service.estimation import ESTIMATED
 from twin.recording import read_recording
 
@@ -87,10 +87,8 @@ def load_run(path) -> Run:
 
 def _field_function(scenario) -> ca.Function:
     """Array field per unit voltage at a point, from the physics (the snapshot panel)."""
-    d = scenario.device
     x, y = ca.SX.sym("x"), ca.SX.sym("y")
-    gain = physics.field_gain(x, y, d.rows, d.cols, d.pitch_um * 1e-6, d.electrode_radius_um * 1e-6, d.height_um * 1e-6)
-    return ca.Function("gain", [x, y], [gain])
+    return ca.Function("gain", [x, y], [coupling.array_field_gain(x, y, **scenario.field_geometry())])
 
 
 def _snapshot_step(run: Run, step: int | None) -> int:

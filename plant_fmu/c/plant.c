@@ -100,6 +100,8 @@ Plant *plant_new(const char *name, void *env, PlantLogger logger, int logging_on
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     plant_stiffness_work(&a, &r, &i, &w);
     n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
+    plant_coupling_work(&a, &r, &i, &w);
+    n_arg = max_sz(n_arg, a); n_res = max_sz(n_res, r); n_iw = max_sz(n_iw, i); n_w = max_sz(n_w, w);
     p->arg = (const double **)calloc(n_arg + 1, sizeof(double *));
     p->res = (double **)calloc(n_res + 1, sizeof(double *));
     p->iw = (long long *)calloc(n_iw + 1, sizeof(long long));
@@ -139,6 +141,8 @@ void plant_set_defaults(Plant *p) {
     p->P[OFF_PITCH] = DEFAULT_PITCH;
     p->P[OFF_ELECTRODE_RADIUS] = DEFAULT_ELECTRODE_RADIUS;
     p->P[OFF_OMEGA_AC] = DEFAULT_OMEGA_AC;
+    p->P[OFF_AC_ELECTRODE_RADIUS] = DEFAULT_AC_ELECTRODE_RADIUS;
+    p->P[OFF_AC_ELECTRODE_GAP] = DEFAULT_AC_ELECTRODE_GAP;
     memcpy(p->x0, DEF_X0, sizeof DEF_X0);
     memcpy(p->y0, DEF_Y0, sizeof DEF_Y0);
     memcpy(p->theta0, DEF_THETA0, sizeof DEF_THETA0);
@@ -146,6 +150,8 @@ void plant_set_defaults(Plant *p) {
     p->noise = DEFAULT_NOISE;
     p->seed = DEFAULT_SEED;
     p->substeps = DEFAULT_SUBSTEPS;
+    p->field_model = DEFAULT_FIELD_MODEL;
+    memset(p->C, 0, sizeof p->C);
     for (int i = 0; i < N_WIRES; i++) {
         p->X[i] = p->x0[i];
         p->X[N_WIRES + i] = p->y0[i];
@@ -166,6 +172,7 @@ static int stiff_substeps(Plant *p, double step) {
     p->arg[1] = p->u;
     p->arg[2] = &s_ac;
     p->arg[3] = p->P;
+    p->arg[4] = p->C;
     p->res[0] = &rate;
     plant_stiffness(p->arg, p->res, p->iw, p->w, 0);
     double need = ceil(step * rate / STIFF_H_RATE);
@@ -183,6 +190,7 @@ static void compute_fields(Plant *p) {
     p->arg[0] = p->X;
     p->arg[1] = p->u;
     p->arg[2] = p->P;
+    p->arg[3] = p->C;
     p->res[0] = p->Ex;
     p->res[1] = p->Ey;
     plant_fields(p->arg, p->res, p->iw, p->w, 0);
@@ -212,6 +220,8 @@ static PlantStatus check_parameters(Plant *p) {
         {"height", p->P[OFF_HEIGHT]},
         {"pitch", p->P[OFF_PITCH]},
         {"electrode_radius", p->P[OFF_ELECTRODE_RADIUS]},
+        {"ac_electrode_radius", p->P[OFF_AC_ELECTRODE_RADIUS]},
+        {"ac_electrode_gap", p->P[OFF_AC_ELECTRODE_GAP]},
         {"u_bound", p->u_bound},
     };
     for (size_t k = 0; k < sizeof positive / sizeof positive[0]; k++) {
@@ -274,6 +284,20 @@ PlantStatus plant_exit_initialization(Plant *p) {
     p->res[0] = p->noise_st;
     p->res[1] = p->noise_sr;
     plant_noise(p->arg, p->res, p->iw, p->w, 0);
+    /* the coupling depends only on the geometry: solved once here, for every step after */
+    double model = (double)p->field_model;
+    p->arg[0] = p->P;
+    p->arg[1] = &model;
+    p->res[0] = p->C;
+    plant_coupling(p->arg, p->res, p->iw, p->w, 0);
+    for (int k = 0; k < N_COUPLING; k++) {
+        if (!isfinite(p->C[k])) {
+            plant_log(p, PLANT_ERROR, "logStatusError",
+                      "the electrostatics of this geometry could not be solved (pitch %g m, radius %g m)",
+                      p->P[OFF_PITCH], p->P[OFF_ELECTRODE_RADIUS]);
+            return PLANT_ERROR;
+        }
+    }
     rng_seed(p);
     compute_fields(p);
     p->mode = PLANT_STEPPING;
@@ -305,6 +329,7 @@ PlantStatus plant_do_step(Plant *p, double current_time, double step) {
         p->arg[2] = &s_ac;
         p->arg[3] = p->P;
         p->arg[4] = &h;
+        p->arg[5] = p->C;
         p->res[0] = xn;
         plant_rk4(p->arg, p->res, p->iw, p->w, 0);
         if (p->noise) {
@@ -373,6 +398,8 @@ static double *float64_slot(Plant *p, unsigned var, size_t *len, VarKind *kind) 
     case VR_PITCH: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_PITCH;
     case VR_ELECTRODE_RADIUS: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_ELECTRODE_RADIUS;
     case VR_OMEGA_AC: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_OMEGA_AC;
+    case VR_AC_ELECTRODE_RADIUS: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_AC_ELECTRODE_RADIUS;
+    case VR_AC_ELECTRODE_GAP: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_AC_ELECTRODE_GAP;
     case VR_U_BOUND: *len = 1; *kind = KIND_PARAMETER; return &p->u_bound;
     default: *len = 0; return NULL;
     }
@@ -383,7 +410,7 @@ size_t plant_var_length(unsigned var) {
     size_t len = 0;
     VarKind kind;
     if (float64_slot(&probe, var, &len, &kind)) return len;
-    if (var == VR_NOISE || var == VR_SEED || var == VR_SUBSTEPS) return 1;
+    if (var == VR_NOISE || var == VR_SEED || var == VR_SUBSTEPS || var == VR_FIELD_MODEL) return 1;
     return 0;
 }
 
@@ -483,13 +510,21 @@ PlantStatus plant_get_float64(Plant *p, unsigned var, size_t first, size_t count
 }
 
 PlantStatus plant_set_integer(Plant *p, unsigned var, int64_t value) {
-    if (var != VR_SEED && var != VR_SUBSTEPS) {
+    if (var != VR_SEED && var != VR_SUBSTEPS && var != VR_FIELD_MODEL) {
         plant_log(p, PLANT_ERROR, "logStatusError", "unknown integer value reference %u", var);
         return PLANT_ERROR;
     }
     if (check_settable(p, var, KIND_PARAMETER) != PLANT_OK) return PLANT_ERROR;
     if (var == VR_SEED) {
         p->seed = (uint64_t)value;
+    } else if (var == VR_FIELD_MODEL) {
+        if (value != 0 && value != 1) {
+            plant_log(p, PLANT_ERROR, "logStatusError",
+                      "field_model must be 1 (the conductors solved together) or 0 (isolated disks superposed), got %lld",
+                      (long long)value);
+            return PLANT_ERROR;
+        }
+        p->field_model = (int32_t)value;
     } else {
         if (value < 1 || value > 100000) {
             plant_log(p, PLANT_ERROR, "logStatusError", "substeps must be in 1..100000, got %lld", (long long)value);
@@ -503,6 +538,7 @@ PlantStatus plant_set_integer(Plant *p, unsigned var, int64_t value) {
 PlantStatus plant_get_integer(Plant *p, unsigned var, int64_t *value) {
     if (var == VR_SEED) *value = (int64_t)p->seed;
     else if (var == VR_SUBSTEPS) *value = p->substeps;
+    else if (var == VR_FIELD_MODEL) *value = p->field_model;
     else {
         plant_log(p, PLANT_ERROR, "logStatusError", "unknown integer value reference %u", var);
         return PLANT_ERROR;
@@ -666,6 +702,7 @@ PlantStatus plant_directional_derivative(Plant *p, size_t n_unknown, const unsig
     p->arg[1] = p->u;
     p->arg[2] = p->P;
     p->arg[3] = dU;
+    p->arg[4] = p->C;
     p->res[0] = dEx;
     p->res[1] = dEy;
     plant_fields_jvp(p->arg, p->res, p->iw, p->w, 0);
