@@ -77,8 +77,9 @@ Design choices (the figures are closed-loop runs of the bundled scenarios with t
   bound apart from the interior-point solution), fatrop with its own functions JIT-compiled
   over the fully expanded problem (22 s to compile for 6 wires, 4 min for 16, and no faster
   than the per-wire functions compiled), the field left out of the decision variables (twice
-  the Hessian cost for 16 wires). ``max_iter`` is an iteration budget: the closed loop hardly
-  changes between 25 and 50 iterations. The solver is built once in ``reset()``; ``step()`` sets
+  the Hessian cost for 16 wires). ``max_iter`` is an iteration budget: with the array solved
+  together a cold first step takes about 29 iterations and one step in ten took more than 25
+  (paper-mpc-4 and -6: 55 and 99 steps stopped at 25, 12 and 18 at 40; the median stays 15-16). The solver is built once in ``reset()``; ``step()`` sets
   the parameters (observed poses, targets, weights, wire parameters, gains) and a warm start:
   the previous plan shifted by one step, its fields and states re-simulated from the observed
   poses so that the guess is feasible.
@@ -169,7 +170,7 @@ class MPCSettings:
     lift_field: bool = True  # the field at every wire as decision variables
     expand: bool = False  # the interpreted solver's functions expanded to scalar expressions
     compile: bool = True  # the NLP's functions compiled to C (cached per structure)
-    max_iter: int = 25  # solver iterations per step: a budget, the last iterate is used
+    max_iter: int = 40  # solver iterations per step: a budget, the last iterate is used
     tol: float = 1e-4  # solver tolerance
     max_solve_time_s: float = 1.0  # wall time of one solve; the solver's process is killed beyond
     cost_scale: float = 1e-3  # the solver sees the cost times this (thousands of um^2)

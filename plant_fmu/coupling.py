@@ -31,12 +31,12 @@ import numpy as np
 
 from plant_fmu import physics
 
-__all__ = ["FIELD_MODELS", "array_field_gain", "chip_coupling", "coupling_function", "coupling_matrix", "si_coupling",
+__all__ = ["ELECTROSTATICS", "array_field_gain", "chip_coupling", "coupling_function", "coupling_matrix", "si_coupling",
            "superposition_coupling", "mode_fields_function"]
 
-# How the plant and the controllers compute the DC field (the FMU's field_model is the index):
+# How the plant and the controllers compute the DC field (the FMU parameter electrostatics is the index):
 # isolated disks superposed (the old model), or the chip's conductors solved together.
-FIELD_MODELS = ("superposition", "array")
+ELECTROSTATICS = ("superposition", "array")
 
 N_RADIAL = 16  # Gauss points in v (rho = b sin v); the matrix is converged to 1e-15 at 16 x 32
 N_ANGLE = 32
@@ -161,11 +161,11 @@ def _numeric_coupling(rows: int, cols: int, pitch: float, radius: float, ac_radi
 
 def array_field_gain(x, y, rows: int, cols: int, pitch: float, radius: float, height: float,
                      field: str = "array", ac_radius: float | None = None, ac_gap: float | None = None):  # fmt: skip
-    """Field per volt of every electrode at (x, y), 2 x M, under a field model of FIELD_MODELS for a
+    """Field per volt of every electrode at (x, y), 2 x M, under a field model of ELECTROSTATICS for a
     chip of given (numeric) geometry: what the controllers predict with and the plots draw. With
     "superposition" the AC electrodes play no part (an isolated disk knows no other conductor)."""
-    if field not in FIELD_MODELS:
-        raise ValueError(f"field must be one of {FIELD_MODELS}, got {field!r}")
+    if field not in ELECTROSTATICS:
+        raise ValueError(f"field must be one of {ELECTROSTATICS}, got {field!r}")
     if field == "superposition":
         return physics.field_gain(x, y, rows, cols, pitch, radius, height)
     X = _numeric_coupling(rows, cols, float(pitch), float(radius), ac_radius, ac_gap)

@@ -204,19 +204,19 @@ class PlantModel:
 
     @cached_property
     def coupling(self) -> ca.Function:
-        """(P, field_model) -> C: the coupling of FIELD_MODELS[field_model] for P's geometry.
+        """(P, electrostatics) -> C: the coupling of ELECTROSTATICS[electrostatics] for P's geometry.
 
         The array solved together (1) or isolated disks superposed (0), the AC electrodes among
         the conductors when the structure has them; computed once, at the FMU's initialisation.
         """
         s = self.structure
-        P, model = ca.MX.sym("P", s.n_params), ca.MX.sym("field_model")
+        P, model = ca.MX.sym("P", s.n_params), ca.MX.sym("electrostatics")
         glob = {k: self._param(k, P) for k in GLOBAL_PARAMS}
         ac = (glob["ac_electrode_radius"], glob["ac_electrode_gap"]) if s.ac_electrodes else (None, None)
         solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac)
         superposed = ca.DM(coupling.superposition_coupling(s.n_disks, s.n_electrodes))
-        C = ca.if_else(model == coupling.FIELD_MODELS.index("array"), solved, superposed)
-        return ca.Function("plant_coupling", [P, model], [C], ["P", "field_model"], ["C"])
+        C = ca.if_else(model == coupling.ELECTROSTATICS.index("array"), solved, superposed)
+        return ca.Function("plant_coupling", [P, model], [C], ["P", "electrostatics"], ["C"])
 
     @cached_property
     def rhs(self) -> ca.Function:
@@ -283,11 +283,11 @@ def integrate_reference(
     dt: float,
     substeps: int,
     ac_scale: float = 1.0,
-    field_model: str = "array",
+    field: str = "array",
 ) -> np.ndarray:
     """Noise-free trajectory from the CasADi RK4 itself: X after each of len(voltages) steps."""
     model = PlantModel(structure)
-    C = model.coupling(params, coupling.FIELD_MODELS.index(field_model))
+    C = model.coupling(params, coupling.ELECTROSTATICS.index(field))
     x = np.asarray(x0, dtype=float)
     out = np.empty((len(voltages), structure.n_states))
     for k, u in enumerate(voltages):

@@ -67,7 +67,7 @@ VARIABLES: tuple[Variable, ...] = (
     Variable("noise", 28, "Boolean", "parameter", "1", None, "Brownian motion on"),
     Variable("seed", 29, "UInt64", "parameter", "1", None, "seed of the noise generator"),
     Variable("substeps", 30, "Int32", "parameter", "1", None, "RK4 substeps per communication step"),
-    Variable("field_model", 31, "Int32", "parameter", "1", None,
+    Variable("electrostatics", 31, "Int32", "parameter", "1", None,
              "DC field: 1 the conductors solved together, 0 isolated disks superposed"),
     Variable("ac_electrode_radius", 32, "Float64", "parameter", "1", "m",
              "radius of the AC electrodes as disks at 0 V DC (FMUs built with them)"),
@@ -117,7 +117,7 @@ def default_start_values(s: Structure) -> dict[str, np.ndarray | float | bool | 
         "noise": False,
         "seed": 1,
         "substeps": 10,
-        "field_model": 1,
+        "electrostatics": 1,
         **OPTIONAL_PARAMS,
     }
 
@@ -157,7 +157,7 @@ def config_header(s: Structure, token: str) -> str:
     lines.append(f"#define DEFAULT_NOISE {int(bool(start['noise']))}")
     lines.append(f"#define DEFAULT_SEED {int(start['seed'])}ULL")
     lines.append(f"#define DEFAULT_SUBSTEPS {int(start['substeps'])}")
-    lines.append(f"#define DEFAULT_FIELD_MODEL {int(start['field_model'])}")
+    lines.append(f"#define DEFAULT_ELECTROSTATICS {int(start['electrostatics'])}")
     lines.append(f"#define STIFF_H_RATE {STIFF_H_RATE!r}")
     lines.append(f"#define MAX_SUBSTEPS {MAX_SUBSTEPS}")
     lines.append("#endif")

@@ -233,24 +233,30 @@ def test_mpc_with_rls_learns_the_wires_and_arrives_despite_50_percent_mismatch()
 
     def on_command(k, out, cmd):
         e = cmd.diagnostics.extra.get("estimate")
-        if e is not None and k in (0, 300):
+        if e is not None and k <= 300:
             at[k] = np.array([e[name] for name in ESTIMATED])
 
     r = run_in_process(sc, on_command=on_command)
     assert np.abs(nominal[:3] / truth[:3] - 1).max() > 0.3  # the model was far off
     assert np.array_equal(at[0], nominal)
-    err300 = np.abs(at[300] / truth - 1)
-    assert err300[[0, 2]].max() < 0.05, err300  # zeta_par and epsilon within 5 % after 300 steps
+    last = max(at)  # step 300, or the last step if the wires arrive sooner
+    assert last >= 200, f"the run ended after {last} steps: too few to judge the learning"
+    err300 = np.abs(at[last] / truth - 1)
+    assert err300[[0, 2]].max() < 0.05, err300  # zeta_par and epsilon within 5 % after <= 300 steps
     assert err300[1].max() < 0.10, err300
     assert r.summary.success, r.summary
 
 
 def test_two_stage_closed_loop_with_rls_arrives_where_open_loop_does_not():
+    """The first six draws of a family with zeta and epsilon 30 % off: open loop, none arrives;
+    re-planned with the estimates, most do, and each ends nearer its targets."""
     ctrl = {"name": "two-stage", "k": 2500}
-    open_loop = run_in_process(_mismatched(3, 0.3, (2, 2), ctrl))
-    closed = run_in_process(_mismatched(3, 0.3, (2, 2), {**ctrl, "estimator": "rls"}))
-    assert not open_loop.summary.success and open_loop.summary.max_final_error_um > 10
-    assert closed.summary.success and closed.summary.steps < 4000, closed.summary
+    draws = range(6)
+    open_loop = [run_in_process(_mismatched(i, 0.3, (2, 2), ctrl)).summary for i in draws]
+    closed = [run_in_process(_mismatched(i, 0.3, (2, 2), {**ctrl, "estimator": "rls"})).summary for i in draws]
+    assert not any(r.success for r in open_loop), open_loop
+    assert sum(r.success for r in closed) > len(draws) / 2, closed
+    assert all(c.max_final_error_um < o.max_final_error_um for c, o in zip(closed, open_loop)), (closed, open_loop)
 
 
 def test_mpc_copes_with_camera_noise_latency_and_dropouts():

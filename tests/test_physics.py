@@ -258,9 +258,9 @@ def test_single_disk_on_axis_finite_and_continuous(z):
     np.testing.assert_allclose(jac_near, jac, rtol=0, atol=1e-10 * jac[0, 0])
 
 
-@pytest.mark.parametrize("field_model", [0, 1], ids=["superposition", "array"])
+@pytest.mark.parametrize("electrostatics", [0, 1], ids=["superposition", "array"])
 @pytest.mark.parametrize("rows, cols", [(2, 3), (3, 3)])
-def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols, field_model):
+def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols, electrostatics):
     structure = Structure(rows, cols, rows * cols)
     model = PlantModel(structure)
     n = structure.n_wires
@@ -274,7 +274,7 @@ def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols, field_mo
 
     X, U = ca.SX.sym("X", structure.n_states), ca.SX.sym("U", structure.n_electrodes)
     s_ac, P = ca.SX.sym("s_ac"), ca.SX.sym("P", structure.n_params)
-    C = model.coupling(P0, field_model)
+    C = model.coupling(P0, electrostatics)
     xdot = model.rhs(X, U, s_ac, P, C)
     jac_x = ca.jacobian(xdot, X)
     jac_u = ca.jacobian(xdot, U)
@@ -297,7 +297,7 @@ def test_plant_model_finite_with_wires_on_electrode_centres(rows, cols, field_mo
     # neighbours' induced charges pull elsewhere).
     own = np.zeros(structure.n_electrodes)
     middle = [(rows // 2) * cols + cols // 2] if rows % 2 and cols % 2 else []
-    for j in range(n) if field_model == 0 else middle:
+    for j in range(n) if electrostatics == 0 else middle:
         own[:] = 0.0
         own[j] = 1.0
         e_own = f(X0, own, 1.0, P0)

@@ -108,6 +108,7 @@ def run_of():
             base = load_scenario("paper-two-stage-3-k2500")
             scenario = {
                 "matched": base,
+                "superposed": base.with_changes(device={"field": "superposition"}),
                 "zeta-off": mismatched(base, ZETA_OFF),
                 "zeta-off-observed": mismatched(base, ZETA_OFF).with_changes(
                     controller={"positions": "observed"}
@@ -217,10 +218,13 @@ def test_stage2_fields_point_along_the_headings_within_the_bounds(run_of, key):
 # --------------------------------------------------------------------------------------------
 
 
-def test_three_wires_reach_tolerance_in_cosimulation(run_of):
-    """paper-two-stage-3-k2500 as bundled: all three within tolerance at one step during the plan,
-    and after the k steps (the paper's measure) within its 2.81 um."""
-    run = run_of("matched")
+@pytest.mark.parametrize("key", ["matched", "superposed"])
+def test_three_wires_reach_tolerance_in_cosimulation(run_of, key):
+    """paper-two-stage-3-k2500: all three within tolerance at one step during the plan, and after
+    the k steps (the paper's measure) within tolerance. With the field of superposed disks (plant
+    and controller alike, the model of the earlier versions) also within the paper's 2.81 um; the
+    array solved together ends at about 3.1 um (README, Results)."""
+    run = run_of(key)
     s = run["scenario"]
     k, tol = run["k"], s.tolerance_m
     within = np.all(run["errors"] <= tol, axis=1)
@@ -230,7 +234,8 @@ def test_three_wires_reach_tolerance_in_cosimulation(run_of):
     first = int(np.argmax(within))
     assert first <= k
     at_plan_end = run["errors"][k]
-    assert np.max(at_plan_end) <= PAPER_3_K2500_UM * UM, (
+    bound = PAPER_3_K2500_UM * UM if key == "superposed" else tol
+    assert np.max(at_plan_end) <= bound, (
         f"error at the end of the plan {at_plan_end / UM} um (paper: {PAPER_3_K2500_UM} um)"
     )
     # after the plan the electrodes are held at zero, and the wires stay where they are

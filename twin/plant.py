@@ -17,7 +17,7 @@ import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
-from plant_fmu.coupling import FIELD_MODELS
+from plant_fmu.coupling import ELECTROSTATICS
 from plant_fmu.model import Structure
 from plant_fmu.variables import BY_NAME
 
@@ -28,7 +28,7 @@ _FLOAT_PARAMS = (
     "viscosity", "relative_permittivity", "temperature", "height", "pitch", "electrode_radius",
     "omega_ac", "u_bound", "ac_electrode_radius", "ac_electrode_gap",
 )  # fmt: skip
-_INT32_PARAMS = ("substeps", "field_model")
+_INT32_PARAMS = ("substeps", "electrostatics")
 
 
 class PlantError(RuntimeError):
@@ -200,7 +200,7 @@ def scenario_parameters(scenario) -> dict:
         x0=x0[:n], y0=x0[n : 2 * n], theta0=x0[2 * n :],
         u_bound=scenario.device.u_bound_V,
         noise=scenario.run.noise, seed=scenario.run.seed, substeps=scenario.run.substeps,
-        field_model=FIELD_MODELS.index(scenario.field_model()),
+        electrostatics=ELECTROSTATICS.index(scenario.field_model()),
     )  # fmt: skip
     return p
 

@@ -166,7 +166,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     return status;
 }
 
-/* ---- integers and Booleans: seed (UInt64), substeps and field_model (Int32), noise (Boolean) ---- */
+/* ---- integers and Booleans: seed (UInt64), substeps and electrostatics (Int32), noise (Boolean) ---- */
 
 fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[], size_t nValueReferences,
                         fmi3Int32 values[], size_t nValues) {
@@ -174,7 +174,7 @@ fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference valueRef
     if (nValues != nValueReferences) return values_count_error(PLANT(instance), nValueReferences, nValues);
     for (size_t i = 0; i < nValueReferences; i++) {
         int64_t v;
-        if ((valueReferences[i] != VR_SUBSTEPS && valueReferences[i] != VR_FIELD_MODEL) || plant_get_integer(PLANT(instance), valueReferences[i], &v) != PLANT_OK)
+        if ((valueReferences[i] != VR_SUBSTEPS && valueReferences[i] != VR_ELECTROSTATICS) || plant_get_integer(PLANT(instance), valueReferences[i], &v) != PLANT_OK)
             return unsupported(instance, "fmi3GetInt32 on this value reference");
         values[i] = (fmi3Int32)v;
     }
@@ -186,7 +186,7 @@ fmi3Status fmi3SetInt32(fmi3Instance instance, const fmi3ValueReference valueRef
     CHECK_INSTANCE(instance);
     if (nValues != nValueReferences) return values_count_error(PLANT(instance), nValueReferences, nValues);
     for (size_t i = 0; i < nValueReferences; i++) {
-        if (valueReferences[i] != VR_SUBSTEPS && valueReferences[i] != VR_FIELD_MODEL)
+        if (valueReferences[i] != VR_SUBSTEPS && valueReferences[i] != VR_ELECTROSTATICS)
             return unsupported(instance, "fmi3SetInt32 on this value reference");
         if (plant_set_integer(PLANT(instance), valueReferences[i], values[i]) != PLANT_OK) return fmi3Error;
     }

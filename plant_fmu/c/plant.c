@@ -150,7 +150,7 @@ void plant_set_defaults(Plant *p) {
     p->noise = DEFAULT_NOISE;
     p->seed = DEFAULT_SEED;
     p->substeps = DEFAULT_SUBSTEPS;
-    p->field_model = DEFAULT_FIELD_MODEL;
+    p->electrostatics = DEFAULT_ELECTROSTATICS;
     memset(p->C, 0, sizeof p->C);
     for (int i = 0; i < N_WIRES; i++) {
         p->X[i] = p->x0[i];
@@ -285,7 +285,7 @@ PlantStatus plant_exit_initialization(Plant *p) {
     p->res[1] = p->noise_sr;
     plant_noise(p->arg, p->res, p->iw, p->w, 0);
     /* the coupling depends only on the geometry: solved once here, for every step after */
-    double model = (double)p->field_model;
+    double model = (double)p->electrostatics;
     p->arg[0] = p->P;
     p->arg[1] = &model;
     p->res[0] = p->C;
@@ -410,7 +410,7 @@ size_t plant_var_length(unsigned var) {
     size_t len = 0;
     VarKind kind;
     if (float64_slot(&probe, var, &len, &kind)) return len;
-    if (var == VR_NOISE || var == VR_SEED || var == VR_SUBSTEPS || var == VR_FIELD_MODEL) return 1;
+    if (var == VR_NOISE || var == VR_SEED || var == VR_SUBSTEPS || var == VR_ELECTROSTATICS) return 1;
     return 0;
 }
 
@@ -510,21 +510,21 @@ PlantStatus plant_get_float64(Plant *p, unsigned var, size_t first, size_t count
 }
 
 PlantStatus plant_set_integer(Plant *p, unsigned var, int64_t value) {
-    if (var != VR_SEED && var != VR_SUBSTEPS && var != VR_FIELD_MODEL) {
+    if (var != VR_SEED && var != VR_SUBSTEPS && var != VR_ELECTROSTATICS) {
         plant_log(p, PLANT_ERROR, "logStatusError", "unknown integer value reference %u", var);
         return PLANT_ERROR;
     }
     if (check_settable(p, var, KIND_PARAMETER) != PLANT_OK) return PLANT_ERROR;
     if (var == VR_SEED) {
         p->seed = (uint64_t)value;
-    } else if (var == VR_FIELD_MODEL) {
+    } else if (var == VR_ELECTROSTATICS) {
         if (value != 0 && value != 1) {
             plant_log(p, PLANT_ERROR, "logStatusError",
-                      "field_model must be 1 (the conductors solved together) or 0 (isolated disks superposed), got %lld",
+                      "electrostatics must be 1 (the conductors solved together) or 0 (isolated disks superposed), got %lld",
                       (long long)value);
             return PLANT_ERROR;
         }
-        p->field_model = (int32_t)value;
+        p->electrostatics = (int32_t)value;
     } else {
         if (value < 1 || value > 100000) {
             plant_log(p, PLANT_ERROR, "logStatusError", "substeps must be in 1..100000, got %lld", (long long)value);
@@ -538,7 +538,7 @@ PlantStatus plant_set_integer(Plant *p, unsigned var, int64_t value) {
 PlantStatus plant_get_integer(Plant *p, unsigned var, int64_t *value) {
     if (var == VR_SEED) *value = (int64_t)p->seed;
     else if (var == VR_SUBSTEPS) *value = p->substeps;
-    else if (var == VR_FIELD_MODEL) *value = p->field_model;
+    else if (var == VR_ELECTROSTATICS) *value = p->electrostatics;
     else {
         plant_log(p, PLANT_ERROR, "logStatusError", "unknown integer value reference %u", var);
         return PLANT_ERROR;

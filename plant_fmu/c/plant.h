@@ -39,7 +39,7 @@ typedef struct {
     int noise;
     uint64_t seed;
     int32_t substeps;
-    int32_t field_model;     /* 1: the conductors solved together; 0: isolated disks superposed */
+    int32_t electrostatics;  /* 1: the conductors solved together; 0: isolated disks superposed */
     double C[N_COUPLING];    /* coupling: every conductor's mode amplitudes per volt, from P at init */
 
     uint64_t rng[4];
