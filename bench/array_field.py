@@ -4,8 +4,8 @@ disk and with three, each against boundary-element solves of the same geometry a
 counts (its own error shrinks with them), at the wires' height over the array plus one pitch.
 Also the coupling matrix's cost per array size.
 
-Figures: for random voltages in [-1, 1] at random points, |E - E_bem| / |E_bem| (median) and
-|E - E_bem| / rms |E_bem| (90th percentile).
+Figures (``plant_fmu.field_errors``): for random voltages in [-1, 1] at random points,
+|E - E_bem| / |E_bem| (median) and |E - E_bem| / rms |E_bem| (90th percentile).
 Usage: python bench/array_field.py [--points N] [--rings 6 8 10]
 """
 
@@ -17,13 +17,12 @@ import sys
 import time
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from plant_fmu import physics  # noqa: E402
-from plant_fmu.coupling import coupling_matrix, mode_fields_function  # noqa: E402
+from plant_fmu.coupling import coupling_matrix  # noqa: E402
+from plant_fmu.field_errors import MODELS, field_errors, model_fields  # noqa: E402
 from plant_fmu.reference_bem import ArrayBEM  # noqa: E402
 
 
@@ -38,14 +37,7 @@ def main() -> None:
     rng = np.random.default_rng(7)
     n = a.points
     x, y = rng.uniform(-p, cols * p, n), rng.uniform(-p, rows * p, n)
-    U = rng.uniform(-1, 1, (rows * cols, n))
-    xs, ys = ca.SX.sym("x"), ca.SX.sym("y")
-    old = ca.Function("old", [xs, ys], [physics.field_gain(xs, ys, rows, cols, p, 1.0, h)])
-    models = {"superposition": np.asarray(old.map(n)(x, y)).reshape(2, n, -1).transpose(2, 0, 1)}
-    for K in (1, 3):
-        F = mode_fields_function(rows, cols, p, 1.0, h, K)
-        models[f"moment, {K} mode{'s' if K > 1 else ''}"] = np.einsum(
-            "cnk,kj->jcn", np.asarray(F.map(n)(x, y)).reshape(2, n, -1), coupling_matrix(rows, cols, p, K))
+    models = {name: model_fields(name, rows, cols, p, h, x, y) for name in MODELS}
     refs = {}
     for rings in a.rings:
         t0 = time.perf_counter()
@@ -54,12 +46,8 @@ def main() -> None:
     print("| model | " + " | ".join(f"vs BEM, {refs[r][1]} panels: median / p90 (rms)" for r in a.rings) + " |")
     print("|---|" + "---|" * len(a.rings))
     for name, E in models.items():
-        cells = []
-        for rings in a.rings:
-            e, eb = np.einsum("jcn,jn->cn", E, U), np.einsum("jcn,jn->cn", refs[rings][0], U)
-            d, nb = np.hypot(*(e - eb)), np.hypot(*eb)
-            cells.append(f"{100 * np.median(d / nb):.2f} % / {100 * np.percentile(d / np.sqrt(np.mean(nb**2)), 90):.2f} %")
-        print(f"| {name} | " + " | ".join(cells) + " |")
+        cells = [field_errors(E, refs[rings][0]) for rings in a.rings]
+        print(f"| {name} | " + " | ".join(f"{100 * m:.2f} % / {100 * q:.2f} %" for m, q in cells) + " |")
     print("BEM solve times: " + ", ".join(f"{refs[r][1]} panels {refs[r][2]:.1f} s" for r in a.rings))
     for R, C in ((2, 3), (3, 3), (4, 4), (5, 5)):
         times = []

@@ -7,7 +7,9 @@ times dt) - with our steps divided by it.
 
 The two-stage law is open loop and its paper figure is the error after its k steps, so it is run
 for exactly k steps (and the step at which every wire was first within tolerance is given too).
-Usage: python bench/paper_table.py [--only NAME ...] [--baseline]
+Usage: python bench/paper_table.py [--only NAME ...] [--baseline] [--field F] [--nominal-field F]
+(F: array or superposition; --nominal-field superposition measures a controller that predicts with
+superposed disks against the array solved together.)
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from twin.floor import physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
-from nanowire_core.scenario import bundled_scenarios  # noqa: E402
+from nanowire_core.scenario import FIELD_MODELS, bundled_scenarios  # noqa: E402
 
 PAPER = {
     "paper-two-stage-3-k800": "max error 16.7 um",
@@ -68,8 +70,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", metavar="NAME", help="only these scenarios")
     ap.add_argument("--baseline", action="store_true", help="also run the independent-control baseline")
+    ap.add_argument("--field", choices=FIELD_MODELS, help="the plant's field model (default: each scenario's)")
+    ap.add_argument("--nominal-field", choices=FIELD_MODELS, help="the controllers' (default: the plant's)")
     args = ap.parse_args()
     scenarios = [s for s in bundled_scenarios() if s.name in PAPER and (not args.only or s.name in args.only)]
+    for i, sc in enumerate(scenarios):
+        if args.field:
+            sc = sc.with_changes(device={"field": args.field})
+        if args.nominal_field:
+            sc = sc.with_changes(nominal={"field": args.nominal_field})
+        scenarios[i] = sc
     rows = []
     for sc in scenarios:
         names = [sc.controller["name"]] + (["independent"] if args.baseline else [])
@@ -78,7 +88,8 @@ def main() -> None:
             rows.append(r)
             print(f"{r['scenario']} {r['method']}: steps {r['steps']}, max error {r['max_err']:.2f} um, "
                   f"{r['wall']:.0f} s", file=sys.stderr)  # fmt: skip
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}\n")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}; "
+          f"plant field {args.field or 'as bundled'}, controllers' field {args.nominal_field or 'as the plant'}\n")
     print("| scenario | method | wires | paper | our steps | our max final error (um) | success | "
           "solve median / p95 (ms) | floor (steps) | steps / floor |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|")

@@ -50,6 +50,7 @@ class ArrayFEM:
     sizes: MeshSizes = field(default_factory=MeshSizes)
     extra: list[tuple[float, float, float]] = field(default_factory=list)  # (x, y, radius) at 0 V
     max_tets: int = 1_500_000
+    tol: float = 1e-10  # conjugate gradients' relative residual
 
     def __post_init__(self) -> None:
         grid = [(c * self.pitch, r * self.pitch, 1.0) for r in range(self.rows) for c in range(self.cols)]
@@ -176,7 +177,7 @@ class ArrayFEM:
             u = np.zeros(basis.N)
             u[fixed] = g
             residuals: list[float] = []
-            u[free] = amg.solve(-(A_fd @ g), tol=1e-10, accel="cg", maxiter=300, residuals=residuals)
+            u[free] = amg.solve(-(A_fd @ g), tol=self.tol, accel="cg", maxiter=300, residuals=residuals)
             self._solutions.append(u)
             self.iterations.append(len(residuals))
         self.timings["solve"] = time.perf_counter() - t0
@@ -237,7 +238,7 @@ def _probe_matrix(basis, points: np.ndarray):
 
     cells = _containing_tets(basis.mesh, points)
     local = basis.mapping.invF(points[:, :, None], tind=cells)
-    values = np.array([basis.elem.gbasis(basis.mapping, local, k, tind=cells)[0].value[:, 0]
+    values = np.array([np.asarray(basis.elem.gbasis(basis.mapping, local, k, tind=cells)[0])[:, 0]
                        for k in range(basis.Nbfun)])  # fmt: skip
     rows = np.tile(np.arange(points.shape[1]), basis.Nbfun)
     cols = basis.element_dofs[:, cells].ravel()

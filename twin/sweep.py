@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from nanowire_core.scenario import FIELD_MODELS
+
 RESULT_COLUMNS = [
     "case", "family", "scenario", "controller", "rows", "cols", "wires", "mismatch", "noise", "seed",
     "success", "steps", "floor_steps", "steps_per_floor", "max_final_error_um", "final_error_um",
@@ -93,6 +95,8 @@ class Family:
     max_steps: int | None = None
     draws: str | None = None  # draw as the family of this name does (the same wires and moves)
     sensing: dict | None = None  # the scenarios' [sensing] table
+    field: str | None = None  # the plant's field model ([device] field)
+    nominal_field: str | None = None  # the controllers' ([nominal] field)
 
 
 @dataclass
@@ -140,11 +144,14 @@ def _family(t: Any, i: int, path: Path) -> Family:
     if not isinstance(t.get("name"), str) or not t["name"]:
         raise SpecError(f'{path}: {key}.name: missing; add name = "my-family"')
     kw: dict[str, Any] = {"name": t["name"]}
-    for k in ("base", "draws"):
+    for k in ("base", "draws", "field", "nominal_field"):
         if k in t:
             if not isinstance(t[k], str) or not t[k]:
                 raise SpecError(f"{path}: {key}.{k}: expected a name, got {t[k]!r}")
             kw[k] = t[k]
+    for k in ("field", "nominal_field"):
+        if k in kw and kw[k] not in FIELD_MODELS:
+            raise SpecError(f"{path}: {key}.{k}: unknown field model {kw[k]!r}; use one of: {', '.join(FIELD_MODELS)}")
     if "sensing" in t:
         if not isinstance(t["sensing"], dict):
             raise SpecError(f"{path}: {key}.sensing: expected a table like {{ position_noise_um = 0.5 }}")
@@ -288,8 +295,13 @@ def family_scenario(fam: Family, index: int, seed: int) -> dict:
         run["tolerance_um"] = fam.tolerance_um
     if fam.max_steps is not None:
         run["max_steps"] = fam.max_steps
+    if fam.field is not None:
+        dev = {**dev, "field": fam.field}
+    nominal = nominal if fam.mismatch else {}
+    if fam.nominal_field is not None:
+        nominal = {**nominal, "field": fam.nominal_field}
     out = {**base, "name": f"{fam.name}-{index:04d}", "description": f"family {fam.name}, case {index}",
-           "device": dev, "run": run, "wires": wires, "nominal": nominal if fam.mismatch else {}}  # fmt: skip
+           "device": dev, "run": run, "wires": wires, "nominal": nominal}  # fmt: skip
     if fam.sensing is not None:
         out["sensing"] = dict(fam.sensing)
     return out
