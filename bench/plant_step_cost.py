@@ -45,13 +45,15 @@ def main() -> None:
     ap.add_argument("--wires", type=int, default=6)
     ap.add_argument("--ac-electrodes", action="store_true", help="the current FMU with the four AC electrodes")
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--noise", action="store_true", help="Brownian increments on (18 normal draws per substep)")
     args = ap.parse_args()
     s = Structure(args.rows, args.cols, args.wires, args.ac_electrodes)
     voltages = np.random.default_rng(0).choice([-5.0, 5.0], size=(STEPS, s.n_electrodes))
-    runners = {"array": (cached_fmu(s), {"substeps": SUBSTEPS, "electrostatics": 1}),
-               "current, electrostatics 0": (cached_fmu(s), {"substeps": SUBSTEPS, "electrostatics": 0})}  # fmt: skip
+    common = {"substeps": SUBSTEPS, "noise": args.noise}
+    runners = {"array": (cached_fmu(s), {**common, "electrostatics": 1}),
+               "current, electrostatics 0": (cached_fmu(s), {**common, "electrostatics": 0})}  # fmt: skip
     if args.baseline:
-        runners["baseline"] = (args.baseline, {"substeps": SUBSTEPS})
+        runners["baseline"] = (args.baseline, common)
     opened = {}
     try:
         for name, (path, params) in runners.items():
@@ -64,7 +66,8 @@ def main() -> None:
     finally:
         for runner in opened.values():
             runner.close()
-    print(f"{s.rows} x {s.cols}, {s.n_wires} wires{', AC electrodes' if s.ac_electrodes else ''}: "
+    print(f"{s.rows} x {s.cols}, {s.n_wires} wires{', AC electrodes' if s.ac_electrodes else ''}"
+          f"{', noise on' if args.noise else ''}: "
           f"median of {args.rounds} rounds of {STEPS} steps x {SUBSTEPS} substeps")  # fmt: skip
     med = {name: statistics.median(t) for name, t in times.items()}
     for name, m in med.items():

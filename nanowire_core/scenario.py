@@ -162,9 +162,17 @@ class Device:
         """The four quadrupole electrodes as (x, y, width, height) rectangles, um, for drawing:
         west, south, east and north of the array, beyond the region starts and targets may use.
 
-        Schematic: the model takes the quadrupole's rotating field as a rotation rate of each wire
-        (no geometry enters the physics), so their size and place here only show where they are.
+        With ``ac_electrodes`` they are conductors of the DC field, disks of their radius (the
+        rectangles are the squares around them, ``plant_fmu.physics.ac_electrode_centres``).
+        Otherwise they are schematic: the model takes the quadrupole's rotating field as a rotation
+        rate of each wire, so their size and place here only show where they are.
         """
+        if self.ac_electrodes:
+            from plant_fmu import physics
+
+            r = self.ac_electrode_radius_um
+            centres = physics.ac_electrode_centres(self.rows, self.cols, self.pitch_um, r, self.ac_electrode_gap_um)
+            return [(float(x) - r, float(y) - r, 2 * r, 2 * r) for x, y in centres]
         x0, x1, y0, y1 = self.bounds_um()
         gap = t = 0.25 * self.pitch_um
         return [
@@ -176,8 +184,9 @@ class Device:
 
     def bounds_um(self) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) allowed for starts and targets: the array plus one pitch."""
-        p = self.pitch_um
-        return (-p, self.cols * p, -p, self.rows * p)
+        from plant_fmu import physics
+
+        return tuple(float(v) for v in physics.region_bounds(self.rows, self.cols, self.pitch_um))
 
 
 @dataclass(frozen=True)

@@ -184,16 +184,21 @@ class PlantModel:
     def _wire_motion(self) -> ca.Function:
         return self._wire(False)
 
-    def _wire_outputs(self, X, U, s_ac, P, C, with_stiffness: bool = False):
-        """(5 or 6, n): vx, vy, omega, Ex, Ey [and the heading's stiffness] of every wire."""
+    def _wire_inputs(self, U, s_ac, P, C) -> tuple:
+        """What every wire shares, formed once per call (per RK4 substep, not per stage): the
+        per-wire parameters, alpha = C U and the globals."""
         n = self.structure.n_wires
-        xyt = ca.reshape(X, n, 3).T
         wp = ca.vertcat(*[ca.reshape(self._param(k, P), 1, n) for k in ("zeta_par", "zeta_perp", "epsilon", "kappa")])
         g = ca.vertcat(*[s_ac if k == "s_ac" else self._param(k, P) for k in _WIRE_GLOBALS])
-        return self._wires(with_stiffness)(xyt, wp, ca.mtimes(C, U), g)
+        return wp, ca.mtimes(C, U), g
 
-    def _rhs_expr(self, X, U, s_ac, P, C):
-        out = self._wire_outputs(X, U, s_ac, P, C)
+    def _wire_outputs(self, X, U, s_ac, P, C, with_stiffness: bool = False, shared=None):
+        """(5 or 6, n): vx, vy, omega, Ex, Ey [and the heading's stiffness] of every wire."""
+        wp, alpha, g = shared or self._wire_inputs(U, s_ac, P, C)
+        return self._wires(with_stiffness)(ca.reshape(X, self.structure.n_wires, 3).T, wp, alpha, g)
+
+    def _rhs_expr(self, X, U, s_ac, P, C, shared=None):
+        out = self._wire_outputs(X, U, s_ac, P, C, shared=shared)
         return ca.vertcat(out[0, :].T, out[1, :].T, out[2, :].T)
 
     @cached_property
@@ -228,7 +233,8 @@ class PlantModel:
     def rk4(self) -> ca.Function:
         """One classic RK4 substep of length h with U and s_ac held."""
         X, U, s_ac, P, h, C = self._mx
-        x_next = rk4_step(lambda x: self._rhs_expr(x, U, s_ac, P, C), X, h)
+        shared = self._wire_inputs(U, s_ac, P, C)
+        x_next = rk4_step(lambda x: self._rhs_expr(x, U, s_ac, P, C, shared), X, h)
         return ca.Function("plant_rk4", [X, U, s_ac, P, h, C], [x_next], ["X", "U", "s_ac", "P", "h", "C"],
                            ["X_next"])  # fmt: skip
 

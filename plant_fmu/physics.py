@@ -74,11 +74,15 @@ DISK_MODES = ("uniform", "tilt_x", "tilt_y")
 
 
 def disk_mode_terms(r2, z, a):
-    """(s, q, T, theta) of the disk modes at rho^2 = r2 and height z, from ``disk_terms``."""
+    """(s, q, T, theta) of the disk modes at rho^2 = r2 and height z, from ``disk_terms``.
+
+    theta = atan(a / T), which is atan2(a, T) for T > 0 (everywhere off the disk itself, where
+    a / T = inf still gives pi / 2) at about half atan2's cost in the plant's C.
+    """
     s, s2 = disk_terms(r2, z, a)
     q = 0.25 * s2
     t = ca.sqrt(ca.fmax(q - a * a, 0.0))
-    return s, q, t, ca.atan2(a, t)
+    return s, q, t, ca.atan(a / t)
 
 
 def disk_mode_potentials(dx, dy, z, a):
@@ -95,10 +99,10 @@ def disk_mode_fields(dx, dy, z, a):
     divided by pi^2 is ``disk_field``.
     """
     s, q, t, th = disk_mode_terms(dx * dx + dy * dy, z, a)
-    g0 = 2.0 * math.pi * a * t / (q * s)
-    a1 = (th - a * t / q) / a**3
-    h1 = math.pi * a**3 * 2.0 * t / (q * q * s)
-    c1 = math.pi * a**3 * a1
+    inv = 1.0 / (q * s)  # the one division: 1 / q = s * inv
+    g0 = 2.0 * math.pi * a * t * inv
+    h1 = g0 * a * a * (s * inv)  # pi a^3 2 T / (q^2 s)
+    c1 = math.pi * (th - a * t * (s * inv))  # pi a^3 A1
     return [(g0 * dx, g0 * dy), (h1 * dx * dx - c1, h1 * dx * dy), (h1 * dx * dy, h1 * dy * dy - c1)]
 
 

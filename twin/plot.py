@@ -112,7 +112,10 @@ def _draw_chip(ax, scenario, dc_fill: bool = True) -> None:
                             edgecolor="#b08930", alpha=0.6 if dc_fill else 1.0, zorder=0))  # fmt: skip
         ax.annotate(f"{j + 1}", (cx, cy), ha="center", va="center", fontsize=7, color="#8a6a20", zorder=0)
     for k, (x, y, w, h) in enumerate(d.ac_electrodes_um()):
-        ax.add_patch(Rectangle((x, y), w, h, facecolor="#c9d6ea", edgecolor="#5b7bb0", zorder=0))
+        if d.ac_electrodes:  # conductors of the DC field, disks as the model has them
+            ax.add_patch(Circle((x + w / 2, y + h / 2), w / 2, facecolor="#c9d6ea", edgecolor="#5b7bb0", zorder=0))
+        else:
+            ax.add_patch(Rectangle((x, y), w, h, facecolor="#c9d6ea", edgecolor="#5b7bb0", zorder=0))
         ax.annotate(f"AC{k + 1}", (x + w / 2, y + h / 2), ha="center", va="center", fontsize=7, color="#2d4d80")
     x0, y0, w, h = np.array(d.ac_electrodes_um()).T
     ax.set_xlim(float(np.min(x0)) - 20, float(np.max(x0 + w)) + 20)
