@@ -8,7 +8,9 @@ The coarser levels are also compared with the finest: the finite elements' own e
 
 With --ac-electrodes the four AC electrodes (disks at 0 V, radius 150 um, 75 um beyond the region)
 are conductors of the finite-element problem too, and the moment method is shown with and without
-them.
+them. With --cover grounded|insulating the fluid is a cylinder under the channel's cover at
+--cover-height radii (4: 300 um), the moment method shown with and without the cover's images;
+an insulating cover needs a wide cylinder (--ball 80), whose side is insulating too.
 
     python bench/array_field_fem.py --levels coarse medium fine     # fine: about 5 GB, 5 minutes
 """
@@ -16,6 +18,7 @@ them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import resource
 import sys
@@ -44,9 +47,14 @@ def main() -> None:
     ap.add_argument("--levels", nargs="+", choices=list(LEVELS), default=["coarse", "medium"])
     ap.add_argument("--points", type=int, default=2000)
     ap.add_argument("--ac-electrodes", action="store_true")
+    ap.add_argument("--cover", choices=["grounded", "insulating"])
+    ap.add_argument("--cover-height", type=float, default=4.0, help="radii")
+    ap.add_argument("--ball", type=float, help="the domain's radius in radii (default: each level's)")
     a = ap.parse_args()
+    cover = (a.cover, a.cover_height) if a.cover else None
     print(f"{platform.processor() or platform.machine()}, Python {platform.python_version()}; {ROWS} x {COLS} disks, "
-          f"pitch {PITCH:g} radii, height {HEIGHT:.3f} radii{', with the AC electrodes' if a.ac_electrodes else ''}")
+          f"pitch {PITCH:g} radii, height {HEIGHT:.3f} radii{', with the AC electrodes' if a.ac_electrodes else ''}"
+          f"{f', under a {a.cover} cover at {a.cover_height:g} radii' if cover else ''}")
     rng = np.random.default_rng(11)
     x, y = rng.uniform(-PITCH, COLS * PITCH, a.points), rng.uniform(-PITCH, ROWS * PITCH, a.points)
     extra = []
@@ -55,18 +63,22 @@ def main() -> None:
     refs = {}
     for level in a.levels:
         t0 = time.perf_counter()
-        fem = ArrayFEM(ROWS, COLS, PITCH, LEVELS[level], extra=extra)
+        sizes = LEVELS[level] if a.ball is None else dataclasses.replace(LEVELS[level], ball=a.ball)
+        fem = ArrayFEM(ROWS, COLS, PITCH, sizes, extra=extra, cover=cover)
         refs[level] = fem.fields(x, y, HEIGHT)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-        print(f"{level}: {LEVELS[level]}: {fem.n_tets} tetrahedra, {fem.n_dofs} DOFs; "
+        print(f"{level}: {sizes}: {fem.n_tets} tetrahedra, {fem.n_dofs} DOFs; "
               + ", ".join(f"{k} {v:.1f} s" for k, v in fem.timings.items())
               + f"; CG iterations {fem.iterations}; {time.perf_counter() - t0:.0f} s in all; peak RSS {peak:.1f} GB")
         del fem
     models = {name: model_fields(name, ROWS, COLS, PITCH, HEIGHT, x, y) for name in MODELS}
-    if a.ac_electrodes:
-        models = {f"{k} (no AC electrodes)": v for k, v in models.items()}
-        models["moment, 3 modes, with the AC electrodes"] = model_fields("moment, 3 modes", ROWS, COLS, PITCH,
-                                                                        HEIGHT, x, y, ac=AC)  # fmt: skip
+    suffix = ", ".join(w for w, on in (("no AC electrodes", a.ac_electrodes), ("no cover", cover)) if on)
+    if suffix:
+        models = {f"{k} ({suffix})": v for k, v in models.items()}
+    if a.ac_electrodes or cover:
+        what = ", ".join(w for w, on in (("the AC electrodes", a.ac_electrodes), (f"the {a.cover} cover", cover)) if on)
+        models[f"moment, 3 modes, with {what}"] = model_fields("moment, 3 modes", ROWS, COLS, PITCH, HEIGHT, x, y,
+                                                               ac=AC if a.ac_electrodes else None, cover=cover)  # fmt: skip
     finest = a.levels[-1]
     for level in a.levels[:-1]:
         models[f"finite elements, {level}"] = refs[level]

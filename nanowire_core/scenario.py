@@ -16,6 +16,8 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     ac_electrodes = false                # optional: the four AC electrodes as conductors at 0 V DC
     ac_electrode_radius_um = 150.0       # ... as disks of this radius,
     ac_electrode_gap_um = 75.0           # ... their edges this far beyond the wires' region
+    cover = "none"                       # optional: the channel's cover, "grounded" or "insulating"
+    cover_height_um = 300.0              # ... this far above the array, above the wires
 
     [fluid]                              # optional, default mineral oil (docs/physics.md section 6)
     viscosity_Pa_s = 0.217, relative_permittivity = 2.17, temperature_K = 298.0
@@ -132,6 +134,7 @@ class ScenarioError(ValueError):
 
 
 FIELD_MODELS = ("array", "superposition")
+COVERS = ("none", "grounded", "insulating")
 
 
 @dataclass(frozen=True)
@@ -146,6 +149,8 @@ class Device:
     ac_electrodes: bool = False
     ac_electrode_radius_um: float = 150.0
     ac_electrode_gap_um: float = 75.0
+    cover: str = "none"
+    cover_height_um: float = 300.0
 
     @property
     def n_electrodes(self) -> int:
@@ -440,10 +445,18 @@ def _parse_device(c: _Checker, raw: Any) -> Device:
         extra["field"] = _parse_field_model(c, t["field"], "device.field")
     if "ac_electrodes" in t:
         extra["ac_electrodes"] = c.boolean(t["ac_electrodes"], "device.ac_electrodes")
-    for k in ("ac_electrode_radius_um", "ac_electrode_gap_um"):
+    for k in ("ac_electrode_radius_um", "ac_electrode_gap_um", "cover_height_um"):
         if k in t:
             extra[k] = c.number(t[k], f"device.{k}")
         c.positive(extra[k], f"device.{k}")
+    if "cover" in t:
+        cover = c.string(t["cover"], "device.cover")
+        if cover not in COVERS:
+            c.fail("device.cover", f"unknown cover {cover!r}", f"use one of: {', '.join(COVERS)}")
+        extra["cover"] = cover
+    if extra["cover"] != "none" and not extra["cover_height_um"] > vals["height_um"]:
+        c.fail("device.cover_height_um", f"must be above height_um = {vals['height_um']:g} (the wires move under "
+               f"the cover), got {extra['cover_height_um']:g}")  # fmt: skip
     return Device(rows=rows, cols=cols, **vals, **extra)
 
 
@@ -755,7 +768,8 @@ class Scenario:
         """The plant's structure (rows, cols, number of wires): what fixes one FMU."""
         from plant_fmu.model import Structure
 
-        return Structure(self.device.rows, self.device.cols, self.n_wires, self.device.ac_electrodes)
+        d = self.device
+        return Structure(d.rows, d.cols, self.n_wires, d.ac_electrodes, d.cover)
 
     # ---- SI for the plant and the controllers ------------------------------------------------
 
@@ -784,6 +798,7 @@ class Scenario:
             omega_ac=self.ac.omega_rad_s,
             ac_electrode_radius=self.device.ac_electrode_radius_um * UM,
             ac_electrode_gap=self.device.ac_electrode_gap_um * UM,
+            cover_height=self.device.cover_height_um * UM,
         )
         return out
 
@@ -793,7 +808,8 @@ class Scenario:
         d = self.device
         ac = (d.ac_electrode_radius_um * UM, d.ac_electrode_gap_um * UM) if d.ac_electrodes else (None, None)
         return dict(rows=d.rows, cols=d.cols, pitch=d.pitch_um * UM, radius=d.electrode_radius_um * UM,
-                    height=d.height_um * UM, field=self.field_model(nominal), ac_radius=ac[0], ac_gap=ac[1])  # fmt: skip
+                    height=d.height_um * UM, field=self.field_model(nominal), ac_radius=ac[0], ac_gap=ac[1],
+                    cover=d.cover, cover_height=d.cover_height_um * UM if d.cover != "none" else None)  # fmt: skip
 
     def field_model(self, nominal: bool = False) -> str:
         """How the DC field is computed: the plant's ([device] field) or the controllers'

@@ -64,57 +64,115 @@ def _tests(K: int, b) -> tuple:
 
 @lru_cache(maxsize=4)
 def _point_potentials(K: int) -> ca.Function:
-    """(x, y, b) -> the first K unit-mode potentials of a disk of radius b at (x, y), z = 0."""
-    x, y, b = ca.SX.sym("x"), ca.SX.sym("y"), ca.SX.sym("b")
-    pots = physics.disk_mode_potentials(x, y, 0.0, b)[:K]
-    return ca.Function("mode_potentials", [x, y, b], [ca.vertcat(*pots)])
+    """(x, y, z, b) -> the first K unit-mode potentials of a disk of radius b at (x, y, z)."""
+    x, y, z, b = ca.SX.sym("x"), ca.SX.sym("y"), ca.SX.sym("z"), ca.SX.sym("b")
+    pots = physics.disk_mode_potentials(x, y, z, b)[:K]
+    return ca.Function("mode_potentials", [x, y, z, b], [ca.vertcat(*pots)])
 
 
 @lru_cache(maxsize=4)
 def _pair_block(K: int) -> ca.Function:
-    """(dx, dy, b_i, b_k) -> G's K x K block: disk i (centre at (dx, dy) from disk k's) tested
-    against disk k's mode potentials."""
-    dx, dy, bi, bk = (ca.MX.sym(n) for n in ("dx", "dy", "bi", "bk"))
+    """(dx, dy, dz, b_i, b_k, c) -> G's K x K block: disk i (centre at (dx, dy, dz) from disk k's)
+    tested against disk k's mode potentials, the uniform mode's less the constant c (an
+    insulating cover's images lose their 1 / Z so; 0 otherwise)."""
+    dx, dy, dz, bi, bk, c = (ca.MX.sym(n) for n in ("dx", "dy", "dz", "bi", "bk", "c"))
     x, y, test = _tests(K, bi)
-    phi = _point_potentials(K).map(N_RADIAL * N_ANGLE, "serial")(x + dx, y + dy, bk)  # K x Q
-    return ca.Function("pair_block", [dx, dy, bi, bk], [ca.mtimes(test, phi.T)])
+    phi = _point_potentials(K).map(N_RADIAL * N_ANGLE, "serial")(x + dx, y + dy, dz, bk)  # K x Q
+    block = ca.mtimes(test, phi.T) - ca.horzcat(c * ca.sum2(test), ca.MX(K, K - 1))
+    return ca.Function("pair_block", [dx, dy, dz, bi, bk, c], [block])
 
 
-def _self_block(K: int, b):
-    """A disk against its own modes: their potentials on it are pi^2, (pi^2/2) x and (pi^2/2) y."""
+@lru_cache(maxsize=4)
+def _far_images_block(K: int) -> ca.Function:
+    """(dx, dy, b_i, b_k, H) -> the insulating cover's images beyond COVER_IMAGES pairs, as two
+    lines of charge 1 / (2 H) per unit charge 2 pi b_k, potentials less their 1 / Z (only the
+    uniform mode: the tilts carry no charge): sum 2 (1 / 2H) ln(2 Z0 / (Z0 + R0)), Z0 = (2N + 1) H."""
+    dx, dy, bi, bk, H = (ca.MX.sym(n) for n in ("dx", "dy", "bi", "bk", "H"))
+    x, y, test = _tests(K, bi)
+    z0 = (2 * physics.COVER_IMAGES + 1) * H
+    r0 = ca.sqrt((x + dx) ** 2 + (y + dy) ** 2 + z0**2)
+    tail = 2.0 * math.pi * bk * (1.0 / H) * ca.log(2.0 * z0 / (z0 + r0))  # 1 x Q
+    block = ca.horzcat(ca.mtimes(test, tail.T), ca.MX(K, K - 1))
+    return ca.Function("far_images_block", [dx, dy, bi, bk, H], [block])
+
+
+@lru_cache(maxsize=4)
+def _self_block(K: int) -> ca.Function:
+    """b -> a disk against its own modes: their potentials on it are pi^2, (pi^2/2) x and (pi^2/2) y."""
+    b = ca.MX.sym("b")
     x, y, test = _tests(K, b)
     on = ca.vertcat(math.pi**2 * ca.DM.ones(1, x.numel()), 0.5 * math.pi**2 * x, 0.5 * math.pi**2 * y)[:K, :]
-    return ca.mtimes(test, on.T)
+    return ca.Function("self_block", [b], [ca.mtimes(test, on.T)])
+
+
+def _scatter(K: int, D: int, blocks: list[tuple[int, int, float]]) -> ca.DM:
+    """The constant sparse matrix that adds weighted K x K blocks (column-major, side by side) into
+    vec(G): one sparse product in the generated C rather than a copy per block."""
+    rows, cols, vals = [], [], []
+    for m, (i, k, w) in enumerate(blocks):
+        for c in range(K):
+            for r in range(K):
+                rows.append((k * K + c) * D * K + i * K + r)  # G[i K + r, k K + c], column-major
+                cols.append(m * K * K + c * K + r)
+                vals.append(w)
+    return ca.DM.triplet(rows, cols, ca.DM(vals), D * K * D * K, len(blocks) * K * K)
 
 
 @lru_cache(maxsize=32)
-def coupling_function(n_disks: int, n_driven: int, modes: int = MODES) -> ca.Function:
-    """(cx, cy, b) -> X (n_disks K x n_driven), every length in units of the electrode radius.
+def coupling_function(n_disks: int, n_driven: int, modes: int = MODES, cover: str = "none") -> ca.Function:
+    """(cx, cy, b[, H]) -> X (n_disks K x n_driven), every length in units of the electrode radius.
 
-    cx, cy, b: the disks' centres and radii (n_disks each), the driven electrodes first. Column j
-    holds every disk's mode amplitudes with electrode j at 1 V and every other conductor at 0 V,
-    rows (disk, mode) disk-major. ``modes`` K: 3 (the uniform mode and the tilts) or 1 (the uniform
-    mode alone).
+    cx, cy, b: the disks' centres and radii (n_disks each), the driven electrodes first; H the
+    cover's height when there is one (``physics.COVERS``). Column j holds every disk's mode
+    amplitudes with electrode j at 1 V and every other conductor at 0 V, rows (disk, mode)
+    disk-major. ``modes`` K: 3 (the uniform mode and the tilts) or 1 (the uniform mode alone).
+
+    Under an insulating cover nothing fixes the potential far down the channel: the conductors'
+    charges sum to zero and all of them float together by one constant, an extra unknown. That
+    neutrality also makes the images' subtracted 1 / Z exact.
     """
     if modes not in (1, MODES):
         raise ValueError(f"modes must be 1 or {MODES}, got {modes!r}")
     if not 1 <= n_driven <= n_disks:
         raise ValueError(f"need 1 <= n_driven <= n_disks, got {n_driven} of {n_disks}")
+    if cover not in physics.COVERS:
+        raise ValueError(f"cover must be one of {physics.COVERS}, got {cover!r}")
     K, D = modes, n_disks
-    cx, cy, b = ca.MX.sym("cx", D), ca.MX.sym("cy", D), ca.MX.sym("b", D)
-    pairs = [(i, k) for i in range(D) for k in range(D) if i != k]
-    blocks = {}
+    cx, cy, b, H = ca.MX.sym("cx", D), ca.MX.sym("cy", D), ca.MX.sym("b", D), ca.MX.sym("H")
+    pairs = [(i, k, 0, 1.0) for i in range(D) for k in range(D) if i != k]
+    if cover != "none":
+        pairs += [(i, k, n, w) for i in range(D) for k in range(D) for n, w in physics.cover_images(cover)]
+    parts, placed = [ca.vec(_self_block(K).map(D, "serial")(b.T))], [(i, i, 1.0) for i in range(D)]
     if pairs:
-        ii, kk = [i for i, _ in pairs], [k for _, k in pairs]
-        out = _pair_block(K).map(len(pairs), "serial")(
-            (cx[ii] - cx[kk]).T, (cy[ii] - cy[kk]).T, b[ii].T, b[kk].T)  # K x (K pairs)
-        blocks = {pair: out[:, n * K:(n + 1) * K] for n, pair in enumerate(pairs)}
-    G = ca.blockcat([[_self_block(K, b[i]) if i == k else blocks[i, k] for k in range(D)] for i in range(D)])
-    charge = [2.0 * math.pi * b[j] for j in range(n_driven)]  # int 1 / sqrt(b^2 - rho^2) dA; tilts: 0
+        ii, kk = [p[0] for p in pairs], [p[1] for p in pairs]
+        dz = ca.DM([2.0 * p[2] for p in pairs]).T * H
+        # an insulating cover's images lose their charge's 1 / |Z| (2 pi b_k / |2 n H|)
+        mono = ca.DM([1.0 / (2.0 * abs(p[2])) if cover == "insulating" and p[2] else 0.0 for p in pairs]).T
+        parts.append(ca.vec(_pair_block(K).map(len(pairs), "serial")(
+            (cx[ii] - cx[kk]).T, (cy[ii] - cy[kk]).T, dz, b[ii].T, b[kk].T, mono * 2.0 * math.pi * b[kk].T / H)))
+        placed += [(i, k, w) for i, k, _, w in pairs]
+    if cover == "insulating":
+        ii, kk = [i for i in range(D) for _ in range(D)], [k for _ in range(D) for k in range(D)]
+        parts.append(ca.vec(_far_images_block(K).map(D * D, "serial")(
+            (cx[ii] - cx[kk]).T, (cy[ii] - cy[kk]).T, b[ii].T, b[kk].T, H)))
+        placed += [(i, k, 1.0) for i, k in zip(ii, kk)]
+    G = ca.reshape(ca.mtimes(_scatter(K, D, placed), ca.vertcat(*parts)), D * K, D * K)
     B = ca.MX(D * K, n_driven)
     for j in range(n_driven):
-        B[j * K, j] = charge[j]
-    return ca.Function("coupling", [cx, cy, b], [ca.solve(G, B, "qr")], ["cx", "cy", "b"], ["X"])
+        B[j * K, j] = 2.0 * math.pi * b[j]  # int 1 / sqrt(b^2 - rho^2) dA; the tilts' is 0
+    if cover == "insulating":
+        ones = ca.MX(D * K, 1)
+        charge = ca.MX(1, D * K)
+        for i in range(D):
+            ones[i * K] = 2.0 * math.pi * b[i]  # the floating constant, tested: int sigma_p dA
+            charge[i * K] = 2.0 * math.pi * b[i]  # each uniform mode's charge; the tilts' is 0
+        G = ca.blockcat([[G, -ones], [charge, ca.MX(1, 1)]])
+        B = ca.vertcat(B, ca.MX(1, n_driven))
+        X = ca.solve(G, B, "qr")[: D * K, :]
+    else:
+        X = ca.solve(G, B, "qr")
+    inputs, names = [cx, cy, b] + ([H] if cover != "none" else []), ["cx", "cy", "b"] + (["H"] if cover != "none" else [])
+    return ca.Function("coupling", inputs, [X], names, ["X"])
 
 
 def grid_disks(rows: int, cols: int, pitch_over_radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -144,33 +202,39 @@ def si_coupling(rows: int, cols: int, pitch: float, radius: float, modes: int = 
     return X * np.asarray(si_scale(float(radius), rows * cols, modes)).ravel()[:, None]
 
 
-def chip_coupling(rows: int, cols: int, pitch, radius, ac_radius=None, ac_gap=None, modes: int = MODES):
+def chip_coupling(rows: int, cols: int, pitch, radius, ac_radius=None, ac_gap=None, modes: int = MODES,
+                  cover: str = "none", cover_height=None):  # fmt: skip
     """X in SI for the chip's conductors (``physics.chip_disks``): the array, and the four AC
-    electrodes at 0 V when ac_radius is given. CasADi: numbers give a DM, MX symbols an MX."""
+    electrodes at 0 V when ac_radius is given, under a cover of a kind of ``physics.COVERS`` at
+    cover_height. CasADi: numbers give a DM, MX symbols an MX."""
     centres, radii = physics.chip_disks(rows, cols, pitch, radius, ac_radius, ac_gap)
     D, M = len(centres), rows * cols
     cx, cy = (ca.vertcat(*[c[k] for c in centres]) / radius for k in (0, 1))
-    X = coupling_function(D, M, modes)(cx, cy, ca.vertcat(*radii) / radius)
+    args = [cx, cy, ca.vertcat(*radii) / radius] + ([cover_height / radius] if cover != "none" else [])
+    X = coupling_function(D, M, modes, cover)(*args)
     return X * ca.repmat(si_scale(radius, D, modes), 1, M)
 
 
 @lru_cache(maxsize=64)
-def _numeric_coupling(rows: int, cols: int, pitch: float, radius: float, ac_radius, ac_gap) -> np.ndarray:
-    return np.asarray(chip_coupling(rows, cols, pitch, radius, ac_radius, ac_gap))
+def _numeric_coupling(rows: int, cols: int, pitch: float, radius: float, ac_radius, ac_gap, cover: str,
+                      cover_height) -> np.ndarray:  # fmt: skip
+    return np.asarray(chip_coupling(rows, cols, pitch, radius, ac_radius, ac_gap, MODES, cover, cover_height))
 
 
 def array_field_gain(x, y, rows: int, cols: int, pitch: float, radius: float, height: float,
-                     field: str = "array", ac_radius: float | None = None, ac_gap: float | None = None):  # fmt: skip
+                     field: str = "array", ac_radius: float | None = None, ac_gap: float | None = None,
+                     cover: str = "none", cover_height: float | None = None):  # fmt: skip
     """Field per volt of every electrode at (x, y), 2 x M, under a field model of ELECTROSTATICS for a
     chip of given (numeric) geometry: what the controllers predict with and the plots draw. With
-    "superposition" the AC electrodes play no part (an isolated disk knows no other conductor)."""
+    "superposition" neither the AC electrodes nor the cover play a part (an isolated disk knows no
+    other conductor)."""
     if field not in ELECTROSTATICS:
         raise ValueError(f"field must be one of {ELECTROSTATICS}, got {field!r}")
     if field == "superposition":
         return physics.field_gain(x, y, rows, cols, pitch, radius, height)
-    X = _numeric_coupling(rows, cols, float(pitch), float(radius), ac_radius, ac_gap)
+    X = _numeric_coupling(rows, cols, float(pitch), float(radius), ac_radius, ac_gap, cover, cover_height)
     centres, radii = physics.chip_disks(rows, cols, pitch, radius, ac_radius, ac_gap)
-    return physics.coupled_field_gain(x, y, centres, radii, height, ca.DM(X))
+    return physics.coupled_field_gain(x, y, centres, radii, height, ca.DM(X), MODES, cover, cover_height)
 
 
 def superposition_coupling(n_disks: int, n_driven: int, modes: int = MODES) -> np.ndarray:

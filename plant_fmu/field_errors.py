@@ -19,9 +19,10 @@ MODELS = ("superposition", "moment, 1 mode", "moment, 3 modes")
 
 
 def model_fields(model: str, rows: int, cols: int, pitch: float, height: float, x: np.ndarray, y: np.ndarray,
-                 ac: tuple[float, float] | None = None) -> np.ndarray:  # fmt: skip
+                 ac: tuple[float, float] | None = None, cover: tuple[str, float] | None = None) -> np.ndarray:  # fmt: skip
     """(M, 2, N): every electrode's unit-voltage field at the points under one of MODELS; ac =
-    (radius, gap) puts the four AC electrodes among the conductors of the moment method."""
+    (radius, gap) puts the four AC electrodes among the conductors of the moment method, cover =
+    (kind, height) the channel's cover over it."""
     x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
     xs, ys = ca.SX.sym("x"), ca.SX.sym("y")
     if model == "superposition":
@@ -29,9 +30,10 @@ def model_fields(model: str, rows: int, cols: int, pitch: float, height: float, 
     elif model in MODELS:
         K = int(model.split(", ")[1][0])
         centres, radii = physics.chip_disks(rows, cols, pitch, 1.0, *(ac or (None, None)))
-        X = coupling.coupling_function(len(centres), rows * cols, K)(
-            [c[0] for c in centres], [c[1] for c in centres], radii)  # fmt: skip
-        gain = physics.coupled_field_gain(xs, ys, centres, radii, height, ca.DM(X), K)
+        kind, H = cover or ("none", None)
+        X = coupling.coupling_function(len(centres), rows * cols, K, kind)(
+            [c[0] for c in centres], [c[1] for c in centres], radii, *([H] if cover else []))  # fmt: skip
+        gain = physics.coupled_field_gain(xs, ys, centres, radii, height, ca.DM(X), K, kind, H)
     else:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     n = x.size

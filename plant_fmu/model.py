@@ -36,22 +36,24 @@ GLOBAL_PARAMS = (
     "omega_ac",
     "ac_electrode_radius",
     "ac_electrode_gap",
+    "cover_height",
 )
 
 # Global parameters a structure without AC electrodes does not read: their defaults, which any
 # parameter mapping may leave out.
-OPTIONAL_PARAMS = {"ac_electrode_radius": 150e-6, "ac_electrode_gap": 75e-6}
+OPTIONAL_PARAMS = {"ac_electrode_radius": 150e-6, "ac_electrode_gap": 75e-6, "cover_height": 300e-6}
 
 
 @dataclass(frozen=True)
 class Structure:
-    """What fixes an FMU: the array size, the number of wires and whether the four AC electrodes
-    are conductors of the DC problem (held at 0 V DC)."""
+    """What fixes an FMU: the array size, the number of wires, whether the four AC electrodes are
+    conductors of the DC problem (held at 0 V DC) and the channel's cover (``physics.COVERS``)."""
 
     rows: int
     cols: int
     n_wires: int
     ac_electrodes: bool = False
+    cover: str = "none"
 
     def __post_init__(self) -> None:
         for name in ("rows", "cols", "n_wires"):
@@ -60,6 +62,8 @@ class Structure:
                 raise ValueError(f"{name} must be an integer in 1..99, got {value!r}")
         if not isinstance(self.ac_electrodes, bool):
             raise ValueError(f"ac_electrodes must be a bool, got {self.ac_electrodes!r}")
+        if self.cover not in physics.COVERS:
+            raise ValueError(f"cover must be one of {physics.COVERS}, got {self.cover!r}")
 
     @property
     def n_disks(self) -> int:
@@ -84,7 +88,8 @@ class Structure:
 
     @property
     def tag(self) -> str:
-        return f"r{self.rows}c{self.cols}w{self.n_wires}" + ("q" if self.ac_electrodes else "")
+        cover = {"none": "", "grounded": "g", "insulating": "i"}[self.cover]
+        return f"r{self.rows}c{self.cols}w{self.n_wires}" + ("q" if self.ac_electrodes else "") + cover
 
     def param_offset(self, name: str) -> int:
         if name in WIRE_PARAMS:
@@ -123,7 +128,7 @@ STIFF_H_RATE = 0.2
 MAX_SUBSTEPS = 100_000
 
 # What one wire's dynamics read besides its own state and parameters (s_ac is an input).
-_WIRE_GLOBALS = ("pitch", "electrode_radius", "ac_electrode_radius", "ac_electrode_gap", "height",
+_WIRE_GLOBALS = ("pitch", "electrode_radius", "ac_electrode_radius", "ac_electrode_gap", "height", "cover_height",
                  "relative_permittivity", "viscosity", "omega_ac", "s_ac")
 
 
@@ -158,7 +163,9 @@ class PlantModel:
         alpha, g = ca.SX.sym("alpha", s.coupling_shape[0]), ca.SX.sym("g", len(_WIRE_GLOBALS))
         glob = dict(zip(_WIRE_GLOBALS, ca.vertsplit(g)))
         centres, radii = self._disks(glob)
-        e = ca.mtimes(physics.mode_fields(xyt[0], xyt[1], centres, radii, glob["height"]), alpha)
+        F = physics.mode_fields(xyt[0], xyt[1], centres, radii, glob["height"], coupling.MODES, s.cover,
+                                glob["cover_height"])  # fmt: skip
+        e = ca.mtimes(F, alpha)
         eps_f = physics.permittivity(glob["relative_permittivity"])
         mu = glob["viscosity"]
         vx, vy = physics.velocity(xyt[2], e[0], e[1], wp[0], wp[1], eps_f, mu)
@@ -218,7 +225,8 @@ class PlantModel:
         P, model = ca.MX.sym("P", s.n_params), ca.MX.sym("electrostatics")
         glob = {k: self._param(k, P) for k in GLOBAL_PARAMS}
         ac = (glob["ac_electrode_radius"], glob["ac_electrode_gap"]) if s.ac_electrodes else (None, None)
-        solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac)
+        solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac, coupling.MODES,
+                                        s.cover, glob["cover_height"])  # fmt: skip
         superposed = ca.DM(coupling.superposition_coupling(s.n_disks, s.n_electrodes))
         C = ca.if_else(model == coupling.ELECTROSTATICS.index("array"), solved, superposed)
         return ca.Function("plant_coupling", [P, model], [C], ["P", "electrostatics"], ["C"])

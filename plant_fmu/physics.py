@@ -106,24 +106,72 @@ def disk_mode_fields(dx, dy, z, a):
     return [(g0 * dx, g0 * dy), (h1 * dx * dx - c1, h1 * dx * dy), (h1 * dx * dy, h1 * dy * dy - c1)]
 
 
-def mode_fields(x, y, centres, radii, height, modes: int = 3):
+# ---- the channel's cover (docs/physics.md section 1.3) ------------------------------------------
+#
+# A cover at z = H over the fluid, grounded (phi = 0) or insulating (no normal field), with the
+# substrate plane z = 0 as a symmetry plane: the same as the conductors' images at z = 2 n H, of
+# sign (-1)^n (grounded) or +1 (insulating), n = +-1, +-2, ... The sums are cut after
+# COVER_IMAGES pairs. The grounded ones alternate: the last pair counts half (the mean of two
+# partial sums). The insulating ones do not: their far images are summed as a line of charge
+# (the uniform mode's monopole; its potentials less their 1 / Z, which the conductors'
+# neutrality in an insulated channel makes exact, see ``plant_fmu.coupling``).
+
+COVERS = ("none", "grounded", "insulating")
+COVER_IMAGES = 8
+
+
+def cover_images(cover: str):
+    """[(n, weight)] of the images that are summed one by one, n != 0, for a cover kind."""
+    if cover not in COVERS[1:]:
+        raise ValueError(f"cover must be one of {COVERS[1:]}, got {cover!r}")
+    out = []
+    for n in range(1, COVER_IMAGES + 1):
+        w = (-1.0) ** n if cover == "grounded" else 1.0
+        if cover == "grounded" and n == COVER_IMAGES:
+            w *= 0.5
+        out += [(n, w), (-n, w)]
+    return out
+
+
+def line_tail_field(dx, dy, z0, cover_height):
+    """In-plane field of a line of charge 1 / (2 H) from vertical distance z0 to infinity, at
+    in-plane offset (dx, dy): (dx, dy) / (2 H R (R + z0)), R = sqrt(rho^2 + z0^2); finite on the axis."""
+    r = ca.sqrt(dx * dx + dy * dy + z0 * z0)
+    g = 1.0 / (2.0 * cover_height * r * (r + z0))
+    return g * dx, g * dy
+
+
+def mode_fields(x, y, centres, radii, height, modes: int = 3, cover: str = "none", cover_height=None):
     """2 x (D modes): the in-plane unit-mode fields of every disk (centres (x, y), radii) at (x, y),
-    columns (disk, mode) disk-major as in ``plant_fmu.coupling``."""
+    columns (disk, mode) disk-major as in ``plant_fmu.coupling``; with a cover, their images too."""
+    images = [(0, 1.0)] + (cover_images(cover) if cover != "none" else [])
     ex, ey = [], []
     for (cx, cy), b in zip(centres, radii):
-        for fx, fy in disk_mode_fields(x - cx, y - cy, height, b)[:modes]:
+        dx, dy = x - cx, y - cy
+        col = [[0.0, 0.0] for _ in range(modes)]
+        for n, w in images:
+            for m, (fx, fy) in enumerate(disk_mode_fields(dx, dy, height - 2.0 * n * cover_height if n else height, b)[:modes]):
+                col[m][0] += w * fx
+                col[m][1] += w * fy
+        if cover == "insulating":  # the uniform mode's far images above and below, charge 2 pi b each
+            for z0 in ((2 * COVER_IMAGES + 1) * cover_height - height, (2 * COVER_IMAGES + 1) * cover_height + height):
+                tx, ty = line_tail_field(dx, dy, z0, cover_height)
+                col[0][0] += 2.0 * math.pi * b * tx
+                col[0][1] += 2.0 * math.pi * b * ty
+        for fx, fy in col:
             ex.append(fx)
             ey.append(fy)
     return ca.vertcat(ca.horzcat(*ex), ca.horzcat(*ey))
 
 
-def coupled_field_gain(x, y, centres, radii, height, coupling, modes: int = 3):
+def coupled_field_gain(x, y, centres, radii, height, coupling, modes: int = 3, cover: str = "none",
+                       cover_height=None):  # fmt: skip
     """Field per unit voltage of every driven electrode at (x, y), 2 x M, with the array solved
     together: the disks' mode fields times the coupling X (D modes x M, SI; ``plant_fmu.coupling``).
 
-    With X of ``coupling.superposition_coupling`` this is ``field_gain``.
+    With X of ``coupling.superposition_coupling`` and no cover this is ``field_gain``.
     """
-    return ca.mtimes(mode_fields(x, y, centres, radii, height, modes), coupling)
+    return ca.mtimes(mode_fields(x, y, centres, radii, height, modes, cover, cover_height), coupling)
 
 
 def electrode_centres(rows: int, cols: int, pitch) -> list[tuple]:

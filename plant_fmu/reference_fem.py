@@ -8,6 +8,10 @@ array's centre (the plane z = 0 is a symmetry plane of coplanar conductors):
 - the natural Neumann condition on the rest of z = 0 (no normal field off the conductors),
 - the Robin condition d phi / dn + phi / R = 0 on the hemisphere, exact for a monopole far away.
 
+With a cover at z = H the fluid is the cylinder 0 <= z <= H of radius R instead: a grounded cover
+is phi = 0 on the top and (the field decays exponentially under it) on the side; an insulating one
+is the natural Neumann condition on both, where the potential far away floats.
+
 The mesh is gmsh's (the disks embedded in the flat face, sizes graded towards their rims, where
 the charge density is singular), the elements scikit-fem's quadratic tetrahedra, the solver
 conjugate gradients with pyamg's smoothed aggregation. The in-plane field at the wires' height is
@@ -20,6 +24,7 @@ gmsh, scikit-fem and pyamg are test dependencies (``pip install '.[test]'``).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -49,6 +54,7 @@ class ArrayFEM:
     pitch: float  # over the radius
     sizes: MeshSizes = field(default_factory=MeshSizes)
     extra: list[tuple[float, float, float]] = field(default_factory=list)  # (x, y, radius) at 0 V
+    cover: tuple[str, float] | None = None  # ("grounded" | "insulating", height over the radius)
     max_tets: int = 1_500_000
     tol: float = 1e-10  # conjugate gradients' relative residual
 
@@ -67,6 +73,8 @@ class ArrayFEM:
         import gmsh
 
         s, cen = self.sizes, self.disks
+        if self.cover is not None:  # under a cover nothing is far in z: at most half its height
+            s = dataclasses.replace(s, far=min(s.far, 0.5 * self.cover[1]))
         t0 = time.perf_counter()
         gmsh.initialize(readConfigFiles=False)
         try:
@@ -75,7 +83,10 @@ class ArrayFEM:
             gmsh.model.add("chip")
             occ = gmsh.model.occ
             mid = 0.5 * (cen[:, :2].min(0) + cen[:, :2].max(0))
-            ball = occ.addSphere(mid[0], mid[1], 0.0, s.ball, -1, 0.0, np.pi / 2, 2 * np.pi)
+            if self.cover is None:
+                ball = occ.addSphere(mid[0], mid[1], 0.0, s.ball, -1, 0.0, np.pi / 2, 2 * np.pi)
+            else:
+                ball = occ.addCylinder(mid[0], mid[1], 0.0, 0.0, 0.0, self.cover[1], s.ball)
             disks = [occ.addDisk(x, y, 0.0, r, r) for x, y, r in cen]
             occ.fragment([(3, ball)], [(2, d) for d in disks])
             occ.synchronize()
@@ -145,7 +156,7 @@ class ArrayFEM:
         element = skfem.ElementTetP2()
         basis = skfem.Basis(mesh, element, intorder=2)
         boundary = mesh.boundary_facets()
-        sphere = boundary[mesh.p[2, mesh.facets[:, boundary]].max(axis=0) > 1e-9]
+        sphere = boundary[mesh.p[2, mesh.facets[:, boundary]].max(axis=0) > 1e-9]  # all but the plane z = 0
         far = skfem.FacetBasis(mesh, element, facets=sphere, intorder=4)
         radius = self.sizes.ball
 
@@ -157,10 +168,15 @@ class ArrayFEM:
         def robin(u, v, _):
             return u * v / radius
 
-        A = (laplace.assemble(basis) + robin.assemble(far)).tocsr()
+        A = laplace.assemble(basis)
+        if self.cover is None:
+            A = A + robin.assemble(far)
+        A = A.tocsr()
         X = basis.doflocs
         on_plane = np.abs(X[2]) < 1e-9
         on_disk = [np.where(on_plane & (np.hypot(X[0] - x, X[1] - y) <= r * (1 + 1e-7)))[0] for x, y, r in self.disks]
+        if self.cover is not None and self.cover[0] == "grounded":  # the top and the side at 0 V
+            on_disk.append(np.setdiff1d(basis.get_dofs(sphere).flatten(), np.concatenate(on_disk)))
         fixed = np.concatenate(on_disk)
         free = np.setdiff1d(np.arange(basis.N), fixed)
         A_ff, A_fd = A[free][:, free].tocsr(), A[free][:, fixed].tocsr()

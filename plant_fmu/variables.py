@@ -73,6 +73,8 @@ VARIABLES: tuple[Variable, ...] = (
              "radius of the AC electrodes as disks at 0 V DC (FMUs built with them)"),
     Variable("ac_electrode_gap", 33, "Float64", "parameter", "1", "m",
              "gap from the wires' region to the AC electrodes' edges (FMUs built with them)"),
+    Variable("cover_height", 34, "Float64", "parameter", "1", "m",
+             "height of the channel's cover over the array, above the wires (FMUs built with a cover)"),
 )
 
 BY_NAME = {v.name: v for v in VARIABLES}
@@ -146,6 +148,7 @@ def config_header(s: Structure, token: str) -> str:
         f"#define N_STATES {s.n_states}",
         f"#define N_PARAMS {s.n_params}",
         f"#define N_COUPLING {s.coupling_shape[0] * s.coupling_shape[1]}",
+        f"#define HAS_COVER {int(s.cover != 'none')}",
         f'#define INSTANTIATION_TOKEN "{token}"',
     ]
     lines += [f"#define VR_{v.name.upper()} {v.vr}" for v in VARIABLES]

@@ -38,3 +38,16 @@ def test_the_finite_elements_reproduce_the_isolated_disk(points):
     exact = model_fields("superposition", 1, 1, PITCH, HEIGHT, x, y)
     median, p90 = field_errors(fem.fields(x, y, HEIGHT), exact)
     assert median < 0.015 and p90 < 0.03, (median, p90)
+
+
+def test_under_a_grounded_cover_the_images_agree_with_finite_elements(points):
+    """The fluid as a cylinder under a grounded cover 4 radii up: the moment method with the
+    cover's images against finite elements, and how far the field without the cover is."""
+    x, y = points
+    cover = ("grounded", 4.0)
+    fem = ArrayFEM(ROWS, COLS, PITCH, COARSE, cover=cover, tol=1e-8)
+    reference = fem.fields(x, y, HEIGHT)
+    covered = field_errors(model_fields("moment, 3 modes", ROWS, COLS, PITCH, HEIGHT, x, y, cover=cover), reference)
+    open_top = field_errors(model_fields("moment, 3 modes", ROWS, COLS, PITCH, HEIGHT, x, y), reference)
+    assert covered[0] < 0.02 and covered[1] < 0.04, covered
+    assert open_top[0] > 0.05 and covered[0] < open_top[0] / 4, (covered, open_top)

@@ -35,8 +35,9 @@ def _scenario(**device) -> Scenario:
 
 
 @pytest.mark.parametrize("device", [{}, {"field": "superposition"}, {"ac_electrodes": True},
-                                    {"ac_electrodes": True, "ac_electrode_radius_um": 100.0, "ac_electrode_gap_um": 40.0}],
-                         ids=["array", "superposition", "ac-electrodes", "ac-electrodes-moved"])  # fmt: skip
+                                    {"ac_electrodes": True, "ac_electrode_radius_um": 100.0, "ac_electrode_gap_um": 40.0},
+                                    {"cover": "insulating", "cover_height_um": 250.0}],
+                         ids=["array", "superposition", "ac-electrodes", "ac-electrodes-moved", "insulating-cover"])  # fmt: skip
 def test_the_fmu_field_is_the_models_field_at_the_wires(device):
     sc = _scenario(**device)
     poses, (ex, ey) = _fmu_fields(sc)
@@ -124,3 +125,20 @@ def test_sweep_families_set_the_plant_and_nominal_fields(tmp_path):
     spec.write_text('controllers = ["mpc"]\n[[family]]\nname = "a"\nfield = "exact"\n')
     with pytest.raises(SpecError, match="family\\[0\\].field: unknown field model 'exact'"):
         load_spec(spec)
+
+
+def test_under_an_insulating_cover_the_conductors_float_and_a_grounded_one_pulls_the_field_down():
+    """Insulated, only voltage differences make a field (equal voltages: none at all); grounded,
+    the cover takes field lines, so the far field is weaker than with no cover."""
+    sc = _scenario(cover="insulating", cover_height_um=250.0)
+    g = _gain(sc)
+    pts = np.random.default_rng(4).uniform(-200e-6, 700e-6, (20, 2))
+    ones = np.ones(sc.n_electrodes)
+    for px, py in pts:
+        gain = np.asarray(g(px, py))
+        assert np.linalg.norm(gain @ ones) <= 1e-12 * np.abs(gain).max()
+    far = np.array([1500e-6, 300e-6])
+    e = {cover: np.linalg.norm(np.asarray(_gain(_scenario(cover=cover))(*far)) @ U) for cover in ("none", "grounded")}
+    assert e["grounded"] < 0.5 * e["none"], e
+    with pytest.raises(ScenarioError, match="device.cover_height_um: must be above height_um"):
+        _scenario(cover="grounded", cover_height_um=80.0)

@@ -26,7 +26,7 @@ _OUTPUTS = ("x", "y", "theta", "Ex", "Ey")
 _FLOAT_PARAMS = (
     "zeta_par", "zeta_perp", "epsilon", "kappa", "length", "diameter", "x0", "y0", "theta0",
     "viscosity", "relative_permittivity", "temperature", "height", "pitch", "electrode_radius",
-    "omega_ac", "u_bound", "ac_electrode_radius", "ac_electrode_gap",
+    "omega_ac", "u_bound", "ac_electrode_radius", "ac_electrode_gap", "cover_height",
 )  # fmt: skip
 _INT32_PARAMS = ("substeps", "electrostatics")
 
@@ -182,10 +182,10 @@ class PlantRunner:
 
 def _structure_from_identifier(identifier: str, n_wires: int, n_electrodes: int) -> Structure:
     """The structure from the model identifier (see plant_fmu.build.model_identifier)."""
-    m = re.fullmatch(r"NanowirePlant_r(\d+)c(\d+)w(\d+)(q?)", identifier)
+    m = re.fullmatch(r"NanowirePlant_r(\d+)c(\d+)w(\d+)(q?)([gi]?)", identifier)
     if not m:
-        raise PlantError(f"{identifier!r} is not a nanowire plant FMU (model identifier NanowirePlant_r<R>c<C>w<N>[q])")
-    s = Structure(int(m[1]), int(m[2]), int(m[3]), bool(m[4]))
+        raise PlantError(f"{identifier!r} is not a nanowire plant FMU (model identifier NanowirePlant_r<R>c<C>w<N>[q][g|i])")
+    s = Structure(int(m[1]), int(m[2]), int(m[3]), bool(m[4]), {"": "none", "g": "grounded", "i": "insulating"}[m[5]])
     if s.n_electrodes != n_electrodes or s.n_wires != n_wires:
         raise PlantError(f"FMU {identifier}: variable sizes (u {n_electrodes}, x {n_wires}) do not match its name")
     return s

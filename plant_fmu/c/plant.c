@@ -143,6 +143,7 @@ void plant_set_defaults(Plant *p) {
     p->P[OFF_OMEGA_AC] = DEFAULT_OMEGA_AC;
     p->P[OFF_AC_ELECTRODE_RADIUS] = DEFAULT_AC_ELECTRODE_RADIUS;
     p->P[OFF_AC_ELECTRODE_GAP] = DEFAULT_AC_ELECTRODE_GAP;
+    p->P[OFF_COVER_HEIGHT] = DEFAULT_COVER_HEIGHT;
     memcpy(p->x0, DEF_X0, sizeof DEF_X0);
     memcpy(p->y0, DEF_Y0, sizeof DEF_Y0);
     memcpy(p->theta0, DEF_THETA0, sizeof DEF_THETA0);
@@ -222,6 +223,7 @@ static PlantStatus check_parameters(Plant *p) {
         {"electrode_radius", p->P[OFF_ELECTRODE_RADIUS]},
         {"ac_electrode_radius", p->P[OFF_AC_ELECTRODE_RADIUS]},
         {"ac_electrode_gap", p->P[OFF_AC_ELECTRODE_GAP]},
+        {"cover_height", p->P[OFF_COVER_HEIGHT]},
         {"u_bound", p->u_bound},
     };
     for (size_t k = 0; k < sizeof positive / sizeof positive[0]; k++) {
@@ -235,6 +237,12 @@ static PlantStatus check_parameters(Plant *p) {
         plant_log(p, PLANT_ERROR, "logStatusError",
                   "electrode_radius %g m must be less than half the pitch %g m (electrodes would overlap)",
                   p->P[OFF_ELECTRODE_RADIUS], p->P[OFF_PITCH]);
+        return PLANT_ERROR;
+    }
+    if (HAS_COVER && !(p->P[OFF_COVER_HEIGHT] > p->P[OFF_HEIGHT])) {
+        plant_log(p, PLANT_ERROR, "logStatusError",
+                  "cover_height %g m must be above the wires' height %g m (the wires move under the cover)",
+                  p->P[OFF_COVER_HEIGHT], p->P[OFF_HEIGHT]);
         return PLANT_ERROR;
     }
     if (!isfinite(p->P[OFF_OMEGA_AC])) {
@@ -400,6 +408,7 @@ static double *float64_slot(Plant *p, unsigned var, size_t *len, VarKind *kind) 
     case VR_OMEGA_AC: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_OMEGA_AC;
     case VR_AC_ELECTRODE_RADIUS: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_AC_ELECTRODE_RADIUS;
     case VR_AC_ELECTRODE_GAP: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_AC_ELECTRODE_GAP;
+    case VR_COVER_HEIGHT: *len = 1; *kind = KIND_PARAMETER; return p->P + OFF_COVER_HEIGHT;
     case VR_U_BOUND: *len = 1; *kind = KIND_PARAMETER; return &p->u_bound;
     default: *len = 0; return NULL;
     }
