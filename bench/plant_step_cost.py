@@ -44,10 +44,11 @@ def main() -> None:
     ap.add_argument("--cols", type=int, default=3)
     ap.add_argument("--wires", type=int, default=6)
     ap.add_argument("--ac-electrodes", action="store_true", help="the current FMU with the four AC electrodes")
+    ap.add_argument("--cover", choices=["none", "grounded", "insulating"], default="none", help="... under a cover")
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--noise", action="store_true", help="Brownian increments on (18 normal draws per substep)")
     args = ap.parse_args()
-    s = Structure(args.rows, args.cols, args.wires, args.ac_electrodes)
+    s = Structure(args.rows, args.cols, args.wires, args.ac_electrodes, args.cover)
     voltages = np.random.default_rng(0).choice([-5.0, 5.0], size=(STEPS, s.n_electrodes))
     common = {"substeps": SUBSTEPS, "noise": args.noise}
     runners = {"array": (cached_fmu(s), {**common, "electrostatics": 1}),
@@ -67,6 +68,7 @@ def main() -> None:
         for runner in opened.values():
             runner.close()
     print(f"{s.rows} x {s.cols}, {s.n_wires} wires{', AC electrodes' if s.ac_electrodes else ''}"
+          f"{f', {s.cover} cover' if s.cover != 'none' else ''}"
           f"{', noise on' if args.noise else ''}: "
           f"median of {args.rounds} rounds of {STEPS} steps x {SUBSTEPS} substeps")  # fmt: skip
     med = {name: statistics.median(t) for name, t in times.items()}
