@@ -142,3 +142,10 @@ def test_under_an_insulating_cover_the_conductors_float_and_a_grounded_one_pulls
     assert e["grounded"] < 0.5 * e["none"], e
     with pytest.raises(ScenarioError, match="device.cover_height_um: must be above height_um"):
         _scenario(cover="grounded", cover_height_um=80.0)
+
+
+def test_an_fmu_with_a_cover_refuses_a_cover_below_the_wires():
+    sc = _scenario(cover="insulating", cover_height_um=250.0)
+    with PlantRunner(cached_fmu(sc.structure)) as plant:
+        with pytest.raises(PlantError, match="cover_height .* must be above the wires' height"):
+            plant.initialize({**scenario_parameters(sc), "cover_height": 50e-6})
