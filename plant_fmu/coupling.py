@@ -31,8 +31,8 @@ import numpy as np
 
 from plant_fmu import physics
 
-__all__ = ["ELECTROSTATICS", "array_field_gain", "chip_coupling", "coupling_function", "coupling_matrix", "si_coupling",
-           "superposition_coupling", "mode_fields_function"]
+__all__ = ["ELECTROSTATICS", "array_field_gain", "chip_coupling", "coupling_function", "coupling_matrix",
+           "si_coupling", "superposition_coupling", "mode_fields_function"]
 
 # How the plant and the controllers compute the DC field (the FMU parameter electrostatics is the index):
 # isolated disks superposed (the old model), or the chip's conductors solved together.
@@ -171,8 +171,8 @@ def coupling_function(n_disks: int, n_driven: int, modes: int = MODES, cover: st
         X = ca.solve(G, B, "qr")[: D * K, :]
     else:
         X = ca.solve(G, B, "qr")
-    inputs, names = [cx, cy, b] + ([H] if cover != "none" else []), ["cx", "cy", "b"] + (["H"] if cover != "none" else [])
-    return ca.Function("coupling", inputs, [X], names, ["X"])
+    covered = cover != "none"
+    return ca.Function("coupling", [cx, cy, b] + [H] * covered, [X], ["cx", "cy", "b"] + ["H"] * covered, ["X"])
 
 
 def grid_disks(rows: int, cols: int, pitch_over_radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

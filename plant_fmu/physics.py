@@ -150,7 +150,8 @@ def mode_fields(x, y, centres, radii, height, modes: int = 3, cover: str = "none
         dx, dy = x - cx, y - cy
         col = [[0.0, 0.0] for _ in range(modes)]
         for n, w in images:
-            for m, (fx, fy) in enumerate(disk_mode_fields(dx, dy, height - 2.0 * n * cover_height if n else height, b)[:modes]):
+            z = height - 2.0 * n * cover_height if n else height
+            for m, (fx, fy) in enumerate(disk_mode_fields(dx, dy, z, b)[:modes]):
                 col[m][0] += w * fx
                 col[m][1] += w * fy
         if cover == "insulating":  # the uniform mode's far images above and below, charge 2 pi b each
