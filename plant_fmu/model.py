@@ -148,10 +148,15 @@ class PlantModel:
             return P[off : off + self.structure.n_wires]
         return P[off]
 
+    def _ac(self, glob) -> tuple:
+        """The AC electrodes' (radius, gap) if the structure has them as conductors, else Nones."""
+        if self.structure.ac_electrodes:
+            return glob["ac_electrode_radius"], glob["ac_electrode_gap"]
+        return None, None
+
     def _disks(self, glob) -> tuple[list, list]:
         s = self.structure
-        ac = (glob["ac_electrode_radius"], glob["ac_electrode_gap"]) if s.ac_electrodes else (None, None)
-        return physics.chip_disks(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac)
+        return physics.chip_disks(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *self._ac(glob))
 
     def _wire(self, with_stiffness: bool) -> ca.Function:
         """One wire: (x, y, theta), its (zeta_par, zeta_perp, epsilon, kappa), the conductors'
@@ -224,9 +229,8 @@ class PlantModel:
         s = self.structure
         P, model = ca.MX.sym("P", s.n_params), ca.MX.sym("electrostatics")
         glob = {k: self._param(k, P) for k in GLOBAL_PARAMS}
-        ac = (glob["ac_electrode_radius"], glob["ac_electrode_gap"]) if s.ac_electrodes else (None, None)
-        solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *ac, coupling.MODES,
-                                        s.cover, glob["cover_height"])  # fmt: skip
+        solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *self._ac(glob),
+                                        coupling.MODES, s.cover, glob["cover_height"])  # fmt: skip
         superposed = ca.DM(coupling.superposition_coupling(s.n_disks, s.n_electrodes))
         C = ca.if_else(model == coupling.ELECTROSTATICS.index("array"), solved, superposed)
         return ca.Function("plant_coupling", [P, model], [C], ["P", "electrostatics"], ["C"])
