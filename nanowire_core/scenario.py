@@ -134,6 +134,7 @@ class ScenarioError(ValueError):
 
 
 FIELD_MODELS = ("array", "superposition")
+MAX_SOLVED_CONDUCTORS = 100  # plant_fmu.coupling's: electrodes and AC electrodes solved together
 COVERS = ("none", "grounded", "insulating")
 
 
@@ -454,6 +455,10 @@ def _parse_device(c: _Checker, raw: Any) -> Device:
         if cover not in COVERS:
             c.fail("device.cover", f"unknown cover {cover!r}", f"use one of: {', '.join(COVERS)}")
         extra["cover"] = cover
+    conductors = rows * cols + (4 if extra["ac_electrodes"] else 0)
+    if extra["field"] == "array" and conductors > MAX_SOLVED_CONDUCTORS:
+        c.fail("device.field", f"the array solved together handles at most {MAX_SOLVED_CONDUCTORS} conductors, "
+               f"this device has {conductors}", 'set field = "superposition" for a device this large')  # fmt: skip
     if extra["cover"] != "none" and not extra["cover_height_um"] > vals["height_um"]:
         c.fail("device.cover_height_um", f"must be above height_um = {vals['height_um']:g} (the wires move under "
                f"the cover), got {extra['cover_height_um']:g}")  # fmt: skip
@@ -697,6 +702,10 @@ class Scenario:
         nominal_field = None
         if isinstance(raw_nominal, Mapping) and "field" in raw_nominal:
             nominal_field = _parse_field_model(c, raw_nominal["field"], "nominal.field")
+            n_disks = device.rows * device.cols + (4 if device.ac_electrodes else 0)
+            if nominal_field == "array" and n_disks > MAX_SOLVED_CONDUCTORS:
+                c.fail("nominal.field", f"the array solved together handles at most {MAX_SOLVED_CONDUCTORS} "
+                       f"conductors, this device has {n_disks}", 'use field = "superposition"')  # fmt: skip
             raw_nominal = {k: v for k, v in raw_nominal.items() if k != "field"}
         nominal = _parse_nominal(c, raw_nominal, wires)
         sensing = _parse_sensing(c, d.get("sensing"))

@@ -37,6 +37,9 @@ __all__ = ["ELECTROSTATICS", "array_field_gain", "chip_coupling", "coupling_func
 # How the plant and the controllers compute the DC field (the FMU parameter electrostatics is the index):
 # isolated disks superposed (the old model), or the chip's conductors solved together.
 ELECTROSTATICS = ("superposition", "array")
+# The solve's generated C grows with the square of the unknowns (its dense QR factors): up to 100
+# conductors (10 x 10) it stays near 1 MB; beyond, an FMU carries only the superposition.
+MAX_SOLVED_CONDUCTORS = 100
 
 N_RADIAL = 16  # Gauss points in v (rho = b sin v); the matrix is converged to 1e-15 at 16 x 32
 N_ANGLE = 32
@@ -70,52 +73,44 @@ def _point_potentials(K: int) -> ca.Function:
     return ca.Function("mode_potentials", [x, y, z, b], [ca.vertcat(*pots)])
 
 
-@lru_cache(maxsize=4)
-def _pair_block(K: int) -> ca.Function:
-    """(dx, dy, dz, b_i, b_k, c) -> G's K x K block: disk i (centre at (dx, dy, dz) from disk k's)
-    tested against disk k's mode potentials, the uniform mode's less the constant c (an
-    insulating cover's images lose their 1 / Z so; 0 otherwise)."""
-    dx, dy, dz, bi, bk, c = (ca.MX.sym(n) for n in ("dx", "dy", "dz", "bi", "bk", "c"))
-    x, y, test = _tests(K, bi)
-    phi = _point_potentials(K).map(N_RADIAL * N_ANGLE, "serial")(x + dx, y + dy, dz, bk)  # K x Q
-    block = ca.mtimes(test, phi.T) - ca.horzcat(c * ca.sum2(test), ca.MX(K, K - 1))
-    return ca.Function("pair_block", [dx, dy, dz, bi, bk, c], [block])
+@lru_cache(maxsize=8)
+def _pair_block(K: int, cover: str) -> ca.Function:
+    """(dx, dy, b_i, b_k, H) -> the transpose of G's K x K block of disk i (centre at (dx, dy)
+    from disk k's) tested against disk k's mode potentials, the cover's images of disk k summed in.
 
-
-@lru_cache(maxsize=4)
-def _far_images_block(K: int) -> ca.Function:
-    """(dx, dy, b_i, b_k, H) -> the insulating cover's images beyond COVER_IMAGES pairs, as two
-    lines of charge 1 / (2 H) per unit charge 2 pi b_k, potentials less their 1 / Z (only the
-    uniform mode: the tilts carry no charge): sum 2 (1 / 2H) ln(2 Z0 / (Z0 + R0)), Z0 = (2N + 1) H."""
+    A disk against itself is the same call with dx = dy = 0: on its own disk T = 0, theta =
+    atan(a / 0) = pi / 2, and the closed forms give the modes' potentials there, pi^2 and
+    (pi^2 / 2) dx, (pi^2 / 2) dy. Under an insulating cover each image's uniform mode loses its
+    charge's 1 / |Z| (2 pi b_k / |2 n H|), and the images beyond the last pair are two lines of
+    charge 1 / (2 H) per unit charge, their potentials less 1 / Z:
+    2 (1 / 2H) ln(2 Z0 / (Z0 + R0)), Z0 = (2N + 1) H.
+    """
     dx, dy, bi, bk, H = (ca.MX.sym(n) for n in ("dx", "dy", "bi", "bk", "H"))
     x, y, test = _tests(K, bi)
-    z0 = (2 * physics.COVER_IMAGES + 1) * H
-    r0 = ca.sqrt((x + dx) ** 2 + (y + dy) ** 2 + z0**2)
-    tail = 2.0 * math.pi * bk * (1.0 / H) * ca.log(2.0 * z0 / (z0 + r0))  # 1 x Q
-    block = ca.horzcat(ca.mtimes(test, tail.T), ca.MX(K, K - 1))
-    return ca.Function("far_images_block", [dx, dy, bi, bk, H], [block])
+    images = [(0, 1.0)] + (physics.cover_images(cover) if cover != "none" else [])
+    pots = _point_potentials(K).map(N_RADIAL * N_ANGLE, "serial")
+    phi = 0
+    for n, w in images:
+        phi = phi + w * pots(x + dx, y + dy, 2.0 * n * H, bk)  # K x Q
+    block = ca.mtimes(test, phi.T)
+    if cover == "insulating":
+        charge = 2.0 * math.pi * bk
+        less = sum(w / (2.0 * abs(n)) for n, w in images if n) * charge / H  # the images' 1 / |Z|
+        z0 = (2 * physics.COVER_IMAGES + 1) * H
+        r0 = ca.sqrt((x + dx) ** 2 + (y + dy) ** 2 + z0**2)
+        far = charge * (1.0 / H) * ca.log(2.0 * z0 / (z0 + r0))  # 1 x Q
+        block = block + ca.horzcat(ca.mtimes(test, far.T) - less * ca.sum2(test), ca.MX(K, K - 1))
+    return ca.Function("pair_block", [dx, dy, bi, bk, H], [block.T])
 
 
-@lru_cache(maxsize=4)
-def _self_block(K: int) -> ca.Function:
-    """b -> a disk against its own modes: their potentials on it are pi^2, (pi^2/2) x and (pi^2/2) y."""
-    b = ca.MX.sym("b")
-    x, y, test = _tests(K, b)
-    on = ca.vertcat(math.pi**2 * ca.DM.ones(1, x.numel()), 0.5 * math.pi**2 * x, 0.5 * math.pi**2 * y)[:K, :]
-    return ca.Function("self_block", [b], [ca.mtimes(test, on.T)])
-
-
-def _scatter(K: int, D: int, blocks: list[tuple[int, int, float]]) -> ca.DM:
-    """The constant sparse matrix that adds weighted K x K blocks (column-major, side by side) into
-    vec(G): one sparse product in the generated C rather than a copy per block."""
-    rows, cols, vals = [], [], []
-    for m, (i, k, w) in enumerate(blocks):
-        for c in range(K):
-            for r in range(K):
-                rows.append((k * K + c) * D * K + i * K + r)  # G[i K + r, k K + c], column-major
-                cols.append(m * K * K + c * K + r)
-                vals.append(w)
-    return ca.DM.triplet(rows, cols, ca.DM(vals), D * K * D * K, len(blocks) * K * K)
+@lru_cache(maxsize=8)
+def _block_column(K: int, D: int, cover: str) -> ca.Function:
+    """(x_k, y_k, b_k, cx, cy, b, H) -> block column k of G (D K x K): every disk i against disk
+    k's modes, one above the other."""
+    xk, yk, bk, H = ca.MX.sym("xk"), ca.MX.sym("yk"), ca.MX.sym("bk"), ca.MX.sym("H")
+    cx, cy, b = ca.MX.sym("cx", 1, D), ca.MX.sym("cy", 1, D), ca.MX.sym("b", 1, D)
+    side_by_side = _pair_block(K, cover).map("pairs", "serial", D, [3, 4], [])(cx - xk, cy - yk, b, bk, H)  # B(i, k)^T
+    return ca.Function("block_column", [xk, yk, bk, cx, cy, b, H], [side_by_side.T])
 
 
 @lru_cache(maxsize=32)
@@ -130,6 +125,9 @@ def coupling_function(n_disks: int, n_driven: int, modes: int = MODES, cover: st
     Under an insulating cover nothing fixes the potential far down the channel: the conductors'
     charges sum to zero and all of them float together by one constant, an extra unknown. That
     neutrality also makes the images' subtracted 1 / Z exact.
+
+    G is assembled as mapped block columns: no code per block and no index tables, so the
+    generated C stays small for any number of disks.
     """
     if modes not in (1, MODES):
         raise ValueError(f"modes must be 1 or {MODES}, got {modes!r}")
@@ -139,39 +137,20 @@ def coupling_function(n_disks: int, n_driven: int, modes: int = MODES, cover: st
         raise ValueError(f"cover must be one of {physics.COVERS}, got {cover!r}")
     K, D = modes, n_disks
     cx, cy, b, H = ca.MX.sym("cx", D), ca.MX.sym("cy", D), ca.MX.sym("b", D), ca.MX.sym("H")
-    pairs = [(i, k, 0, 1.0) for i in range(D) for k in range(D) if i != k]
-    if cover != "none":
-        pairs += [(i, k, n, w) for i in range(D) for k in range(D) for n, w in physics.cover_images(cover)]
-    parts, placed = [ca.vec(_self_block(K).map(D, "serial")(b.T))], [(i, i, 1.0) for i in range(D)]
-    if pairs:
-        ii, kk = [p[0] for p in pairs], [p[1] for p in pairs]
-        dz = ca.DM([2.0 * p[2] for p in pairs]).T * H
-        # an insulating cover's images lose their charge's 1 / |Z| (2 pi b_k / |2 n H|)
-        mono = ca.DM([1.0 / (2.0 * abs(p[2])) if cover == "insulating" and p[2] else 0.0 for p in pairs]).T
-        parts.append(ca.vec(_pair_block(K).map(len(pairs), "serial")(
-            (cx[ii] - cx[kk]).T, (cy[ii] - cy[kk]).T, dz, b[ii].T, b[kk].T, mono * 2.0 * math.pi * b[kk].T / H)))
-        placed += [(i, k, w) for i, k, _, w in pairs]
-    if cover == "insulating":
-        ii, kk = [i for i in range(D) for _ in range(D)], [k for _ in range(D) for k in range(D)]
-        parts.append(ca.vec(_far_images_block(K).map(D * D, "serial")(
-            (cx[ii] - cx[kk]).T, (cy[ii] - cy[kk]).T, b[ii].T, b[kk].T, H)))
-        placed += [(i, k, 1.0) for i, k in zip(ii, kk)]
-    G = ca.reshape(ca.mtimes(_scatter(K, D, placed), ca.vertcat(*parts)), D * K, D * K)
-    B = ca.MX(D * K, n_driven)
-    for j in range(n_driven):
-        B[j * K, j] = 2.0 * math.pi * b[j]  # int 1 / sqrt(b^2 - rho^2) dA; the tilts' is 0
-    if cover == "insulating":
-        ones = ca.MX(D * K, 1)
-        charge = ca.MX(1, D * K)
-        for i in range(D):
-            ones[i * K] = 2.0 * math.pi * b[i]  # the floating constant, tested: int sigma_p dA
-            charge[i * K] = 2.0 * math.pi * b[i]  # each uniform mode's charge; the tilts' is 0
-        G = ca.blockcat([[G, -ones], [charge, ca.MX(1, 1)]])
+    covered = cover != "none"
+    columns = _block_column(K, D, cover).map("columns", "serial", D, [3, 4, 5, 6], [])
+    G = columns(cx.T, cy.T, b.T, cx.T, cy.T, b.T, H if covered else 1.0)  # no cover: H is not read
+    # each disk's uniform mode: its test integral and its charge are int 1 / sqrt(b^2 - rho^2) dA
+    # = 2 pi b (the tilts': 0); one sparse product each, not an assignment per disk
+    uniform = ca.DM.triplet([i * K for i in range(D)], list(range(D)), ca.DM.ones(D), D * K, D)
+    charge = ca.mtimes(uniform, 2.0 * math.pi * b)  # (D K) x 1
+    B = ca.mtimes(uniform[:, :n_driven], ca.diag(2.0 * math.pi * b[:n_driven]))
+    if cover == "insulating":  # the floating constant's column and the neutrality row
+        G = ca.blockcat([[G, -charge], [charge.T, ca.MX(1, 1)]])
         B = ca.vertcat(B, ca.MX(1, n_driven))
         X = ca.solve(G, B, "qr")[: D * K, :]
     else:
         X = ca.solve(G, B, "qr")
-    covered = cover != "none"
     return ca.Function("coupling", [cx, cy, b] + [H] * covered, [X], ["cx", "cy", "b"] + ["H"] * covered, ["X"])
 
 

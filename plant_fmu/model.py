@@ -71,6 +71,11 @@ class Structure:
         return self.n_electrodes + (len(physics.AC_ELECTRODES) if self.ac_electrodes else 0)
 
     @property
+    def solvable(self) -> bool:
+        """Whether the FMU can solve its conductors together (coupling.MAX_SOLVED_CONDUCTORS)."""
+        return self.n_disks <= coupling.MAX_SOLVED_CONDUCTORS
+
+    @property
     def coupling_shape(self) -> tuple[int, int]:
         return (self.n_disks * coupling.MODES, self.n_electrodes)
 
@@ -229,9 +234,11 @@ class PlantModel:
         s = self.structure
         P, model = ca.MX.sym("P", s.n_params), ca.MX.sym("electrostatics")
         glob = {k: self._param(k, P) for k in GLOBAL_PARAMS}
+        superposed = ca.DM(coupling.superposition_coupling(s.n_disks, s.n_electrodes))
+        if not s.solvable:  # plant.c refuses electrostatics = 1 for it (CAN_SOLVE in config.h)
+            return ca.Function("plant_coupling", [P, model], [ca.MX(superposed)], ["P", "electrostatics"], ["C"])
         solved = coupling.chip_coupling(s.rows, s.cols, glob["pitch"], glob["electrode_radius"], *self._ac(glob),
                                         coupling.MODES, s.cover, glob["cover_height"])  # fmt: skip
-        superposed = ca.DM(coupling.superposition_coupling(s.n_disks, s.n_electrodes))
         C = ca.if_else(model == coupling.ELECTROSTATICS.index("array"), solved, superposed)
         return ca.Function("plant_coupling", [P, model], [C], ["P", "electrostatics"], ["C"])
 

@@ -149,6 +149,8 @@ def config_header(s: Structure, token: str) -> str:
         f"#define N_PARAMS {s.n_params}",
         f"#define N_COUPLING {s.coupling_shape[0] * s.coupling_shape[1]}",
         f"#define HAS_COVER {int(s.cover != 'none')}",
+        f"#define CAN_SOLVE {int(s.solvable)}",
+        f"#define N_DISKS {s.n_disks}",
         f'#define INSTANTIATION_TOKEN "{token}"',
     ]
     lines += [f"#define VR_{v.name.upper()} {v.vr}" for v in VARIABLES]

@@ -239,6 +239,12 @@ static PlantStatus check_parameters(Plant *p) {
                   p->P[OFF_ELECTRODE_RADIUS], p->P[OFF_PITCH]);
         return PLANT_ERROR;
     }
+    if (p->electrostatics == 1 && !CAN_SOLVE) {
+        plant_log(p, PLANT_ERROR, "logStatusError",
+                  "this FMU's %d conductors are more than its electrostatics solve handles: set electrostatics = 0 "
+                  "(isolated disks superposed)", N_DISKS);
+        return PLANT_ERROR;
+    }
     if (HAS_COVER && !(p->P[OFF_COVER_HEIGHT] > p->P[OFF_HEIGHT])) {
         plant_log(p, PLANT_ERROR, "logStatusError",
                   "cover_height %g m must be above the wires' height %g m (the wires move under the cover)",
