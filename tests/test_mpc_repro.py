@@ -77,10 +77,12 @@ def test_every_recorded_step_returns_in_bounded_time_with_a_safe_command():
         assert u.shape == (m,), where
         assert np.all(np.isfinite(u)), f"{where}: non-finite command {u}"
         assert np.max(np.abs(u)) <= ub, f"{where}: |u| = {np.max(np.abs(u))} V > {ub} V"
-    # Only the step that hung may fall back (previous plan); the solver answers every other one,
-    # also the steps after it, whose solver process had to be replaced.
+    # At most one step may fall back to the previous plan: the solver's hang is rare and where it
+    # strikes depends on the last bits of the problem's data (step 1461 when recorded; now 1459
+    # with the array solved together, 1465 with the superposed field); the solver answers every
+    # other step, also those after it, whose solver process had to be replaced.
     failed = {r["step"]: r["status"] for r in steps if "failed" in r["status"]}
-    assert set(failed) <= {1461}, failed
-    if failed:
-        status = steps[expected.index(1461)]["status"]
+    assert len(failed) <= 1, failed
+    for step, status in failed.items():
         assert "previous plan" in status, status
+        assert step < expected[-1], "a step after the fallback must show the solver answering again"
