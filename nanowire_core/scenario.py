@@ -724,6 +724,15 @@ class Scenario:
             source=str(source),
         )
 
+    @classmethod
+    def from_recorded(cls, d: Mapping[str, Any], source: str = "<recording>") -> "Scenario":
+        """A scenario from a recording's metadata. A recording made before the field model was a
+        scenario key has no ``device.field``: its plant superposed isolated disks, so that is its
+        field here (for its plots and its replay's scene; a resimulation runs its own FMU)."""
+        if isinstance(d, Mapping) and isinstance(d.get("device"), Mapping) and "field" not in d["device"]:
+            d = {**d, "device": {**d["device"], "field": "superposition"}}
+        return cls.from_dict(d, source=source)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict with the sections and keys of the TOML file, every default filled in."""
         d = {

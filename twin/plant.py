@@ -61,6 +61,7 @@ class PlantRunner:
         if md.fmiVersion != "3.0" or md.coSimulation is None:
             raise PlantError(f"{self.fmu_path}: expected an FMI 3.0 Co-Simulation FMU, got FMI {md.fmiVersion}")
         dims = {v.name: (int(v.dimensions[0].start) if v.dimensions else 1) for v in md.modelVariables}
+        self.variables = frozenset(dims)  # an FMU of an earlier version has fewer parameters
         self.n_wires = dims["x"]
         self.n_electrodes = dims["u"]
         self.structure = _structure_from_identifier(md.coSimulation.modelIdentifier, self.n_wires, self.n_electrodes)

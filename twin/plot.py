@@ -50,7 +50,7 @@ def load_run(path) -> Run:
     if not rec.scenario:
         raise RecordingError(f"{path}: the recording holds no scenario, so its device is unknown{hint}")
     try:
-        scenario = Scenario.from_dict(rec.scenario, source=f"{path} (its scenario)")
+        scenario = Scenario.from_recorded(rec.scenario, source=f"{path} (its scenario)")
     except ScenarioError as exc:
         raise RecordingError(f"{path}: the recording's scenario is not valid: {exc}{hint}") from None
     n, m = scenario.n_wires, scenario.n_electrodes

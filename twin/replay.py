@@ -104,7 +104,7 @@ def replay_to_foxglove(path, live, rate: float = 1.0, loop: bool = False, topics
     if keys.scene not in rec.messages and not topics:
         if not rec.scenario:
             raise ValueError(f"{path}: the recording has no scenario metadata to draw its scene from")
-        outputs = RunOutputs(Scenario.from_dict(rec.scenario, source=f"{path} (scenario metadata)"), keys, [live])
+        outputs = RunOutputs(Scenario.from_recorded(rec.scenario, source=f"{path} (scenario metadata)"), keys, [live])
         send = outputs.write_raw
         chosen += [keys.scene, keys.log, keys.errors]
     for topic in chosen:
@@ -150,7 +150,7 @@ def resimulate(path) -> Resimulation:
     fmus = [name for name in rec.attachments if name.endswith(".fmu")]
     if not fmus:
         raise ValueError(f"{path}: the recording has no FMU attachment; it was recorded without one")
-    scenario = Scenario.from_dict(rec.scenario, source=f"{path} (scenario metadata)")
+    scenario = Scenario.from_recorded(rec.scenario, source=f"{path} (scenario metadata)")
     # with a camera the States are measured: the plant is compared with its recorded truth
     states = {s["step"]: s for s in (rec.truths() or rec.states())}
     commands = sorted(rec.commands(), key=lambda c: c["step"])
@@ -159,7 +159,9 @@ def resimulate(path) -> Resimulation:
         fmu_path = Path(tmp) / fmus[0]
         fmu_path.write_bytes(rec.attachments[fmus[0]])
         with PlantRunner(fmu_path, instance_name=scenario.name) as plant:
-            plant.initialize(scenario_parameters(scenario))
+            # the recording's own FMU: one of an earlier version lacks the later parameters (the
+            # field model, the AC electrodes, the cover), whose defaults are what it computed
+            plant.initialize({k: v for k, v in scenario_parameters(scenario).items() if k in plant.variables})
             steps = 0
             for cmd in commands:
                 out = plant.step(np.asarray(cmd["u_V"], dtype=float), scenario.run.dt_s, float(cmd["ac_scale"]))
