@@ -11,6 +11,7 @@ from plant_fmu.reference_fem import ArrayFEM, MeshSizes
 
 ROWS, COLS, PITCH, HEIGHT = 2, 3, 4.0, 4.0 / 3.0  # radii: 300 um pitch and 100 um height at 75 um
 COARSE = MeshSizes(rim=0.08, disk=0.16, slab=0.4, ball=20.0)
+# Conjugate gradients to 1e-4: the field moves by 0.03 % against 1e-6, the mesh's own error is 1 %.
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +22,7 @@ def points():
 
 def test_the_moment_method_agrees_with_finite_elements_and_superposition_does_not(points):
     x, y = points
-    fem = ArrayFEM(ROWS, COLS, PITCH, COARSE, tol=1e-6)
+    fem = ArrayFEM(ROWS, COLS, PITCH, COARSE, tol=1e-4)
     reference = fem.fields(x, y, HEIGHT)
     moment = field_errors(model_fields("moment, 3 modes", ROWS, COLS, PITCH, HEIGHT, x, y), reference)
     superposed = field_errors(model_fields("superposition", ROWS, COLS, PITCH, HEIGHT, x, y), reference)
@@ -34,7 +35,7 @@ def test_the_moment_method_agrees_with_finite_elements_and_superposition_does_no
 def test_the_finite_elements_reproduce_the_isolated_disk(points):
     """The reference itself: one disk, whose field is known in closed form."""
     x, y = (v[:100] / 3 for v in points)
-    fem = ArrayFEM(1, 1, PITCH, COARSE, tol=1e-6)
+    fem = ArrayFEM(1, 1, PITCH, COARSE, tol=1e-4)
     exact = model_fields("superposition", 1, 1, PITCH, HEIGHT, x, y)
     median, p90 = field_errors(fem.fields(x, y, HEIGHT), exact)
     assert median < 0.015 and p90 < 0.03, (median, p90)
@@ -45,7 +46,7 @@ def test_under_a_grounded_cover_the_images_agree_with_finite_elements(points):
     cover's images against finite elements, and how far the field without the cover is."""
     x, y = points
     cover = ("grounded", 4.0)
-    fem = ArrayFEM(ROWS, COLS, PITCH, COARSE, cover=cover, tol=1e-6)
+    fem = ArrayFEM(ROWS, COLS, PITCH, COARSE, cover=cover, tol=1e-4)
     reference = fem.fields(x, y, HEIGHT)
     covered = field_errors(model_fields("moment, 3 modes", ROWS, COLS, PITCH, HEIGHT, x, y, cover=cover), reference)
     open_top = field_errors(model_fields("moment, 3 modes", ROWS, COLS, PITCH, HEIGHT, x, y), reference)
