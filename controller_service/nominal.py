@@ -84,7 +84,6 @@ class NominalModel:
         self.ac_scale = float(ac_scale)
         self.targets = np.asarray(scenario.targets_m(), dtype=float)
         self.bounds = tuple(b * 1e-6 for b in d.bounds_um())  # x_min, x_max, y_min, y_max
-        self.field = scenario.field_model(nominal=True)
         self._field_geometry = scenario.field_geometry(nominal=True)
         self.pitch = float(p["pitch"])
         self.radius = float(p["electrode_radius"])

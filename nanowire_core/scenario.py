@@ -83,6 +83,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from plant_fmu.coupling import MAX_SOLVED_CONDUCTORS
+from plant_fmu.physics import AC_ELECTRODES, COVERS
+
 __all__ = [
     "AC",
     "DEFAULT_SCENARIO",
@@ -134,8 +137,6 @@ class ScenarioError(ValueError):
 
 
 FIELD_MODELS = ("array", "superposition")
-MAX_SOLVED_CONDUCTORS = 100  # plant_fmu.coupling's: electrodes and AC electrodes solved together
-COVERS = ("none", "grounded", "insulating")
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,11 @@ class Device:
     @property
     def n_electrodes(self) -> int:
         return self.rows * self.cols
+
+    @property
+    def n_conductors(self) -> int:
+        """The conductors of the DC problem: the electrodes and, with ``ac_electrodes``, the AC ones."""
+        return self.n_electrodes + (len(AC_ELECTRODES) if self.ac_electrodes else 0)
 
     def electrode_centres_um(self) -> np.ndarray:
         """Electrode centres, row-major (index = row * cols + col), shape (rows*cols, 2), um."""
@@ -455,14 +461,19 @@ def _parse_device(c: _Checker, raw: Any) -> Device:
         if cover not in COVERS:
             c.fail("device.cover", f"unknown cover {cover!r}", f"use one of: {', '.join(COVERS)}")
         extra["cover"] = cover
-    conductors = rows * cols + (4 if extra["ac_electrodes"] else 0)
-    if extra["field"] == "array" and conductors > MAX_SOLVED_CONDUCTORS:
-        c.fail("device.field", f"the array solved together handles at most {MAX_SOLVED_CONDUCTORS} conductors, "
-               f"this device has {conductors}", 'set field = "superposition" for a device this large')  # fmt: skip
     if extra["cover"] != "none" and not extra["cover_height_um"] > vals["height_um"]:
         c.fail("device.cover_height_um", f"must be above height_um = {vals['height_um']:g} (the wires move under "
                f"the cover), got {extra['cover_height_um']:g}")  # fmt: skip
-    return Device(rows=rows, cols=cols, **vals, **extra)
+    device = Device(rows=rows, cols=cols, **vals, **extra)
+    _check_solvable(c, "device.field", device.field, device)
+    return device
+
+
+def _check_solvable(c: _Checker, key: str, field_model: str, device: Device) -> None:
+    """The array solved together has a size limit (plant_fmu.coupling.MAX_SOLVED_CONDUCTORS)."""
+    if field_model == "array" and device.n_conductors > MAX_SOLVED_CONDUCTORS:
+        c.fail(key, f"the array solved together handles at most {MAX_SOLVED_CONDUCTORS} conductors, this device "
+               f"has {device.n_conductors}", 'set field = "superposition" for a device this large')  # fmt: skip
 
 
 def _parse_fluid(c: _Checker, raw: Any) -> Fluid:
@@ -702,10 +713,7 @@ class Scenario:
         nominal_field = None
         if isinstance(raw_nominal, Mapping) and "field" in raw_nominal:
             nominal_field = _parse_field_model(c, raw_nominal["field"], "nominal.field")
-            n_disks = device.rows * device.cols + (4 if device.ac_electrodes else 0)
-            if nominal_field == "array" and n_disks > MAX_SOLVED_CONDUCTORS:
-                c.fail("nominal.field", f"the array solved together handles at most {MAX_SOLVED_CONDUCTORS} "
-                       f"conductors, this device has {n_disks}", 'use field = "superposition"')  # fmt: skip
+            _check_solvable(c, "nominal.field", nominal_field, device)
             raw_nominal = {k: v for k, v in raw_nominal.items() if k != "field"}
         nominal = _parse_nominal(c, raw_nominal, wires)
         sensing = _parse_sensing(c, d.get("sensing"))

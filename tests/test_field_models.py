@@ -154,9 +154,6 @@ def test_an_fmu_with_a_cover_refuses_a_cover_below_the_wires():
 def test_a_device_too_large_to_solve_is_refused_with_the_way_out():
     """More conductors than the solve handles: the scenario says so and how to go on (the FMU of
     such a structure carries only the superposition and refuses electrostatics = 1 as well)."""
-    from nanowire_core import scenario as sc_module
-
-    assert sc_module.MAX_SOLVED_CONDUCTORS == coupling.MAX_SOLVED_CONDUCTORS
     big = {"rows": 11, "cols": 10}
     with pytest.raises(ScenarioError, match='device.field: the array solved together handles at most 100.*superposition'):
         _scenario(**big)
