@@ -39,6 +39,7 @@ class Diagnostics:
     cost: float | None = None
     status: str = "ok"
     extra: dict = field(default_factory=dict)
+    fallback: bool = False  # the voltages are a fallback (last plan, zero), not this step's answer
 
 
 @dataclass
