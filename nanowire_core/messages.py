@@ -1,9 +1,11 @@
-"""The bus messages (UTF-8 JSON, SI units): strict decoders, encoders, and the checks a command
-must pass before it is applied.
+"""The bus messages (UTF-8 JSON, SI units): one typed struct each, strict decoders, encoders, and
+the checks a command must pass before it is applied.
 
 State:   {"step", "t_s", "x_m", "y_m", "theta_rad", "field_V_per_m": [[ex, ey], ...], ["detected"]}
 Command: {"controller", "step", "u_V": [rows*cols values], "ac_scale"}
 Event:   {"kind", "step", "t_s", "detail": {...}}
+and Diagnostics, Selection, Summary, Status, the selection's replies and the Rejected record (the
+structs below; docs/design.md lists their fields, the recording's JSON Schemas are made from them).
 
 Every payload that arrives over the bus is hostile until decoded here. The decoders are typed
 (msgspec), so a payload is refused before anything is built from it when it is over its size
@@ -18,10 +20,11 @@ import hashlib
 import math
 import re
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, Generic, Literal, TypedDict, TypeVar
 
 import msgspec
 import numpy as np
+from msgspec import UNSET, UnsetType
 
 AC_SCALE_MAX = 10.0
 MAX_INT = 2**53  # integers beyond this lose precision in a float64, as JavaScript readers hold them
@@ -60,16 +63,18 @@ class MessageRejected(ValueError):
 Int53 = Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)]
 SignedInt53 = Annotated[int, msgspec.Meta(ge=-MAX_INT, le=MAX_INT)]
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+PerWire = Annotated[list[float], msgspec.Meta(max_length=4096)]
+Detail = TypeVar("Detail")
 
 
-class _Command(msgspec.Struct, forbid_unknown_fields=True):
-    controller: Name
-    step: Int53
-    u_V: Annotated[list[float], msgspec.Meta(max_length=4096)]
-    ac_scale: float = 1.0
+# ---- the messages: each one struct, for encoding, decoding and the recording's JSON Schema ----
+# The recorded schemas are generated from these (twin.recording.schemas): a docstring is the
+# schema's description. A field added here is a field of the message everywhere.
 
 
-class _State(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+class State(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+    """State of step k: wire poses and the field at each wire, SI units."""
+
     step: Int53
     t_s: float
     x_m: list[float]
@@ -79,52 +84,149 @@ class _State(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     detected: list[bool] | None = None  # with a camera: which wires this frame found
 
 
-class _EventDetail(msgspec.Struct):
-    # Only what a controller acts on is typed; the rest of a detail is skipped unread.
+class Command(msgspec.Struct, forbid_unknown_fields=True):
+    """Electrode voltages (row-major, rows*cols values) for step k."""
+
+    controller: Name
+    step: Int53
+    u_V: Annotated[list[float], msgspec.Meta(max_length=4096)]
+    ac_scale: float = 1.0
+
+
+class Event(msgspec.Struct, Generic[Detail], forbid_unknown_fields=True):
+    """Switch, timeout, rejection, collision, finish, ...: what happened at a step, and its detail."""
+
+    kind: Annotated[str, msgspec.Meta(max_length=64)]
+    step: SignedInt53
+    t_s: float
+    detail: Detail
+
+
+class EventDetail(msgspec.Struct):
+    """What a controller reads of an event's detail; the rest of a detail is skipped unread."""
+
     active: str | None = None
     controller: str | None = None
 
 
-class _Event(msgspec.Struct, forbid_unknown_fields=True):
-    kind: Annotated[str, msgspec.Meta(max_length=64)]
-    step: SignedInt53
-    t_s: float
-    detail: _EventDetail
+FreeDetail = dict[str, Any]  # the detail as sent and recorded: its content depends on the kind
 
 
-PerWire = Annotated[list[float], msgspec.Meta(max_length=4096)]
-
-
-class _Estimate(msgspec.Struct, forbid_unknown_fields=True):
-    """An estimator's per-wire parameters and their standard deviations."""
+class Estimate(msgspec.Struct, forbid_unknown_fields=True):
+    """An estimator's per-wire zeta_par, zeta_perp (V), epsilon, kappa and their standard
+    deviations (name_std); updates: measured steps learnt from."""
 
     updates: Int53
     zeta_par: PerWire
-    zeta_perp: PerWire
-    epsilon: PerWire
-    kappa: PerWire
     zeta_par_std: PerWire
+    zeta_perp: PerWire
     zeta_perp_std: PerWire
+    epsilon: PerWire
     epsilon_std: PerWire
+    kappa: PerWire
     kappa_std: PerWire
 
 
-class _Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
+class Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
+    """One controller solve: time, cost, solver status, whether the command is the fallback, the
+    solver worker's restarts, and an estimator's estimate."""
+
     controller: Name
     step: SignedInt53
     solve_time_s: float
     cost: float | None = None
     status: Annotated[str, msgspec.Meta(max_length=1024)] = "ok"
     fallback: bool = False
-    worker_restarts: Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)] = 0
-    estimate: _Estimate | None = None
+    worker_restarts: Int53 = 0
+    estimate: Estimate | None | UnsetType = UNSET  # unset: not sent at all
 
 
-class _Select(msgspec.Struct, forbid_unknown_fields=True):
+class Selection(msgspec.Struct, forbid_unknown_fields=True):
+    """The query that selects the active controller."""
+
     select: Name
 
 
-_DECODERS = {t: msgspec.json.Decoder(t) for t in (_Command, _State, _Event, _Diagnostics, _Select)}
+class Received(msgspec.Struct):
+    """A refused payload, bounded: its first KiB as text, its length and SHA-256."""
+
+    head: str
+    bytes: Int53
+    sha256: str
+
+    @classmethod
+    def of(cls, raw: bytes) -> Received:
+        return cls(raw[:RECORDED_HEAD_BYTES].decode("utf-8", "backslashreplace"), len(raw),
+                   hashlib.sha256(raw).hexdigest())  # fmt: skip
+
+
+class Rejected(msgspec.Struct):
+    """A message the twin refused: the reason, the key it came on, and the payload recorded
+    bounded (its first KiB as text, its length and SHA-256)."""
+
+    reason: str
+    key: str
+    controller: str | None  # the key's last chunk, cut to 64 characters and "..."
+    step: SignedInt53 | None
+    received: Received
+
+
+class SolveMs(TypedDict):
+    median: float | None
+    p95: float | None
+    max: float | None
+
+
+class Summary(msgspec.Struct, omit_defaults=True):
+    """Final result of the run."""
+
+    scenario: str
+    controller: str
+    steps: Int53
+    success: bool
+    final_error_um: list[float]
+    max_final_error_um: float
+    sim_time_s: float
+    wall_s: float
+    solve_ms: SolveMs
+    recording: str | None = None  # where the run was recorded, in the summary `twin serve` prints
+    error: str | None = None  # why the run ended early (the plant failed), when it did
+
+
+class Status(msgspec.Struct):
+    """The twin's answer to a status query on ``control``."""
+
+    twin: str
+    scenario: str
+    mode: str
+    phase: Literal["starting", "running", "finished"]
+    step: Int53
+    running: bool
+    finished: bool
+    active: str | None
+    alive: list[str]
+    failover: bool
+    rejected: Int53
+    dropped: Int53
+
+
+class Switched(msgspec.Struct):
+    """The twin's answer to a selection it took: the controller active from ``step`` on."""
+
+    ok: Literal[True]
+    active: str
+    previous: str | None
+    step: Int53
+
+
+class Refused(msgspec.Struct):
+    """The twin's answer to a query it cannot take."""
+
+    ok: Literal[False]
+    error: str
+
+
+_DECODERS = {t: msgspec.json.Decoder(t) for t in (Command, State, Event[EventDetail], Diagnostics, Selection)}
 _encoder = msgspec.json.Encoder()
 
 
@@ -180,7 +282,7 @@ def voltages_ok(u, n_electrodes: int, u_bound: float) -> bool:
 
 def decode_command(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> CommandMessage:
     """A Command that matches the schema (not yet checked against a device)."""
-    c = _decode(payload, _Command, limits.command_bytes, "command")
+    c = _decode(payload, Command, limits.command_bytes, "command")
     if not c.u_V:
         raise MessageRejected("command does not match its schema: u_V is empty")
     return CommandMessage(c.controller, c.step, c.u_V, c.ac_scale)
@@ -203,7 +305,7 @@ def parse_command(payload: bytes, n_electrodes: int, u_bound: float,
 
 
 def encode_command(controller: str, step: int, u_V: np.ndarray, ac_scale: float = 1.0) -> bytes:
-    return _encoder.encode(_Command(controller, int(step), np.asarray(u_V, dtype=float).tolist(), float(ac_scale)))
+    return _encoder.encode(Command(controller, int(step), np.asarray(u_V, dtype=float).tolist(), float(ac_scale)))
 
 
 # ---- states ----
@@ -221,7 +323,7 @@ class StateMessage:
 
 def decode_state(payload: bytes, n_wires: int | None = None, limits: Limits = DEFAULT_LIMITS) -> StateMessage:
     """A State with finite numbers and, given n_wires, one pose per wire."""
-    s = _decode(payload, _State, limits.state_bytes, "state")
+    s = _decode(payload, State, limits.state_bytes, "state")
     n = len(s.x_m)
     if not (len(s.y_m) == len(s.theta_rad) == len(s.field_V_per_m) == n):
         raise MessageRejected("state: x_m, y_m, theta_rad and field_V_per_m must have one entry per wire")
@@ -239,7 +341,7 @@ def encode_state(step: int, t_s: float, outputs: np.ndarray, detected: np.ndarra
     """State message from the plant outputs (5, n): x, y, theta, Ex, Ey (and, measured by a
     camera, which wires it detected)."""
     return _encoder.encode(
-        _State(int(step), float(t_s), outputs[0].tolist(), outputs[1].tolist(), outputs[2].tolist(),
+        State(int(step), float(t_s), outputs[0].tolist(), outputs[1].tolist(), outputs[2].tolist(),
                list(zip(outputs[3].tolist(), outputs[4].tolist())),
                None if detected is None else [bool(v) for v in detected])  # fmt: skip
     )
@@ -257,14 +359,16 @@ class EventMessage:
 
 
 def decode_event(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> EventMessage:
-    e = _decode(payload, _Event, limits.event_bytes, "event")
+    e = _decode(payload, Event[EventDetail], limits.event_bytes, "event")
     return EventMessage(e.kind, e.step, e.detail.active, e.detail.controller)
 
 
 def encode_json(message: Any) -> bytes:
-    """Any message the twin or a controller sends (dicts, lists, numbers; non-finite floats are
-    refused, so nothing on the bus is JSON that strict readers cannot read)."""
-    return _encoder.encode(_check_finite(message))
+    """Any message the twin or a controller sends (a message struct, or dicts, lists, numbers);
+    non-finite floats are refused, so nothing on the bus is JSON that strict readers cannot read
+    (msgspec itself would write them as null)."""
+    _check_finite(msgspec.to_builtins(message) if isinstance(message, msgspec.Struct) else message)
+    return _encoder.encode(message)
 
 
 def _check_finite(message: Any) -> Any:
@@ -287,7 +391,7 @@ class DiagnosticsMessage:
 
 
 def decode_diagnostics(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> DiagnosticsMessage:
-    d = _decode(payload, _Diagnostics, limits.diagnostics_bytes, "diagnostics")
+    d = _decode(payload, Diagnostics, limits.diagnostics_bytes, "diagnostics")
     if not (math.isfinite(d.solve_time_s) and d.solve_time_s >= 0):
         raise MessageRejected("diagnostics: solve_time_s must be a finite number >= 0")
     return DiagnosticsMessage(d.controller, d.step, d.solve_time_s)
@@ -295,7 +399,7 @@ def decode_diagnostics(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Diagn
 
 def decode_select(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> str:
     """The controller name of a ``{"select": NAME}`` query."""
-    return _decode(payload, _Select, limits.query_bytes, "selection").select
+    return _decode(payload, Selection, limits.query_bytes, "selection").select
 
 
 def decode_json(payload: bytes, limit: int, what: str) -> Any:
@@ -324,9 +428,5 @@ def check_name(name: str) -> str | None:
 
 
 def bounded_payload(raw: bytes) -> dict:
-    """What is recorded of a refused payload: its first KiB as text, its length and SHA-256."""
-    return {
-        "head": raw[:RECORDED_HEAD_BYTES].decode("utf-8", "backslashreplace"),
-        "bytes": len(raw),
-        "sha256": hashlib.sha256(raw).hexdigest(),
-    }
+    """What is recorded of a refused payload (``Received``) as a dict."""
+    return msgspec.structs.asdict(Received.of(raw))

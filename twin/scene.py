@@ -12,9 +12,9 @@ for the bus (``Keys.scene``, ``Keys.log``, ``Keys.errors``):
 
 Scene units are millimetres in the frame ``chip`` (x right, y up, z out of the chip; the wires at
 the device height above the electrodes). Rods are drawn at their true length; their thickness is
-raised to a tenth of the length so that they can be seen. The JSON Schemas here are written for
-this project from Foxglove's published message definitions; a test validates the messages against
-Foxglove's own schema package.
+raised to a tenth of the length so that they can be seen. The messages' structs, from which their
+JSON Schemas are made, are in ``twin.recording.foxglove``; a test validates the messages against
+those and against Foxglove's own schema package.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from twin.recording.schemas import SCHEMAS as _SCHEMAS
+
 FRAME = "chip"
 MM_PER_M = 1e3
 MM_PER_UM = 1e-3
-SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
-LOG_SCHEMA_NAME = "foxglove.Log"
 
 # Wire colours: the ten of matplotlib's "tab10", so the scene and ``twin plot`` agree.
 WIRE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
@@ -47,76 +47,10 @@ WARNING_EVENTS = frozenset({"timeout", "safe", "rejection", "rejections_suppress
                             "controller_lost", "overload", "waiting"})  # fmt: skip
 
 
-# ---- JSON Schemas ------------------------------------------------------------------------------
-
-
-def _obj(title: str | None = None, **props: Any) -> dict:
-    out: dict[str, Any] = {"type": "object", "properties": props, "required": list(props)}
-    if title:
-        out["title"] = title
-    return out
-
-
-def _array(items: dict) -> dict:
-    return {"type": "array", "items": items}
-
-
-def _enum(title: str, n: int) -> dict:
-    return {"title": title, "type": "integer", "minimum": 0, "maximum": n - 1}
-
-
-_N = {"type": "number"}
-_B = {"type": "boolean"}
-_S = {"type": "string"}
-_TIME = _obj("time", sec={"type": "integer", "minimum": 0},
-             nsec={"type": "integer", "minimum": 0, "maximum": 999_999_999})  # fmt: skip
-_DURATION = _obj("duration", sec={"type": "integer"}, nsec={"type": "integer", "minimum": 0, "maximum": 999_999_999})
-_VEC3 = _obj("foxglove.Vector3", x=_N, y=_N, z=_N)
-_POINT = _obj("foxglove.Point3", x=_N, y=_N, z=_N)
-_POSE = _obj("foxglove.Pose", position=_VEC3, orientation=_obj("foxglove.Quaternion", x=_N, y=_N, z=_N, w=_N))
-_COLOR = _obj("foxglove.Color", r=_N, g=_N, b=_N, a=_N)
-
-SCENE_SCHEMA: dict = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    **_obj(
-        SCENE_SCHEMA_NAME,
-        deletions=_array(_obj("foxglove.SceneEntityDeletion", timestamp=_TIME,
-                              type=_enum("foxglove.SceneEntityDeletionType", 2), id=_S)),  # fmt: skip
-        entities=_array(_obj(
-            "foxglove.SceneEntity",
-            timestamp=_TIME, frame_id=_S, id=_S, lifetime=_DURATION, frame_locked=_B,
-            metadata=_array(_obj("foxglove.KeyValuePair", key=_S, value=_S)),
-            arrows=_array(_obj("foxglove.ArrowPrimitive", pose=_POSE, shaft_length=_N, shaft_diameter=_N,
-                               head_length=_N, head_diameter=_N, color=_COLOR)),  # fmt: skip
-            cubes=_array(_obj("foxglove.CubePrimitive", pose=_POSE, size=_VEC3, color=_COLOR)),
-            spheres=_array(_obj("foxglove.SpherePrimitive", pose=_POSE, size=_VEC3, color=_COLOR)),
-            cylinders=_array(_obj("foxglove.CylinderPrimitive", pose=_POSE, size=_VEC3, bottom_scale=_N,
-                                  top_scale=_N, color=_COLOR)),  # fmt: skip
-            lines=_array(_obj("foxglove.LinePrimitive", type=_enum("foxglove.LineType", 3), pose=_POSE,
-                              thickness=_N, scale_invariant=_B, points=_array(_POINT), color=_COLOR,
-                              colors=_array(_COLOR), indices=_array({"type": "integer", "minimum": 0}))),  # fmt: skip
-            triangles=_array({"type": "object"}),
-            texts=_array(_obj("foxglove.TextPrimitive", pose=_POSE, billboard=_B, font_size=_N,
-                              scale_invariant=_B, color=_COLOR, text=_S)),  # fmt: skip
-            models=_array({"type": "object"}),
-        )),
-    ),
-    "description": "The chip, the wires, their targets and the field, as a Foxglove 3D scene (millimetres).",
-}
-
-LOG_SCHEMA: dict = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    **_obj(LOG_SCHEMA_NAME, timestamp=_TIME, level=_enum("foxglove.LogLevel", 6), message=_S, name=_S, file=_S,
-           line={"type": "integer", "minimum": 0}),  # fmt: skip
-    "description": "A twin event as a log line.",
-}
-
-ERRORS_SCHEMA: dict = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    **_obj("nanowire.PositionErrors", step={"type": "integer", "minimum": 0}, t_s=_N,
-           error_um=_array(_N), max_error_um=_N, tolerance_um=_N),  # fmt: skip
-    "description": "Each wire's distance to its target after a step, and the run's tolerance.",
-}
+# The channels' JSON Schemas, made from their messages' structs (twin.recording.foxglove).
+SCENE_SCHEMA: dict = _SCHEMAS["scene"]
+LOG_SCHEMA: dict = _SCHEMAS["log"]
+ERRORS_SCHEMA: dict = _SCHEMAS["errors"]
 
 
 # ---- building blocks ---------------------------------------------------------------------------

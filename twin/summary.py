@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
 
+import msgspec
 import numpy as np
+
+from nanowire_core.messages import Summary
 
 
 def position_errors_um(x_m: np.ndarray, y_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
@@ -18,18 +20,9 @@ def all_within(errors_um: np.ndarray, tolerance_um: float) -> bool:
     return bool(np.all(errors_um <= tolerance_um))
 
 
-@dataclass
-class RunSummary:
-    scenario: str
-    controller: str
-    steps: int
-    success: bool
-    final_error_um: list[float]
-    max_final_error_um: float
-    sim_time_s: float
-    wall_s: float
-    solve_ms: dict = field(default_factory=dict)
-    recording: str | None = None
+class RunSummary(Summary):
+    """The Summary message of a run (``nanowire_core.messages.Summary``: its fields), and how it
+    is built and shown."""
 
     @classmethod
     def build(cls, scenario: str, controller: str, steps: int, success: bool, errors_um: np.ndarray,
@@ -47,10 +40,8 @@ class RunSummary:
         )
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        if d["recording"] is None:
-            d.pop("recording")
-        return d
+        """The message as a dict; recording and error only when set."""
+        return msgspec.to_builtins(self)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
@@ -73,6 +64,8 @@ class RunSummary:
         ]
         if self.recording:
             rows.append(("recording", self.recording))
+        if self.error:
+            rows.append(("error", self.error))
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 

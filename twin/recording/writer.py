@@ -21,6 +21,7 @@ import traceback
 from pathlib import Path
 from typing import Any, Mapping
 
+import msgspec
 from mcap.writer import CompressionType, Writer
 
 from twin.recording.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, schema_for
@@ -31,7 +32,10 @@ _VERSION_PACKAGES = ("numpy", "fmpy", "casadi", "eclipse-zenoh", "mcap", "nanowi
 
 
 def _json_default(o: Any) -> Any:
-    # numpy arrays and scalars (duck-typed, so numpy need not be imported here), paths, times
+    # message structs, numpy arrays and scalars (duck-typed, so numpy need not be imported
+    # here), paths, times
+    if isinstance(o, msgspec.Struct):  # as msgspec encodes it: unset and omitted defaults left out
+        return msgspec.to_builtins(o, enc_hook=_json_default)
     if hasattr(o, "tolist"):
         return o.tolist()
     if hasattr(o, "item"):
