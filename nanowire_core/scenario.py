@@ -83,8 +83,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from plant_fmu.coupling import MAX_SOLVED_CONDUCTORS
-from plant_fmu.physics import AC_ELECTRODES, COVERS
+from plant_fmu import chip
+from plant_fmu.chip import AC_ELECTRODES, COVERS, MAX_SOLVED_CONDUCTORS
 
 __all__ = [
     "AC",
@@ -175,15 +175,13 @@ class Device:
         west, south, east and north of the array, beyond the region starts and targets may use.
 
         With ``ac_electrodes`` they are conductors of the DC field, disks of their radius (the
-        rectangles are the squares around them, ``plant_fmu.physics.ac_electrode_centres``).
+        rectangles are the squares around them, ``plant_fmu.chip.ac_electrode_centres``).
         Otherwise they are schematic: the model takes the quadrupole's rotating field as a rotation
         rate of each wire, so their size and place here only show where they are.
         """
         if self.ac_electrodes:
-            from plant_fmu import physics
-
             r = self.ac_electrode_radius_um
-            centres = physics.ac_electrode_centres(self.rows, self.cols, self.pitch_um, r, self.ac_electrode_gap_um)
+            centres = chip.ac_electrode_centres(self.rows, self.cols, self.pitch_um, r, self.ac_electrode_gap_um)
             return [(float(x) - r, float(y) - r, 2 * r, 2 * r) for x, y in centres]
         x0, x1, y0, y1 = self.bounds_um()
         gap = t = 0.25 * self.pitch_um
@@ -196,9 +194,7 @@ class Device:
 
     def bounds_um(self) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) allowed for starts and targets: the array plus one pitch."""
-        from plant_fmu import physics
-
-        return tuple(float(v) for v in physics.region_bounds(self.rows, self.cols, self.pitch_um))
+        return tuple(float(v) for v in chip.region_bounds(self.rows, self.cols, self.pitch_um))
 
 
 @dataclass(frozen=True)
@@ -260,15 +256,9 @@ class Wire:
     kappa: float = 1.0
 
 
-# Wire keys a [nominal] table may override, and the plant parameter each one feeds (with its scale).
-NOMINAL_KEYS: dict[str, tuple[str, float]] = {
-    "zeta_par_V": ("zeta_par", 1.0),
-    "zeta_perp_V": ("zeta_perp", 1.0),
-    "epsilon": ("epsilon", 1.0),
-    "kappa": ("kappa", 1.0),
-    "length_um": ("length", UM),
-    "diameter_um": ("diameter", UM),
-}
+# Wire keys a [nominal] table may override: the wire's physical parameters (plant_fmu.parameters
+# maps each to the plant's).
+NOMINAL_KEYS = ("zeta_par_V", "zeta_perp_V", "epsilon", "kappa", "length_um", "diameter_um")
 
 _TOP_KEYS = (
     "name", "description", "device", "fluid", "ac", "run", "controller", "wires", "nominal", "sensing",
@@ -470,7 +460,7 @@ def _parse_device(c: _Checker, raw: Any) -> Device:
 
 
 def _check_solvable(c: _Checker, key: str, field_model: str, device: Device) -> None:
-    """The array solved together has a size limit (plant_fmu.coupling.MAX_SOLVED_CONDUCTORS)."""
+    """The array solved together has a size limit (plant_fmu.chip.MAX_SOLVED_CONDUCTORS)."""
     if field_model == "array" and device.n_conductors > MAX_SOLVED_CONDUCTORS:
         c.fail(key, f"the array solved together handles at most {MAX_SOLVED_CONDUCTORS} conductors, this device "
                f"has {device.n_conductors}", 'set field = "superposition" for a device this large')  # fmt: skip
@@ -624,7 +614,7 @@ def _check_positions(c: _Checker, device: Device, wires: tuple[Wire, ...]) -> No
 
 def _parse_nominal(c: _Checker, raw: Any, wires: tuple[Wire, ...]) -> dict[str, tuple[float, ...]]:
     t = c.table(raw, "nominal", "[nominal]")
-    allowed = tuple(NOMINAL_KEYS)
+    allowed = NOMINAL_KEYS
     c.keys(t, "nominal", allowed, ())
     n = len(wires)
     out: dict[str, tuple[float, ...]] = {}
@@ -806,36 +796,19 @@ class Scenario:
         return np.array([getattr(w, key) for w in self.wires], dtype=float)
 
     def plant_parameters(self, nominal: bool = False) -> dict[str, Any]:
-        """SI parameters in the form ``plant_fmu.model.pack_params`` takes (wire values as arrays).
+        """SI parameters in the form ``plant_fmu.model.pack_params`` takes (wire values as arrays):
+        ``plant_fmu.parameters.model_parameters``. With ``nominal=True`` the wire values are what
+        the controller believes ([nominal], falling back to the truth)."""
+        from plant_fmu.parameters import model_parameters
 
-        With ``nominal=True`` the wire values are what the controller believes ([nominal], falling
-        back to the truth).
-        """
-        out: dict[str, Any] = {}
-        for key, (pname, scale) in NOMINAL_KEYS.items():
-            out[pname] = self.wire_values(key, nominal) * scale
-        out.update(
-            viscosity=self.fluid.viscosity_Pa_s,
-            relative_permittivity=self.fluid.relative_permittivity,
-            temperature=self.fluid.temperature_K,
-            height=self.device.height_um * UM,
-            pitch=self.device.pitch_um * UM,
-            electrode_radius=self.device.electrode_radius_um * UM,
-            omega_ac=self.ac.omega_rad_s,
-            ac_electrode_radius=self.device.ac_electrode_radius_um * UM,
-            ac_electrode_gap=self.device.ac_electrode_gap_um * UM,
-            cover_height=self.device.cover_height_um * UM,
-        )
-        return out
+        return model_parameters(self, nominal)
 
     def field_geometry(self, nominal: bool = False) -> dict[str, Any]:
         """The keywords of ``plant_fmu.coupling.array_field_gain`` (SI) for the plant's field or,
-        with ``nominal``, the controllers'."""
-        d = self.device
-        ac = (d.ac_electrode_radius_um * UM, d.ac_electrode_gap_um * UM) if d.ac_electrodes else (None, None)
-        return dict(rows=d.rows, cols=d.cols, pitch=d.pitch_um * UM, radius=d.electrode_radius_um * UM,
-                    height=d.height_um * UM, field=self.field_model(nominal), ac_radius=ac[0], ac_gap=ac[1],
-                    cover=d.cover, cover_height=d.cover_height_um * UM if d.cover != "none" else None)  # fmt: skip
+        with ``nominal``, the controllers' (``plant_fmu.parameters.field_geometry``)."""
+        from plant_fmu.parameters import field_geometry
+
+        return field_geometry(self, nominal)
 
     def field_model(self, nominal: bool = False) -> str:
         """How the DC field is computed: the plant's ([device] field) or the controllers'

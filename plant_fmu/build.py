@@ -61,8 +61,18 @@ def in_directory(path):
             os.chdir(cwd)
 
 
+IDENTIFIER_PREFIX = "NanowirePlant_"
+
+
 def model_identifier(s: Structure) -> str:
-    return f"NanowirePlant_{s.tag}"
+    return IDENTIFIER_PREFIX + s.tag
+
+
+def structure_of(identifier: str) -> Structure:
+    """The structure an FMU was built for, from its model identifier; ValueError if it is not a plant's."""
+    if not identifier.startswith(IDENTIFIER_PREFIX):
+        raise ValueError(f"{identifier!r} is not a nanowire plant FMU's model identifier ({IDENTIFIER_PREFIX}<tag>)")
+    return Structure.from_tag(identifier[len(IDENTIFIER_PREFIX):])
 
 
 def generate_physics_c(s: Structure, out_dir: Path) -> None:

@@ -37,9 +37,6 @@ __all__ = ["ELECTROSTATICS", "array_field_gain", "chip_coupling", "coupling_func
 # How the plant and the controllers compute the DC field (the FMU parameter electrostatics is the index):
 # isolated disks superposed (the old model), or the chip's conductors solved together.
 ELECTROSTATICS = ("superposition", "array")
-# The solve's generated C grows with the square of the unknowns (its dense QR factors): up to 100
-# conductors (10 x 10) it stays near 1 MB; beyond, an FMU carries only the superposition.
-MAX_SOLVED_CONDUCTORS = 100
 
 N_RADIAL = 16  # Gauss points in v (rho = b sin v); the matrix is converged to 1e-15 at 16 x 32
 N_ANGLE = 32

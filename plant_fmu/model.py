@@ -14,7 +14,7 @@ every other function takes it as an argument.
 from __future__ import annotations
 
 import math
-
+import re
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 
 from plant_fmu import coupling, physics
+from plant_fmu.chip import AC_ELECTRODES, COVERS, MAX_SOLVED_CONDUCTORS, MAX_STRUCTURE_SIZE
 
 # Per-wire parameter blocks, in P order, each n long.
 WIRE_PARAMS = ("zeta_par", "zeta_perp", "epsilon", "kappa", "length", "diameter")
@@ -44,10 +45,15 @@ GLOBAL_PARAMS = (
 OPTIONAL_PARAMS = {"ac_electrode_radius": 150e-6, "ac_electrode_gap": 75e-6, "cover_height": 300e-6}
 
 
+# A cover's letter in a structure's tag (none: no letter).
+COVER_TAGS = {"none": "", "grounded": "g", "insulating": "i"}
+_TAG = re.compile(r"r(\d+)c(\d+)w(\d+)(q?)([" + "".join(COVER_TAGS.values()) + "]?)")
+
+
 @dataclass(frozen=True)
 class Structure:
     """What fixes an FMU: the array size, the number of wires, whether the four AC electrodes are
-    conductors of the DC problem (held at 0 V DC) and the channel's cover (``physics.COVERS``)."""
+    conductors of the DC problem (held at 0 V DC) and the channel's cover (``chip.COVERS``)."""
 
     rows: int
     cols: int
@@ -58,22 +64,22 @@ class Structure:
     def __post_init__(self) -> None:
         for name in ("rows", "cols", "n_wires"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1 or value > 99:
-                raise ValueError(f"{name} must be an integer in 1..99, got {value!r}")
+            if not isinstance(value, int) or value < 1 or value > MAX_STRUCTURE_SIZE:
+                raise ValueError(f"{name} must be an integer in 1..{MAX_STRUCTURE_SIZE}, got {value!r}")
         if not isinstance(self.ac_electrodes, bool):
             raise ValueError(f"ac_electrodes must be a bool, got {self.ac_electrodes!r}")
-        if self.cover not in physics.COVERS:
-            raise ValueError(f"cover must be one of {physics.COVERS}, got {self.cover!r}")
+        if self.cover not in COVERS:
+            raise ValueError(f"cover must be one of {COVERS}, got {self.cover!r}")
 
     @property
     def n_disks(self) -> int:
         """Conductors of the DC problem: the electrodes, then the AC electrodes if present."""
-        return self.n_electrodes + (len(physics.AC_ELECTRODES) if self.ac_electrodes else 0)
+        return self.n_electrodes + (len(AC_ELECTRODES) if self.ac_electrodes else 0)
 
     @property
     def solvable(self) -> bool:
-        """Whether the FMU can solve its conductors together (coupling.MAX_SOLVED_CONDUCTORS)."""
-        return self.n_disks <= coupling.MAX_SOLVED_CONDUCTORS
+        """Whether the FMU can solve its conductors together (chip.MAX_SOLVED_CONDUCTORS)."""
+        return self.n_disks <= MAX_SOLVED_CONDUCTORS
 
     @property
     def coupling_shape(self) -> tuple[int, int]:
@@ -93,8 +99,20 @@ class Structure:
 
     @property
     def tag(self) -> str:
-        cover = {"none": "", "grounded": "g", "insulating": "i"}[self.cover]
-        return f"r{self.rows}c{self.cols}w{self.n_wires}" + ("q" if self.ac_electrodes else "") + cover
+        """r<rows>c<cols>w<wires>, then q with the AC electrodes and the cover's letter (COVER_TAGS)."""
+        return f"r{self.rows}c{self.cols}w{self.n_wires}" + ("q" if self.ac_electrodes else "") + COVER_TAGS[self.cover]
+
+    @classmethod
+    def from_tag(cls, tag: str) -> Structure:
+        """The structure whose ``tag`` this is; ValueError for any other string."""
+        m = _TAG.fullmatch(tag)
+        if m:
+            cover = {letter: name for name, letter in COVER_TAGS.items()}[m[5]]
+            s = cls(int(m[1]), int(m[2]), int(m[3]), m[4] == "q", cover)
+            if s.tag == tag:  # no leading zeros: one tag per structure
+                return s
+        raise ValueError(f"{tag!r} is not a structure's tag: r<rows>c<cols>w<wires>, then q with the AC electrodes "
+                         f"and g or i with a grounded or an insulating cover")  # fmt: skip
 
     def param_offset(self, name: str) -> int:
         if name in WIRE_PARAMS:

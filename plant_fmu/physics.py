@@ -14,6 +14,9 @@ import math
 import casadi as ca
 import numpy as np
 
+# the chip's names and layout, defined once in plain Python for the clients that must not load CasADi
+from plant_fmu.chip import AC_ELECTRODES, COVERS, ac_electrode_centres, electrode_centres, region_bounds  # noqa: F401
+
 EPS0 = 8.8541878128e-12  # vacuum permittivity, F/m
 K_BOLTZMANN = 1.380649e-23  # J/K
 
@@ -116,7 +119,6 @@ def disk_mode_fields(dx, dy, z, a):
 # (the uniform mode's monopole; its potentials less their 1 / Z, which the conductors'
 # neutrality in an insulated channel makes exact, see ``plant_fmu.coupling``).
 
-COVERS = ("none", "grounded", "insulating")
 COVER_IMAGES = 8
 
 
@@ -173,27 +175,6 @@ def coupled_field_gain(x, y, centres, radii, height, coupling, modes: int = 3, c
     With X of ``coupling.superposition_coupling`` and no cover this is ``field_gain``.
     """
     return ca.mtimes(mode_fields(x, y, centres, radii, height, modes, cover, cover_height), coupling)
-
-
-def electrode_centres(rows: int, cols: int, pitch) -> list[tuple]:
-    """Centres of the electrodes, row-major (index j = row * cols + col), x along columns."""
-    return [(col * pitch, row * pitch) for row in range(rows) for col in range(cols)]
-
-
-def region_bounds(rows: int, cols: int, pitch) -> tuple:
-    """(x_min, x_max, y_min, y_max) the wires may use: the array plus one pitch on every side."""
-    return (-pitch, cols * pitch, -pitch, rows * pitch)
-
-
-AC_ELECTRODES = ("west", "south", "east", "north")
-
-
-def ac_electrode_centres(rows: int, cols: int, pitch, ac_radius, ac_gap) -> list[tuple]:
-    """Centres of the four AC electrodes as disks of radius ac_radius, on the array's two middle
-    lines, their edges ac_gap beyond the region of ``region_bounds`` (AC_ELECTRODES order)."""
-    x0, x1, y0, y1 = region_bounds(rows, cols, pitch)
-    xm, ym, off = 0.5 * (cols - 1) * pitch, 0.5 * (rows - 1) * pitch, ac_gap + ac_radius
-    return [(x0 - off, ym), (xm, y0 - off), (x1 + off, ym), (xm, y1 + off)]
 
 
 def chip_disks(rows: int, cols: int, pitch, radius, ac_radius=None, ac_gap=None) -> tuple[list, list]:

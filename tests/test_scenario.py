@@ -6,6 +6,8 @@ import copy
 import itertools
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -164,6 +166,21 @@ def test_bundled_wire_sets_extend_each_other():
 
 
 # ---- loading and defaults ---------------------------------------------------------------------
+
+
+def test_reading_a_scenario_loads_no_casadi():
+    """Every client reads scenarios (the controllers, the CLI, the sweep's workers): loading and
+    validating one imports the plant's plain-Python parts only, never CasADi."""
+    code = (
+        "import sys, nanowire_core, nanowire_core.scenario as sc\n"
+        "for s in sc.bundled_scenarios():\n"
+        "    t = sc.Scenario.from_dict(s.to_dict(), source='again')\n"
+        "    t.device.bounds_um(), t.device.ac_electrodes_um()\n"
+        "sc.load_scenario('paper-mpc-4').with_changes(device={'ac_electrodes': True, 'cover': 'grounded'})\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('casadi', 'scipy', 'fmpy', 'zenoh')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
 
 
 def test_minimal_file_gets_defaults(tmp_path):

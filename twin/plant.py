@@ -1,4 +1,5 @@
-"""Step the plant FMU with FMPy: parameters from the scenario, buffers allocated once.
+"""Step the plant FMU with FMPy: parameters from the scenario (``plant_fmu.parameters``), buffers
+allocated once.
 
 The hot path (``PlantRunner.step``) makes three raw FMI 3 calls through FMPy's ctypes bindings on
 preallocated numpy buffers: SetFloat64 (voltages and AC scale), DoStep, GetFloat64 (all outputs).
@@ -7,7 +8,6 @@ preallocated numpy buffers: SetFloat64 (voltages and AC scale), DoStep, GetFloat
 from __future__ import annotations
 
 import ctypes
-import re
 import shutil
 from collections import deque
 from dataclasses import dataclass
@@ -17,18 +17,22 @@ import numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
-from plant_fmu.coupling import ELECTROSTATICS
+from plant_fmu.build import structure_of
 from plant_fmu.model import Structure
+from plant_fmu.parameters import fmu_parameters, typed
 from plant_fmu.variables import BY_NAME
 
 _STATUS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
 _OUTPUTS = ("x", "y", "theta", "Ex", "Ey")
-_FLOAT_PARAMS = (
-    "zeta_par", "zeta_perp", "epsilon", "kappa", "length", "diameter", "x0", "y0", "theta0",
-    "viscosity", "relative_permittivity", "temperature", "height", "pitch", "electrode_radius",
-    "omega_ac", "u_bound", "ac_electrode_radius", "ac_electrode_gap", "cover_height",
-)  # fmt: skip
-_INT32_PARAMS = ("substeps", "electrostatics")
+# The FMI 3 setter and C type of each variable type of plant_fmu.variables.
+_SETTERS = {
+    "Float64": ("fmi3SetFloat64", ctypes.c_double),
+    "Int32": ("fmi3SetInt32", ctypes.c_int32),
+    "UInt64": ("fmi3SetUInt64", ctypes.c_uint64),
+    "Boolean": ("fmi3SetBoolean", ctypes.c_bool),
+}
+# The scenario's parameters, as twin.replay and the tests have called them here.
+scenario_parameters = fmu_parameters
 
 
 class PlantError(RuntimeError):
@@ -106,28 +110,22 @@ class PlantRunner:
         self._check(fmu._functions["fmi3EnterInitializationMode"](self._inst, False, 0.0, start_time, False, 0.0),
                     "enterInitializationMode")  # fmt: skip
         for name, value in parameters.items():
-            if name in _FLOAT_PARAMS:
-                values = np.ascontiguousarray(np.atleast_1d(value), dtype=float)
-                vr = _vr_array((name,))
-                self._check(self._set_f64(self._inst, vr, 1, _ptr(values), values.size), f"set {name}")
-            elif name == "noise":
-                vr = _vr_array((name,))
-                self._check(fmu._functions["fmi3SetBoolean"](self._inst, vr, 1, (ctypes.c_bool * 1)(bool(value)), 1),
-                            "set noise")  # fmt: skip
-            elif name == "seed":
-                vr = _vr_array((name,))
-                self._check(fmu._functions["fmi3SetUInt64"](self._inst, vr, 1, (ctypes.c_uint64 * 1)(int(value)), 1),
-                            "set seed")  # fmt: skip
-            elif name in _INT32_PARAMS:
-                vr = _vr_array((name,))
-                self._check(fmu._functions["fmi3SetInt32"](self._inst, vr, 1, (ctypes.c_int32 * 1)(int(value)), 1),
-                            f"set {name}")  # fmt: skip
-            else:
-                raise PlantError(f"unknown plant parameter {name!r}")
+            self._set_parameter(name, value)
         self._check(fmu._functions["fmi3ExitInitializationMode"](self._inst), "exitInitializationMode")
         self.time = start_time
         self.initialized = True
         self._read_outputs()
+
+    def _set_parameter(self, name: str, value) -> None:
+        """One parameter, through the setter of its type in the variables table."""
+        try:
+            value = typed(name, value)
+        except KeyError:
+            raise PlantError(f"unknown plant parameter {name!r}") from None
+        setter, ctype = _SETTERS[BY_NAME[name].type]
+        values = np.atleast_1d(value)
+        array = (ctype * values.size)(*values.tolist())
+        self._check(self._fmu._functions[setter](self._inst, _vr_array((name,)), 1, array, values.size), f"set {name}")
 
     def reset(self) -> None:
         self._check(self._fmu._functions["fmi3Reset"](self._inst), "reset")
@@ -182,28 +180,14 @@ class PlantRunner:
 
 
 def _structure_from_identifier(identifier: str, n_wires: int, n_electrodes: int) -> Structure:
-    """The structure from the model identifier (see plant_fmu.build.model_identifier)."""
-    m = re.fullmatch(r"NanowirePlant_r(\d+)c(\d+)w(\d+)(q?)([gi]?)", identifier)
-    if not m:
-        raise PlantError(f"{identifier!r} is not a nanowire plant FMU (model identifier NanowirePlant_r<R>c<C>w<N>[q][g|i])")
-    s = Structure(int(m[1]), int(m[2]), int(m[3]), bool(m[4]), {"": "none", "g": "grounded", "i": "insulating"}[m[5]])
+    """The structure the FMU was built for (``plant_fmu.build.structure_of``), checked against its sizes."""
+    try:
+        s = structure_of(identifier)
+    except ValueError as exc:
+        raise PlantError(f"not a nanowire plant FMU: {exc}") from None
     if s.n_electrodes != n_electrodes or s.n_wires != n_wires:
         raise PlantError(f"FMU {identifier}: variable sizes (u {n_electrodes}, x {n_wires}) do not match its name")
     return s
-
-
-def scenario_parameters(scenario) -> dict:
-    """The FMU parameters of a scenario: the plant's truth, initial pose and run settings."""
-    p = dict(scenario.plant_parameters(nominal=False))
-    x0 = scenario.initial_state()
-    n = len(scenario.wires)
-    p.update(
-        x0=x0[:n], y0=x0[n : 2 * n], theta0=x0[2 * n :],
-        u_bound=scenario.device.u_bound_V,
-        noise=scenario.run.noise, seed=scenario.run.seed, substeps=scenario.run.substeps,
-        electrostatics=ELECTROSTATICS.index(scenario.field_model()),
-    )  # fmt: skip
-    return p
 
 
 def open_plant(scenario, fmu_path: str | Path | None = None) -> PlantRunner:
@@ -213,7 +197,7 @@ def open_plant(scenario, fmu_path: str | Path | None = None) -> PlantRunner:
     path = fmu_path or cached_fmu(scenario.structure)
     runner = PlantRunner(path, instance_name=scenario.name)
     try:
-        runner.initialize(scenario_parameters(scenario))
+        runner.initialize(fmu_parameters(scenario))
     except Exception:
         runner.close()
         raise
