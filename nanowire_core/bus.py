@@ -139,6 +139,12 @@ def loopback_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
+# Zenoh's own default listens on every interface; where nothing else is said, a session here
+# listens on loopback only.
+_ZENOH_DEFAULT_LISTEN = zenoh.Config().get_json("listen/endpoints")
+LOOPBACK_LISTEN = {"router": [loopback_endpoint(DEFAULT_PORT)], "peer": ["tcp/127.0.0.1:0"]}
+
+
 def make_config(
     listen: list[str] | None = None,
     connect: list[str] | None = None,
@@ -147,7 +153,8 @@ def make_config(
     """A peer configuration with explicit endpoints and no multicast scouting.
 
     With config_file, that file (JSON5, Zenoh's own format) is the base; listen/connect given
-    here are added on top of it.
+    here are added on top of it. Without listen endpoints (here or in the file) a session
+    listens on a free loopback port, never on every interface as Zenoh would.
     """
     if config_file:
         try:
@@ -161,10 +168,15 @@ def make_config(
     if not config_file:
         # Controllers often start before the twin listens: retry soon rather than back off to seconds.
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
-    # The transport refuses any message above this before it reaches the application.
+    # The transport refuses any message above this before it reaches the application. Zenoh checks
+    # it only when it reassembles fragments: shared memory, which Zenoh turns on for every large
+    # message between two processes of one machine, would hand over any size; it stays off.
     conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    elif conf.get_json("listen/endpoints") == _ZENOH_DEFAULT_LISTEN:
+        conf.insert_json5("listen/endpoints", json.dumps(LOOPBACK_LISTEN))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
