@@ -1,4 +1,5 @@
-"""Run a scenario with the FMU and a controller in one process, no bus."""
+"""A scenario's run with the FMU and a controller in one process, no bus: the run core
+(``twin.run``) driven by a loop that asks the controller for each step's command."""
 
 from __future__ import annotations
 
@@ -9,11 +10,13 @@ import numpy as np
 
 from controller_service import registry
 from controller_service.base import Controller, Observation
-from nanowire_core.messages import check_voltages
-from twin.camera import camera_for
+from controller_service.diagnostics import diagnostics_payload
+from nanowire_core.bus import Keys
+from nanowire_core.messages import CommandMessage, MessageRejected, check_voltages, encode_command
 from twin.plant import open_plant
 from twin.progress import RunProgress
-from twin.summary import RunSummary, all_within, position_errors_um
+from twin.run import Run, Sink, reject_key
+from twin.summary import RunSummary
 
 
 @dataclass
@@ -23,6 +26,7 @@ class RunResult:
     voltages: np.ndarray  # (steps, rows*cols) applied
     rejected: list[tuple[int, str]]  # (step, reason) of commands that were not applied
     timed_out: bool = False
+    collisions: int = 0  # pairs of wires that came closer than the collision distance
 
 
 def run_in_process(
@@ -35,71 +39,88 @@ def run_in_process(
     time_limit_s: float | None = None,
     on_step=None,
     on_command=None,
+    record: Sink | None = None,
+    keys: Keys | None = None,
 ) -> RunResult:
     """Step plant and controller until every wire is within tolerance at one step, or max_steps.
 
-    A command the twin would refuse (wrong length, non-finite, beyond u_bound) is not applied: the
-    step runs with safe voltages (all zero) and the reason is kept, as on the bus. With
-    stop_on_success False the run goes on to max_steps (an open-loop plan's error at its end).
-    With time_limit_s the run stops after that much wall time, the reset included
-    (``RunResult.timed_out``). ``on_step(k, t_s, outputs, u)`` sees the plant's outputs before
-    each step (and u None after the last); ``on_command(k, outputs, command)`` sees each command
-    as the controller returned it, before it is checked. With a ``[sensing]`` camera the
-    controller sees measured poses; the hooks and ``states`` see the plant's.
+    A command the twin would refuse (wrong length, non-finite, beyond u_bound, ac_scale out of
+    range) is not applied: the step runs with safe voltages (all zero), and the rejection is
+    recorded and announced as on the bus. With stop_on_success False the run goes on to max_steps
+    (an open-loop plan's error at its end). With time_limit_s the run stops after that much wall
+    time, the reset included (``RunResult.timed_out``). ``record`` receives every message a bus
+    run records (``twin.outputs.RunOutputs`` or a ``Recorder``), the controller's diagnostics
+    included. ``on_step(k, t_s, outputs, u)`` sees the plant's outputs before each step (and u
+    None after the last); ``on_command(k, outputs, command)`` sees each command as the controller
+    returned it, before it is checked. With a ``[sensing]`` camera the controller sees measured
+    poses; the hooks and ``states`` see the plant's.
     """
     t_start = time.perf_counter()
-    ctrl = registry.create(controller or scenario.controller["name"]) if not isinstance(controller, Controller) else controller
+    ctrl = controller if isinstance(controller, Controller) else registry.create(controller or scenario.controller["name"])
     ctrl.reset(scenario)
+    keys = keys or Keys()
     timed_out = False
-    m = scenario.n_electrodes
-    limit = scenario.run.max_steps if max_steps is None else max_steps
-    targets = scenario.targets_m()
-    dt, tol = scenario.run.dt_s, scenario.run.tolerance_um
-    states = [scenario.initial_state()]
-    voltages, solve_times, rejected = [], [], []
-    safe = np.zeros(m)
-    camera = camera_for(scenario)  # controllers see its measurements; states keep the truth
+    voltages, rejected = [], []
     t0 = time.perf_counter()
-    k = 0
-    bar = RunProgress(scenario, limit, progress)
-    try:
-        with open_plant(scenario, fmu_path) as plant:
-            out = plant.outputs
-            while True:
-                errors = position_errors_um(out[0], out[1], targets)
-                success = all_within(errors, tol)
-                if (success and stop_on_success) or k >= limit:
-                    break
+    with open_plant(scenario, fmu_path) as plant:
+        run = Run(scenario, plant, keys, record=record, max_steps=max_steps, stop_on_success=stop_on_success)
+        bar = RunProgress(scenario, run.max_steps, progress)
+        states = [plant.state()]
+        try:
+            run.event("switch", active=ctrl.name, previous=None, reason="start")
+            run.start()
+            while not run.done:
                 if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
                     timed_out = True
                     break
-                if camera is None:
-                    obs = Observation(k, plant.time, out[0].copy(), out[1].copy(), out[2].copy())
-                else:
-                    seen, detected = camera.measure(out)
-                    obs = Observation(k, plant.time, seen[0], seen[1], seen[2], detected)
-                cmd = ctrl.step(obs)
+                k, out = run.step, run.outputs
+                cmd = ctrl.step(_observation(run))
                 if on_command is not None:
                     on_command(k, out, cmd)
-                solve_times.append(cmd.diagnostics.solve_time_s)
-                reason = check_voltages(cmd.u_V, m, scenario.device.u_bound_V)
-                u = safe if reason else np.asarray(cmd.u_V, dtype=float)
-                if reason:
-                    rejected.append((k, reason))
+                run.diagnostics(ctrl.name, diagnostics_payload(ctrl.name, k, cmd), cmd.diagnostics.solve_time_s, True)
+                u = _checked(run, keys, ctrl.name, k, cmd, rejected)
                 if on_step is not None:
-                    on_step(k, plant.time, out, u)
-                out = plant.step(u, dt, cmd.ac_scale)
-                voltages.append(u.copy())
-                states.append(plant.state())
-                k += 1
-                bar.update(k, out[0], out[1])
-            sim_time = plant.time
+                    on_step(k, plant.time, out, np.zeros(run.n_electrodes) if u is None else u)
+                if u is None:
+                    run.apply_safe()
+                else:
+                    run.apply(u, cmd.ac_scale, ctrl.name)
+                if run.error is None:
+                    voltages.append(np.zeros(run.n_electrodes) if u is None else u.copy())
+                    states.append(plant.state())
+                run.housekeeping()
+                bar.update(run.step, run.outputs[0], run.outputs[1])
             if on_step is not None:
-                on_step(k, plant.time, out, None)
-    finally:
-        bar.close(k)
+                on_step(run.step, plant.time, run.outputs, None)
+            summary = run.finish(ctrl.name, time.perf_counter() - t0, stopped=timed_out)
+        finally:
+            bar.close(run.step)
+    return RunResult(summary, np.array(states), np.array(voltages).reshape(-1, run.n_electrodes), rejected, timed_out,
+                     len(run.collided))  # fmt: skip
 
-    summary = RunSummary.build(
-        scenario.name, ctrl.name, k, success, errors, sim_time, time.perf_counter() - t0, solve_times
-    )
-    return RunResult(summary, np.array(states), np.array(voltages).reshape(-1, m), rejected, timed_out)
+
+def _observation(run: Run) -> Observation:
+    """What a controller on the bus would decode from the State just published."""
+    seen = run.seen
+    return Observation(run.step, run.t_s, seen[0].copy(), seen[1].copy(), seen[2].copy(), run.detected)
+
+
+def _checked(run: Run, keys: Keys, name: str, k: int, cmd, rejected: list) -> np.ndarray | None:
+    """The command's voltages if the twin would apply them, else None (rejected and recorded,
+    with the payload a controller service would have sent)."""
+    try:
+        u = np.asarray(cmd.u_V, dtype=float)
+        ac_scale = float(cmd.ac_scale)
+        if u.ndim != 1:
+            raise MessageRejected(check_voltages(u, run.n_electrodes, run.scenario.device.u_bound_V))
+        run.check(CommandMessage(name, k, u.tolist(), ac_scale))
+        return u
+    except (MessageRejected, TypeError, ValueError) as exc:
+        reason = str(exc) if isinstance(exc, MessageRejected) else f"the command is not numbers: {exc}"
+        rejected.append((k, reason))
+        try:
+            raw = encode_command(name, k, np.ravel(cmd.u_V), cmd.ac_scale)
+        except Exception:  # not even encodable: nothing of it to keep
+            raw = b""
+        run.reject(reason, reject_key(keys, "command", name), name, k, raw)
+        return None

@@ -1,14 +1,15 @@
-"""The twin service: steps the plant FMU, publishes State, applies the active controller's Commands.
+"""The twin on the bus: a Zenoh adapter around the run core (``twin.run``) and the arbiter.
 
 Lockstep (default): publish State k, wait for the active controller's Command k, step, publish
 State k+1. Realtime: step on the wall clock at dt with the latest valid command; a command older
 than the timeout gives way to safe voltages (all zero).
 
-The run thread owns the plant, the arbitration and the recording's order; Zenoh callbacks sort
-what arrives into the bounded inbox (``twin.inbox``) and answer status queries. One exception,
-for speed: the active controller's command is handled in its callback when the run thread is
-idle, under the run lock (``_handle_here``). Items are handed one at a time to the one handler
-of their kind; anything a handler raises is the rejection of that item, never the end of the run.
+The run thread owns the run (``Run``: plant, checks, records), the arbitration (``Arbiter``) and the
+recording's order; Zenoh callbacks sort what arrives into the bounded inbox (``twin.inbox``) and
+answer status queries. One exception, for speed: the active controller's command is handled in its
+callback when the run thread is idle, under the run lock (``_handle_here``). Items are handed one at
+a time to the one handler of their kind; anything a handler raises is the rejection of that item,
+never the end of the run.
 """
 
 from __future__ import annotations
@@ -21,42 +22,29 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nanowire_core.bus import JSON, Keys
-from twin.inbox import Inbox, Item
 from nanowire_core.messages import (
-    DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, bounded_payload, check_command, decode_command, decode_diagnostics,
-    decode_select, encode_command, encode_json, encode_state,
+    DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, decode_command, decode_diagnostics, decode_select,
+    encode_json,
 )  # fmt: skip
-from twin.camera import camera_for
+from twin.arbitration import Arbiter, Decision
+from twin.inbox import Inbox, Item
 from twin.plant import open_plant
-from twin.summary import RunSummary, SolveTimes, all_within, position_errors_um
+from twin.run import SAFE, Run, reject_key
+from twin.summary import RunSummary
 
 log = logging.getLogger("twin.service")
 
-SAFE = "safe"  # controller name recorded for the twin's own safe-voltage commands
-COLLISION_DISTANCE_M = 10e-6
 LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
 IDLE_S = 0.1  # the run thread wakes at least this often: flushes the recording, checks its clocks
 OTHERS_PER_WAKE = 256  # items of the other lane the run thread takes each time it wakes
 OTHERS_PER_STEP = 4  # ... and after each step taken in a command's callback
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
-REJECTION_EVENTS_PER_S = 100  # beyond this, rejections are recorded but announced as a count
 
 STARTING, RUNNING, FINISHED = "starting", "running", "finished"
 
 
 class TwinStartError(RuntimeError):
     """The run could not start (no controller came alive in time, ...)."""
-
-
-@dataclass
-class _Arbiter:
-    """Who is alive and who is active. Only the run thread changes ``active``; liveliness callbacks
-    change ``alive`` under the lock, status queries read both under it."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    alive: set[str] = field(default_factory=set)
-    active: str | None = None
-    selected: str | None = None  # chosen before the start
 
 
 @dataclass
@@ -68,6 +56,17 @@ class _Selection:
     done: threading.Event = field(default_factory=threading.Event)
     cancelled: bool = False
     reply: dict | None = None
+
+
+@dataclass
+class _Held:
+    """Realtime: the newest valid command, applied at each tick until it is stale."""
+
+    u_V: list
+    ac_scale: float
+    t: float  # monotonic arrival
+    controller: str
+    step: int
 
 
 class TwinService:
@@ -102,19 +101,13 @@ class TwinService:
         self.start_timeout_s = start_timeout_s
         self.limits = limits
         self.mode = scenario.run.mode
-        self.arb = _Arbiter()
+        self.arb = Arbiter(self.preferred, failover)
         self.inbox = inbox or Inbox()
         self.phase = STARTING
-        self.step = 0
-        self.rejected = 0
+        self.run_core: Run | None = None
         self._stop = threading.Event()
-        self._solve_times = SolveTimes()
         self._pubs: dict[str, object] = {}
         self._command_chunk = len(keys.command) + 1  # where the controller's name starts in its key
-        self._targets = scenario.targets_m()
-        self._colliding: set[tuple[int, int]] = set()
-        self._last_state: bytes | None = None
-        self._t_s = 0.0
         self._handlers = {
             "command": self._handle_command,
             "diagnostics": self._handle_diagnostics,
@@ -125,42 +118,35 @@ class TwinService:
             "wake": lambda item: None,
         }
         self._run_lock = threading.Lock()  # the run's state: the run thread, or a command callback
-        # the run's clocks and outcome, owned by the run thread
-        self._plant = None
-        self._outputs: np.ndarray | None = None
-        self._camera = camera_for(scenario)
-        self._success = False
-        self._done = False
         self._start_deadline = 0.0
         self._waited_since = 0.0
         self._next_tick = 0.0
-        self._latest: tuple[np.ndarray, float, float, str, int] | None = None  # realtime: u, ac, t, name, step
+        self._latest: _Held | None = None
         self._safe_announced = False
-        self._window_start = time.monotonic()
-        self._window_events = 0
-        self._suppressed = 0
         self._dropped_reported = 0
 
-    # ---- bus plumbing ----
+    # ---- what the run core and the status see ----
 
-    def _put(self, key: str, message: dict, record: bool = True) -> None:
-        self._put_raw(key, encode_json(message), record)
+    @property
+    def step(self) -> int:
+        return self.run_core.step if self.run_core is not None else 0
 
-    def _put_raw(self, key: str, payload: bytes, record: bool = True) -> None:
+    @property
+    def rejected(self) -> int:
+        return self.run_core.rejected if self.run_core is not None else 0
+
+    @property
+    def _done(self) -> bool:
+        return self.run_core is not None and self.run_core.done
+
+    def _publish(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(key, encoding=JSON)
         pub.put(payload)
-        if record and self.recorder is not None:
-            self.recorder.write_raw(key, payload)
-
-    def _record(self, topic: str, message: dict, t_ns: int | None = None) -> None:
-        if self.recorder is not None:
-            self.recorder.write(topic, message, t_ns)
 
     def event(self, kind: str, **detail) -> None:
-        self._put(self.keys.events, {"kind": kind, "step": self.step, "t_s": self._t_s, "detail": detail})
-        log.info("event %s %s", kind, detail)
+        self.run_core.event(kind, **detail)
 
     def stop(self) -> None:
         """Ask the run to end (signal handlers call this); the recording is finished cleanly."""
@@ -214,8 +200,7 @@ class TwinService:
         try:
             name = self.keys.controller_from_alive_key(sample.key_expr)
             put = sample.kind == zenoh.SampleKind.PUT
-            with self.arb.lock:
-                (self.arb.alive.add if put else self.arb.alive.discard)(name)
+            self.arb.seen(name, put)
             self.inbox.put_control(Item("alive" if put else "lost", name, None, time.monotonic()))
         except Exception:
             log.exception("liveliness callback")
@@ -235,8 +220,7 @@ class TwinService:
         query.reply(self.keys.select, encode_json(self._select_request(raw)), encoding=JSON)
 
     def status(self) -> dict:
-        with self.arb.lock:
-            alive, active = sorted(self.arb.alive), self.arb.active
+        alive, active = self.arb.snapshot()
         return {
             "twin": self.keys.twin,
             "scenario": self.scenario.name,
@@ -277,8 +261,7 @@ class TwinService:
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
-            self._plant = plant
-            self._outputs = plant.outputs
+            self.run_core = Run(self.scenario, plant, keys, record=self.recorder, publish=self._publish)
             # Everything a controller may ask for exists before the token says the twin is here.
             declared = [
                 s.declare_subscriber(keys.commands, self._on_command),
@@ -298,7 +281,8 @@ class TwinService:
                 token.undeclare()
                 for d in declared:
                     d.undeclare()
-            return self._finish(time.perf_counter() - t0)
+            self._report_overload()
+            return self.run_core.finish(self.arb.active or SAFE, time.perf_counter() - t0, self._stop.is_set())
 
     def _loop(self) -> None:
         self._start_deadline = time.monotonic() + self.start_timeout_s
@@ -310,7 +294,7 @@ class TwinService:
                     raise
                 except Exception as exc:  # a clock's step failed: said, and the run goes on
                     log.exception("advancing the run")
-                    self._safe_event("error", item="clock", reason=f"{type(exc).__name__}: {exc}")
+                    self.run_core.safe_event("error", item="clock", reason=f"{type(exc).__name__}: {exc}")
                 if self._done:
                     return
             item = self.inbox.get(self._wait_s())
@@ -342,12 +326,6 @@ class TwinService:
             except Exception:  # the record or the event failed too (a full disk): logged above
                 log.exception("reporting the error")
 
-    def _safe_event(self, kind: str, **detail) -> None:
-        try:
-            self.event(kind, **detail)
-        except Exception:
-            log.exception("event %s", kind)
-
     def _wait_s(self) -> float:
         now = time.monotonic()
         if self.phase == RUNNING and self.mode == "realtime":
@@ -369,44 +347,27 @@ class TwinService:
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
-        if now - self._window_start >= 1.0:
+        if self.run_core.housekeeping(now):
             self._report_overload()
-            self._window_start, self._window_events = now, 0
         if self.recorder is not None:
             self.recorder.maybe_flush()
 
     # ---- start ----
 
-    def _pick_initial(self, timed_out: bool) -> str | None:
-        """A selection made before the start, else the first preferred controller; another
-        preferred one only with failover after the wait."""
-        with self.arb.lock:
-            for name in (self.arb.selected, self.preferred[0]):
-                if name is not None and name in self.arb.alive:
-                    return name
-            if timed_out and self.failover:
-                return next((n for n in self.preferred if n in self.arb.alive), None)
-        return None
-
     def _try_start(self, now: float) -> None:
-        timed_out = now > self._start_deadline
-        name = self._pick_initial(timed_out)
-        if name is None:
-            if timed_out:
+        decision = self.arb.initial(timed_out=now > self._start_deadline)
+        if decision.active is None:
+            if now > self._start_deadline:
                 raise TwinStartError(
                     f"no controller of {', '.join(self.preferred)} came alive within {self.start_timeout_s:g} s; "
                     f"start one with 'twin controller --controller NAME'"
                 )
             return
-        with self.arb.lock:
-            self.arb.active = name
-            reason = "selected" if name == self.arb.selected else "start"
         self.phase = RUNNING
-        self.event("switch", active=name, previous=None, reason=reason)
-        self._publish_state()
+        self.event("switch", active=decision.active, previous=None, reason=decision.reason)
+        self.run_core.start()
         self._waited_since = self._next_tick = time.monotonic()
         self._next_tick += self.scenario.run.dt_s
-        self._check_done()
 
     # ---- handlers ----
 
@@ -422,7 +383,7 @@ class TwinService:
             cmd = decode_command(raw, self.limits)
             if cmd.controller != name:
                 raise MessageRejected(f"payload names controller {cmd.controller!r} but came on the key of {name!r}")
-            check_command(cmd, self.scenario.n_electrodes, self.scenario.device.u_bound_V)
+            self.run_core.check(cmd)
         except MessageRejected as exc:
             self._reject(str(exc), item)
             return
@@ -438,15 +399,15 @@ class TwinService:
 
     def _hold(self, cmd, item: Item) -> None:
         """Realtime: keep the newest command for the next tick; refuse the future and the past."""
+        held = self._latest
         if cmd.step > self.step:
             self._reject(f"step {cmd.step} is in the future (current step {self.step})", item, cmd.step)
         elif cmd.step < self.step - 1:
             self._reject(f"step {cmd.step} is stale (current step {self.step})", item, cmd.step)
-        elif self._latest is not None and cmd.step <= self._latest[4] and self._latest[3] == cmd.controller:
-            self._reject(f"step {cmd.step} is not newer than the held command's step {self._latest[4]}",
-                         item, cmd.step)  # fmt: skip
+        elif held is not None and cmd.step <= held.step and held.controller == cmd.controller:
+            self._reject(f"step {cmd.step} is not newer than the held command's step {held.step}", item, cmd.step)
         else:
-            self._latest = (cmd.u_V, cmd.ac_scale, item.t, cmd.controller, cmd.step)
+            self._latest = _Held(cmd.u_V, cmd.ac_scale, item.t, cmd.controller, cmd.step)
 
     def _handle_diagnostics(self, item: Item) -> None:
         if not NAME_PATTERN.fullmatch(item.name):
@@ -459,14 +420,10 @@ class TwinService:
         except MessageRejected as exc:
             self._reject(f"diagnostics: {exc}", item)
             return
-        if self.recorder is not None:
-            self.recorder.write_raw(self.keys.diagnostics(item.name), item.payload, item.t)
-        if d.controller == self.arb.active:
-            self._solve_times.add(d.solve_time_s)
+        self.run_core.diagnostics(item.name, item.payload, d.solve_time_s, d.controller == self.arb.active, item.t)
 
     def _handle_alive(self, item: Item) -> None:
-        if self.phase == RUNNING and self.arb.active is None and self.failover:
-            self._activate(item.name, None, "failover")
+        self._carry_out(self.arb.came_alive(item.name, self.phase == RUNNING))
 
     def _handle_lost(self, item: Item) -> None:
         if self.phase == RUNNING and item.name == self.arb.active:
@@ -477,103 +434,43 @@ class TwinService:
         with sel.lock:
             if sel.cancelled:
                 return
-            with self.arb.lock:
-                alive = sel.name in self.arb.alive
-                names = ", ".join(sorted(self.arb.alive)) or "none"
-            if not alive:
-                sel.reply = {"ok": False, "error": f"controller {sel.name!r} is not alive (alive: {names})"}
-            elif self.phase == STARTING:
-                with self.arb.lock:
-                    self.arb.selected = sel.name
-                sel.reply = {"ok": True, "active": sel.name, "previous": None, "step": 0}
-            elif self.phase == RUNNING and sel.name == self.arb.active:
-                sel.reply = {"ok": True, "active": sel.name, "previous": sel.name, "step": self.step}
-            elif self.phase == RUNNING:
-                previous = self.arb.active
-                self._activate(sel.name, previous, "switch", reason="request")
-                # The new controller answers the State of this step, republished just now.
-                sel.reply = {"ok": True, "active": sel.name, "previous": previous, "step": self.step}
-            else:
-                sel.reply = {"ok": False, "error": "the run is finished"}
+            sel.reply, decision = self.arb.select(sel.name, self.phase, self.step)
+            self._carry_out(decision)
             sel.done.set()
 
-    def _activate(self, name: str, previous: str | None, kind: str, **detail) -> None:
-        with self.arb.lock:
-            self.arb.active = name
-        self.event(kind, active=name, previous=previous, **detail)
-        self._republish()  # the newly active controller learns it is active only now
+    def _carry_out(self, decision: Decision) -> None:
+        """A controller made active during the run: said, and shown the current State again."""
+        if decision.active is None:
+            return
+        detail = {} if decision.reason is None else {"reason": decision.reason}
+        self.event(decision.kind, active=decision.active, previous=decision.previous, **detail)
+        self.run_core.republish_state()  # the newly active controller learns it is active only now
         self._waited_since = time.monotonic()
         self._latest = None
 
     # ---- stepping ----
 
     def _reject(self, reason: str, item: Item, step: int | None = None) -> None:
-        self.rejected += 1
-        name = item.name if len(item.name) <= 64 else item.name[:64] + "..."  # a key may be long: bounded too
-        key = f"{self.keys.command}/{name}" if item.kind == "command" else self.keys.diagnostics(name)
-        self._record(self.keys.rejected, {"reason": reason, "key": key, "controller": name, "step": step,
-                                          "received": bounded_payload(item.payload)})  # fmt: skip
-        if self._window_events < REJECTION_EVENTS_PER_S:
-            self._window_events += 1
-            self.event("rejection", reason=reason, controller=name, command_step=step)
-        else:
-            self._suppressed += 1
-
-    def _publish_state(self) -> None:
-        self._t_s = self._plant.time
-        if self._camera is None:
-            self._last_state = encode_state(self.step, self._t_s, self._outputs)
-        else:  # controllers see what the camera measured; the truth is recorded beside it
-            seen, detected = self._camera.measure(self._outputs)
-            self._last_state = encode_state(self.step, self._t_s, seen, detected)
-            if self.recorder is not None:
-                self.recorder.write_raw(self.keys.truth, encode_state(self.step, self._t_s, self._outputs))
-        self._put_raw(self.keys.state, self._last_state)
+        name = item.name if len(item.name) <= 64 else item.name[:64] + "..."
+        self.run_core.reject(reason, reject_key(self.keys, item.kind, item.name), name, step, item.payload)
 
     def _apply(self, u, ac_scale: float, controller: str) -> None:
-        """Step the plant with voltages u (a list or an array)."""
-        applied_ns = time.time_ns()
-        self._outputs = self._plant.step(u, self.scenario.run.dt_s, ac_scale)
-        self.step += 1
-        self._publish_state()
-        if self.recorder is not None:  # recorded after the State is out, with the time it was applied
-            self.recorder.write_raw(self.keys.command, encode_command(controller, self.step - 1, u, ac_scale),
-                                    applied_ns)  # fmt: skip
-        self._check_collisions()
+        self.run_core.apply(u, ac_scale, controller)
         self._waited_since = time.monotonic()
-        self._check_done()
 
     def _apply_safe(self) -> None:
         self._apply(np.zeros(self.scenario.n_electrodes), 1.0, SAFE)
-
-    def _check_done(self) -> None:
-        errors = position_errors_um(self._outputs[0], self._outputs[1], self._targets)
-        self._success = all_within(errors, self.scenario.run.tolerance_um)
-        self._done = self._success or self.step >= self.scenario.run.max_steps
-
-    def _check_collisions(self) -> None:
-        x, y = self._outputs[0], self._outputs[1]
-        n = x.size
-        for i in range(n):
-            for j in range(i + 1, n):
-                d = float(np.hypot(x[i] - x[j], y[i] - y[j]))
-                pair = (i, j)
-                if d < COLLISION_DISTANCE_M and pair not in self._colliding:
-                    self._colliding.add(pair)
-                    self.event("collision", wires=[i, j], distance_um=round(d * 1e6, 3))
-                elif d >= COLLISION_DISTANCE_M:
-                    self._colliding.discard(pair)
 
     def _realtime_tick(self, now: float) -> None:
         self._next_tick += self.scenario.run.dt_s  # first: a failing step must not retry at once
         if self._next_tick < now - self.scenario.run.dt_s:  # far behind (a pause): no burst of catch-up steps
             self._next_tick = now + self.scenario.run.dt_s
-        latest, self._latest = self._latest, None
-        if latest is not None and now - latest[2] <= self.timeout_s:
-            self._latest = latest  # held until it is stale
-            self._apply(latest[0], latest[1], latest[3])
+        held = self._latest
+        if held is not None and now - held.t <= self.timeout_s:
+            self._apply(held.u_V, held.ac_scale, held.controller)
             self._safe_announced = False
         else:
+            self._latest = None
             if not self._safe_announced:
                 self.event("timeout", controller=self.arb.active, timeout_s=self.timeout_s)
                 self.event("safe", voltages="zero")
@@ -585,10 +482,7 @@ class TwinService:
         still alive stays active (it may only be slow) unless failover can hand over to another."""
         name = self.arb.active
         self.event("timeout", controller=name, timeout_s=self.timeout_s)
-        with self.arb.lock:
-            alive = name in self.arb.alive
-            others = bool(self.arb.alive - {name})
-        if not alive or (self.failover and others):
+        if self.arb.on_timeout():
             self._lose_active(f"no command within {self.timeout_s:g} s")
             return
         self._apply_safe()
@@ -596,45 +490,22 @@ class TwinService:
 
     def _lose_active(self, why: str) -> None:
         """Safe voltages at once; then fail over or wait for a selection."""
-        with self.arb.lock:
-            lost, self.arb.active = self.arb.active, None
+        lost, decision = self.arb.lose()
         self.event("controller_lost", controller=lost, reason=why)
         self._latest = None
         if self.mode != "realtime":  # in realtime the clock takes the next step, with safe voltages
             self._apply_safe()
         self.event("safe", controller=lost, voltages="zero")
-        if self.failover:
-            with self.arb.lock:
-                candidates = [n for n in self.preferred if n in self.arb.alive and n != lost]
-                candidates += sorted(self.arb.alive - set(candidates) - {lost})
-            if candidates:
-                self._activate(candidates[0], lost, "failover")
-                return
+        if decision.active is not None:
+            self._carry_out(decision)
+            return
         self._waited_since = time.monotonic()
         self.event("waiting", reason="no active controller; select one with 'twin switch NAME'")
 
     def _report_overload(self) -> None:
-        """What was suppressed or dropped since the last report, as events."""
-        if self._suppressed:
-            self.event("rejections_suppressed", count=self._suppressed, per_s=REJECTION_EVENTS_PER_S)
-            self._suppressed = 0
+        """What overload dropped since the last report, as one event."""
         dropped = self.inbox.total_dropped
         if dropped > self._dropped_reported:
             self.event("overload", dropped=dropped - self._dropped_reported, dropped_total=dropped,
                        lanes=dict(self.inbox.dropped))  # fmt: skip
             self._dropped_reported = dropped
-
-    def _finish(self, wall_s: float) -> RunSummary:
-        sc = self.scenario
-        self._report_overload()
-        errors = position_errors_um(self._outputs[0], self._outputs[1], sc.targets_m())
-        summary = RunSummary.build(sc.name, self.arb.active or SAFE, self.step, self._success, errors,
-                                   self._plant.time, wall_s, self._solve_times)  # fmt: skip
-        self.event("finish", success=self._success, steps=self.step, stopped=self._stop.is_set())
-        self._put(self.keys.summary, summary.to_dict())
-        return summary
-
-    def _republish(self) -> None:
-        """Send the current State again (not recorded twice) for a newly active controller."""
-        if self._last_state is not None:
-            self._put_raw(self.keys.state, self._last_state, record=False)

@@ -57,7 +57,6 @@ RESULT_COLUMNS = [
 ESTIMATE_CHECK_STEP = 300  # the estimates' error is reported after this many steps, and at the end
 DEFAULT_BASE = "paper-mpc-4"
 MIN_SEPARATION_UM = 20.0  # between generated starts, and between targets (the scenario's floor is 10)
-COLLISION_UM = 10.0
 
 
 class SpecError(ValueError):
@@ -361,16 +360,6 @@ def _shipped_fmu(blob: bytes, name: str) -> Path:
     return path
 
 
-def _collisions(states: np.ndarray, n: int) -> int:
-    """Pairs of wires that came within COLLISION_UM of each other at some step."""
-    if n < 2:
-        return 0
-    x, y = states[:, :n] * 1e6, states[:, n:2 * n] * 1e6
-    i, j = np.triu_indices(n, 1)
-    d = np.hypot(x[:, i] - x[:, j], y[:, i] - y[:, j])
-    return int(np.sum(np.any(d < COLLISION_UM, axis=0)))
-
-
 def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: float,
              record_dir: str | None = None) -> dict:  # fmt: skip
     """One case in process; never raises: an exception or a timeout is the row's ``error``."""
@@ -389,13 +378,20 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
 
         scenario = Scenario.from_dict(case.scenario, source=case.id)
         fmu = _shipped_fmu(fmu_blob, fmu_name) if fmu_blob is not None else None
-        recorder, on_step = None, None
-        if record_dir is not None:
-            recorder, on_step = _case_recorder(Path(record_dir) / f"{case.id}.mcap", scenario, fmu)
         estimates = _EstimateErrors(scenario)
+        outputs = recorder = None
+        if record_dir is not None:  # the same channels a bus run records, scene included
+            from nanowire_core.bus import Keys
+            from twin.camera import camera_for
+            from twin.outputs import RunOutputs
+            from twin.recording import Recorder
+
+            recorder = Recorder(Path(record_dir) / f"{case.id}.mcap", scenario.to_dict(),
+                                metadata={"command": "sweep"}, fmu_path=fmu)  # fmt: skip
+            outputs = RunOutputs(scenario, Keys(), [recorder], truth=camera_for(scenario) is not None)
         try:
             result = run_in_process(scenario, case.controller.name, fmu_path=fmu, time_limit_s=time_limit_s,
-                                    on_step=on_step, on_command=estimates)  # fmt: skip
+                                    on_command=estimates, record=outputs)  # fmt: skip
         finally:
             if recorder is not None:
                 recorder.close()
@@ -405,9 +401,11 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
         row.update(success=s.success, steps=s.steps, floor_steps=round(floor, 2),
                    steps_per_floor=round(s.steps / floor, 3) if s.success and floor > 0 else "",
                    max_final_error_um=s.max_final_error_um, final_error_um=" ".join(f"{e:.3f}" for e in s.final_error_um),
-                   collisions=_collisions(result.states, scenario.n_wires), solve_median_ms=s.solve_ms["median"],
+                   collisions=result.collisions, solve_median_ms=s.solve_ms["median"],
                    solve_p95_ms=s.solve_ms["p95"])  # fmt: skip
-        if result.timed_out:
+        if s.error is not None:
+            row["error"] = s.error[:500]
+        elif result.timed_out:
             row["error"] = f"timeout: over the case's time limit of {time_limit_s:g} s at step {s.steps}"
     except Exception as exc:  # the case's result, never the sweep's end
         row["error"] = f"{type(exc).__name__}: {exc}"[:500]
@@ -440,24 +438,6 @@ class _EstimateErrors:
         return {"estimate_error_300_pct": self.at_check, "estimate_error_pct": self.last}
 
 
-def _case_recorder(path: Path, scenario, fmu):
-    from nanowire_core.bus import Keys
-    from nanowire_core.messages import encode_command, encode_state
-    from twin.outputs import RunOutputs
-    from twin.recording import Recorder
-
-    keys = Keys()
-    rec = Recorder(path, scenario.to_dict(), metadata={"command": "sweep"}, fmu_path=fmu)
-    out = RunOutputs(scenario, keys, [rec])
-
-    def on_step(k, t_s, outputs, u) -> None:
-        out.write_raw(keys.state, encode_state(k, t_s, outputs))
-        if u is not None:
-            out.write_raw(keys.command, encode_command(scenario.controller["name"], k, u))
-
-    return rec, on_step
-
-
 # ---- results ----
 
 
@@ -485,7 +465,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def summarise(rows: list[dict]) -> list[dict]:
     """Per controller x family x wire count: cases, successes, rate and its interval, errors,
-    collisions (pairs closer than COLLISION_UM, summed over the cases), steps."""
+    collisions (pairs closer than the run's collision distance, summed over the cases), steps."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["controller"], r["family"], int(r["wires"])), []).append(r)

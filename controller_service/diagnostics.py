@@ -1,0 +1,36 @@
+"""A controller's diagnostics message for one step: what a controller service puts on its
+``diagnostics/<name>`` key, and what an in-process run records under the same key."""
+
+from __future__ import annotations
+
+import math
+
+from controller_service.base import Command
+from nanowire_core.messages import encode_json
+
+STATUS_CHARS = 1000  # the schema allows 1024: a controller's long status is cut, not refused
+
+
+def diagnostics_payload(controller: str, step: int, command: Command, fallback: bool = False,
+                        worker_restarts: int = 0) -> bytes:  # fmt: skip
+    """The Diagnostics JSON; non-finite numbers become null or 0 (strict readers read it), and an
+    estimate that holds one is left out rather than the whole message."""
+    d = command.diagnostics
+    cost = d.cost if d.cost is not None and math.isfinite(d.cost) else None
+    message = {
+        "controller": controller,
+        "step": int(step),
+        "solve_time_s": float(d.solve_time_s) if math.isfinite(d.solve_time_s) else 0.0,
+        "cost": None if cost is None else float(cost),
+        "status": str(d.status)[:STATUS_CHARS],
+        "fallback": bool(fallback),
+        "worker_restarts": int(worker_restarts),
+    }
+    estimate = d.extra.get("estimate")
+    if estimate is not None and not fallback:
+        message["estimate"] = estimate
+    try:
+        return encode_json(message)
+    except ValueError:  # a non-finite estimate: the diagnostics go without it
+        message.pop("estimate", None)
+        return encode_json(message)

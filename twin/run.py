@@ -1,0 +1,229 @@
+"""One run's semantics, whichever way it is driven: over the bus, in process, or as a campaign case.
+
+``Run`` owns the plant and what a step means: the camera between the plant and what controllers
+see, the check every command passes before it is applied, the safe voltages, the finish test,
+collisions, events, and what is recorded (state, truth, applied command, rejections, events,
+diagnostics, summary; the scene is derived by the sinks, ``twin.outputs``). It knows nothing of
+Zenoh or of who is active: an adapter (``twin.service`` over the bus, ``twin.inprocess`` in one
+process) decides which command to apply and when, and hands the core what it received.
+
+Messages leave through two ports: ``publish(key, payload)`` (the bus; nothing in process) and
+``record`` (anything with ``write_raw(topic, payload, log_time_ns)``: a recorder, the live view, or
+both behind ``RunOutputs``). A plant step that fails ends the run at once with an ``error`` event
+and the failure in the summary: a plant that refused one step would refuse every retry.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable, Protocol
+
+import numpy as np
+
+from nanowire_core.bus import Keys
+from nanowire_core.messages import (
+    CommandMessage, MessageRejected, bounded_payload, check_command, encode_command, encode_json, encode_state,
+)  # fmt: skip
+from nanowire_core.scenario import MIN_WIRE_DISTANCE_UM
+from twin.camera import camera_for
+from twin.summary import RunSummary, SolveTimes, all_within, position_errors_um
+
+log = logging.getLogger("twin.run")
+
+SAFE = "safe"  # controller name recorded for the run's own safe-voltage commands
+COLLISION_DISTANCE_M = MIN_WIRE_DISTANCE_UM * 1e-6  # closer than two starts may be: a collision
+REJECTION_EVENTS_PER_S = 100  # beyond this, rejections are recorded but announced as a count
+
+
+class Sink(Protocol):
+    def write_raw(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None: ...
+
+
+class Run:
+    """The run of one scenario on one plant. Not thread-safe: one thread (or lock) drives it."""
+
+    def __init__(self, scenario, plant, keys: Keys | None = None, *, record: Sink | None = None,
+                 publish: Callable[[str, bytes], None] | None = None, max_steps: int | None = None,
+                 stop_on_success: bool = True) -> None:  # fmt: skip
+        self.scenario = scenario
+        self.plant = plant
+        self.keys = keys or Keys()
+        self.record = record
+        self._publish = publish
+        self.max_steps = scenario.run.max_steps if max_steps is None else max_steps
+        self.stop_on_success = stop_on_success
+        self.camera = camera_for(scenario)
+        self.targets = scenario.targets_m()
+        self.n_electrodes = scenario.n_electrodes
+        self.step = 0
+        self.t_s = 0.0
+        self.outputs: np.ndarray = plant.outputs
+        self.seen: np.ndarray = self.outputs  # what the controllers were shown of the current step
+        self.detected: np.ndarray | None = None
+        self.state_payload: bytes | None = None
+        self.success = False
+        self.done = False
+        self.error: str | None = None  # why the plant failed, when it did
+        self.rejected = 0
+        self.solve_times = SolveTimes()
+        self.colliding: set[tuple[int, int]] = set()
+        self.collided: set[tuple[int, int]] = set()  # every pair that ever collided
+        self._pairs = np.triu_indices(scenario.n_wires, 1)
+        self._window_start = time.monotonic()
+        self._window_events = 0
+        self._suppressed = 0
+
+    # ---- ports ----
+
+    def send(self, key: str, payload: bytes, record: bool = True, t_ns: int | None = None) -> None:
+        if self._publish is not None:
+            self._publish(key, payload)
+        if record and self.record is not None:
+            self.record.write_raw(key, payload, t_ns)
+
+    def write(self, key: str, payload: bytes, t_ns: int | None = None) -> None:
+        """Recorded only (truth, applied command, rejections, diagnostics)."""
+        if self.record is not None:
+            self.record.write_raw(key, payload, t_ns)
+
+    def event(self, kind: str, **detail) -> None:
+        self.send(self.keys.events, encode_json({"kind": kind, "step": self.step, "t_s": self.t_s, "detail": detail}))
+        log.info("event %s %s", kind, detail)
+
+    def safe_event(self, kind: str, **detail) -> None:
+        """An event that must not raise (reporting a failure while the disk is full, ...)."""
+        try:
+            self.event(kind, **detail)
+        except Exception:
+            log.exception("event %s", kind)
+
+    # ---- the run ----
+
+    def start(self) -> None:
+        """State 0 out; the run may be over before the first step (every wire on its target)."""
+        self.publish_state()
+        self._check_done()
+
+    def publish_state(self) -> None:
+        self.t_s = self.plant.time
+        if self.camera is None:
+            self.seen, self.detected = self.outputs, None
+            self.state_payload = encode_state(self.step, self.t_s, self.outputs)
+        else:  # controllers see what the camera measured; the truth is recorded beside it
+            self.seen, self.detected = self.camera.measure(self.outputs)
+            self.state_payload = encode_state(self.step, self.t_s, self.seen, self.detected)
+            self.write(self.keys.truth, encode_state(self.step, self.t_s, self.outputs))
+        self.send(self.keys.state, self.state_payload)
+
+    def republish_state(self) -> None:
+        """The current State again, on the bus only (the recording keeps one State per step)."""
+        if self.state_payload is not None:
+            self.send(self.keys.state, self.state_payload, record=False)
+
+    def check(self, cmd: CommandMessage) -> None:
+        """Raises MessageRejected when the command cannot be applied to this device: the one rule."""
+        check_command(cmd, self.n_electrodes, self.scenario.device.u_bound_V)
+
+    def apply(self, u, ac_scale: float, controller: str) -> None:
+        """Step the plant with checked voltages u (a list or an array), publish the next State."""
+        applied_ns = time.time_ns()
+        try:
+            self.outputs = self.plant.step(u, self.scenario.run.dt_s, ac_scale)
+        except Exception as exc:  # the plant refused: retrying would fail the same way
+            self._fail(exc)
+            return
+        self.step += 1
+        self.publish_state()
+        # recorded after the State is out, with the time it was applied
+        self.write(self.keys.command, encode_command(controller, self.step - 1, u, ac_scale), applied_ns)
+        self._check_collisions()
+        self._check_done()
+
+    def apply_safe(self) -> None:
+        self.apply(np.zeros(self.n_electrodes), 1.0, SAFE)
+
+    def _fail(self, exc: Exception) -> None:
+        log.error("the plant failed at step %d", self.step, exc_info=exc)
+        self.error = f"the plant failed at step {self.step}: {type(exc).__name__}: {exc}"[:2000]
+        self.done = True
+        self.safe_event("error", item="plant", reason=self.error)
+
+    def _check_done(self) -> None:
+        errors = position_errors_um(self.outputs[0], self.outputs[1], self.targets)
+        self.success = all_within(errors, self.scenario.run.tolerance_um)
+        self.done = self.done or (self.success and self.stop_on_success) or self.step >= self.max_steps
+
+    def _check_collisions(self) -> None:
+        i, j = self._pairs
+        if i.size == 0:
+            return
+        x, y = self.outputs[0], self.outputs[1]
+        d = np.hypot(x[i] - x[j], y[i] - y[j])
+        near = np.flatnonzero(d < COLLISION_DISTANCE_M)  # in (i, j) order
+        close = {(int(i[k]), int(j[k])): float(d[k]) for k in near}
+        for pair, dist in close.items():
+            if pair not in self.colliding:
+                self.collided.add(pair)
+                self.event("collision", wires=list(pair), distance_um=round(dist * 1e6, 3))
+        self.colliding = set(close)
+
+    # ---- what arrives from controllers ----
+
+    def reject(self, reason: str, key: str, controller: str, step: int | None, raw: bytes) -> None:
+        """Record a refused command or diagnostics message and announce it, at a bounded rate."""
+        self.rejected += 1
+        self.write(self.keys.rejected, encode_json({"reason": reason, "key": key, "controller": controller,
+                                                    "step": step, "received": bounded_payload(raw)}))  # fmt: skip
+        if self._window_events < REJECTION_EVENTS_PER_S:
+            self._window_events += 1
+            self.event("rejection", reason=reason, controller=controller, command_step=step)
+        else:
+            self._suppressed += 1
+
+    def diagnostics(self, controller: str, payload: bytes, solve_time_s: float, active: bool,
+                    t_ns: int | None = None) -> None:  # fmt: skip
+        """A controller's decoded diagnostics: recorded as received; the active one's solve time kept."""
+        self.write(self.keys.diagnostics(controller), payload, t_ns)
+        if active:
+            self.solve_times.add(solve_time_s)
+
+    def housekeeping(self, now: float | None = None) -> bool:
+        """Once a second: the count of rejections not announced one by one. True when a second
+        is over, so that an adapter reports its own counts at the same pace."""
+        now = time.monotonic() if now is None else now
+        if now - self._window_start < 1.0:
+            return False
+        self.report_suppressed()
+        self._window_start, self._window_events = now, 0
+        return True
+
+    def report_suppressed(self) -> None:
+        if self._suppressed:
+            self.event("rejections_suppressed", count=self._suppressed, per_s=REJECTION_EVENTS_PER_S)
+            self._suppressed = 0
+
+    # ---- the end ----
+
+    def finish(self, controller: str, wall_s: float, stopped: bool = False) -> RunSummary:
+        """The finish event and the summary, published and recorded."""
+        self.report_suppressed()
+        errors = position_errors_um(self.outputs[0], self.outputs[1], self.targets)
+        summary = RunSummary.build(self.scenario.name, controller, self.step, self.success, errors,
+                                   self.plant.time, wall_s, self.solve_times)  # fmt: skip
+        summary.error = self.error
+        detail = {"success": self.success, "steps": self.step, "stopped": stopped}
+        if self.error is not None:
+            detail["error"] = self.error
+        self.event("finish", **detail)
+        self.send(self.keys.summary, encode_json(summary.to_dict()))
+        return summary
+
+
+def reject_key(keys: Keys, kind: str, name: str) -> str:
+    """The key a refused item came on, its name bounded (a key may be long)."""
+    name = name if len(name) <= 64 else name[:64] + "..."
+    return f"{keys.command}/{name}" if kind == "command" else keys.diagnostics(name)
+
+
+__all__ = ["Run", "SAFE", "COLLISION_DISTANCE_M", "REJECTION_EVENTS_PER_S", "MessageRejected", "reject_key"]
