@@ -1,11 +1,9 @@
 """The bus messages (UTF-8 JSON, SI units): one typed struct each, strict decoders, encoders, and
 the checks a command must pass before it is applied.
 
-State:   {"step", "t_s", "x_m", "y_m", "theta_rad", "field_V_per_m": [[ex, ey], ...], ["detected"]}
-Command: {"controller", "step", "u_V": [rows*cols values], "ac_scale"}
-Event:   {"kind", "step", "t_s", "detail": {...}}
-and Diagnostics, Selection, Summary, Status, the selection's replies and the Rejected record (the
-structs below; docs/design.md lists their fields, the recording's JSON Schemas are made from them).
+Each message (State, Command, Event, Diagnostics, Selection, Summary, Status, the selection's
+replies and the Rejected record) is one struct below, for encoding as well as decoding; the
+recording's JSON Schemas are made from them, and docs/design.md's table lists their fields.
 
 Every payload that arrives over the bus is hostile until decoded here. The decoders are typed
 (msgspec), so a payload is refused before anything is built from it when it is over its size
