@@ -1,0 +1,26 @@
+"""Model-predictive ensemble control of the nanowires (paper Section III-C, Eq. 10).
+
+Every step the controller solves, from the observed poses,
+
+    min   sum_{j=1..N} (q + q_N [j = N]) sum_i w_i^2 |p_i(j) - p_i,target|^2
+        + r sum_{j=0..N-1} |u(j)|^2  +  w_alignment sum_{j,i} a_i(j)^2
+    s.t.  pose(j+1) = F(pose(j), u(j))                (the nominal model, multiple shooting)
+          |u_k(j)| <= u_bound
+          [alignment = "hard" only: the field at every wire along its heading]
+          [near pairs: their distance along the line between them kept]
+
+and applies u(0). Distances in um and voltages in V, so q is per um^2 and r per V^2. The package
+by idea: ``settings`` (the [controller] keys, checked), ``problem`` (the NLP, built in named
+stages, solved in a killable child), ``separation`` (keeping wires apart), ``controller`` (the
+step). Each setting, and the tuning behind it: docs/controllers.md.
+"""
+
+from controller_service.mpc.controller import MPCController
+from controller_service.mpc.problem import MPCProblem, compile_problems
+from controller_service.mpc.separation import pair_gaps, pair_slots, separation_parameters, separations
+from controller_service.mpc.settings import MPCSettings
+
+__all__ = [
+    "MPCController", "MPCProblem", "MPCSettings", "compile_problems", "pair_gaps", "pair_slots",
+    "separation_parameters", "separations",
+]  # fmt: skip
