@@ -9,9 +9,10 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
-
 
 from twin import secure
 from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
@@ -20,8 +21,42 @@ from twin.progress import RunProgress
 from twin.summary import RunSummary
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+STOP_WAIT_S = 1.5  # after SIGTERM or SIGHUP, the children's time to end before they are killed
+
+
+class _Stopped(Exception):
+    """`twin run` got SIGTERM or SIGHUP (the signal's number): its children are stopped, its
+    credentials removed."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "twin.cli", *args]
+
+
+@contextmanager
+def _stop_signals():
+    """SIGTERM and SIGHUP raise _Stopped (once: the cleanup that follows runs to its end)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    raised = []
+
+    def handler(signum, frame):
+        if not raised:
+            raised.append(signum)
+            raise _Stopped(signum)
+
+    before = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, old in before.items():
+            signal.signal(sig, old)
 
 
 def run_over_bus(
@@ -42,15 +77,20 @@ def run_over_bus(
 
     cached_fmu(scenario.structure)  # build once here, not in the twin while controllers wait
     endpoint = loopback_endpoint(free_port())
-    # Fresh credentials for this run alone: no other process on the machine can drive it.
-    creds = Path(tempfile.mkdtemp(prefix="nanowire-run-"))
-    try:
-        secure.init(creds, controllers=list(dict.fromkeys(controllers)), twin_id=twin_id, listen=endpoint)
-        return _run(scenario, scenario_arg, controllers, creds, record=record, no_record=no_record,
-                    failover=failover, max_steps=max_steps, progress=progress, twin_id=twin_id,
-                    extra_serve_args=extra_serve_args)  # fmt: skip
-    finally:
-        shutil.rmtree(creds, ignore_errors=True)
+    with _stop_signals():
+        creds = None
+        try:
+            # Fresh credentials for this run alone: no other process on the machine can drive it.
+            creds = Path(tempfile.mkdtemp(prefix="nanowire-run-"))
+            secure.init(creds, controllers=list(dict.fromkeys(controllers)), twin_id=twin_id, listen=endpoint)
+            return _run(scenario, scenario_arg, controllers, creds, record=record, no_record=no_record,
+                        failover=failover, max_steps=max_steps, progress=progress, twin_id=twin_id,
+                        extra_serve_args=extra_serve_args)  # fmt: skip
+        except _Stopped as stop:  # before the twin could say how its run ended
+            return None, 128 + stop.signum, ""
+        finally:
+            if creds is not None:
+                shutil.rmtree(creds, ignore_errors=True)
 
 
 def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record, failover, max_steps, progress,
@@ -68,13 +108,28 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
         serve += ["--max-steps", str(max_steps)]
     serve += extra_serve_args or []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    twin = subprocess.Popen(_cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     logs = [tempfile.TemporaryFile("w+") for _ in controllers]
-    procs = [
-        subprocess.Popen(_cli("controller", "--controller", name, "--secure", str(creds), "--twin-id", twin_id, "--once"),
-                         stdout=subprocess.DEVNULL, stderr=log, text=True, env=env)  # fmt: skip
-        for name, log in zip(controllers, logs)
-    ]
+    children: list[subprocess.Popen] = []  # each one stopped on the way out, however the way goes
+    try:
+        twin = _start(children, _cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        procs = [
+            _start(children, _cli("controller", "--controller", name, "--secure", str(creds), "--twin-id", twin_id,
+                                  "--once"), stdout=subprocess.DEVNULL, stderr=log, text=True, env=env)  # fmt: skip
+            for name, log in zip(controllers, logs)
+        ]
+        return _watch(scenario, twin, procs, logs, creds, twin_id, max_steps, progress)
+    finally:
+        _stop(children)
+
+
+def _start(children: list[subprocess.Popen], cmd: list[str], **kwargs) -> subprocess.Popen:
+    children.append(subprocess.Popen(cmd, **kwargs))
+    return children[-1]
+
+
+def _watch(scenario, twin, procs, logs, creds: Path, twin_id: str, max_steps, progress: bool,
+           ) -> tuple[RunSummary | None, int, str]:  # fmt: skip
+    """Show the run's progress until the twin ends; its summary, exit code and stderr."""
     limit = max_steps if max_steps is not None else scenario.run.max_steps
     bar = RunProgress(scenario, limit, progress)
     keys = Keys(twin_id)
@@ -99,6 +154,9 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
         twin.send_signal(signal.SIGINT)
         out, err = twin.communicate()
         failed = False
+    except _Stopped:  # the twin ends its run and recording on SIGTERM, within STOP_WAIT_S
+        out, err = _stop([twin, *procs])
+        failed = False
     finally:
         bar.close(last[0])
         for p in procs:
@@ -119,6 +177,26 @@ def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record,
         summary = RunSummary(**d)
         break
     return summary, 1 if failed else twin.returncode, err
+
+
+def _stop(children: list[subprocess.Popen]) -> tuple[str, str]:
+    """SIGTERM to every child still running, all at once; what has not ended within STOP_WAIT_S
+    is killed. The output of the first child (the twin), if it had pipes."""
+    running = [p for p in children if p.poll() is None]
+    for p in running:
+        p.terminate()
+    deadline = time.monotonic() + STOP_WAIT_S
+    out = err = ""
+    for i, p in enumerate(children):
+        try:
+            if i == 0 and p.stdout is not None:
+                out, err = p.communicate(timeout=max(0.0, deadline - time.monotonic()))
+            else:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except (subprocess.TimeoutExpired, ValueError):  # ValueError: its pipes were read already
+            p.kill()
+            p.wait()
+    return out, err
 
 
 def _await_twin(twin: subprocess.Popen, procs: list[subprocess.Popen], logs) -> tuple[str, str, bool]:
