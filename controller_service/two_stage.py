@@ -122,27 +122,18 @@ SATURATION_MARGIN = 1e-9  # relative: a voltage this close to the bound counts a
 POSITION_MODES = ("predicted", "observed")
 REPLAN_EVERY = 50  # steps between closed-loop re-plans when an estimator is set
 
-# QP solvers by (wires, electrodes, plugin). The numbers are passed per call, so one solver serves
-# every run of the same structure.
-_QP_CACHE: dict[tuple[int, int, str], ca.Function] = {}
-
-
 def _qp_solver(n: int, m: int, plugin: str) -> ca.Function:
-    key = (n, m, plugin)
-    if key not in _QP_CACHE:
-        opts: dict = {"error_on_fail": False}
-        if plugin == "qpoases":
-            opts.update(printLevel="none", sparse=False)
-        elif plugin == "osqp":
-            opts["osqp"] = {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12, "polish": True}
-        with native_stdout_silenced():  # qpOASES prints its banner whatever printLevel says
-            _QP_CACHE[key] = ca.conic(
-                "two_stage_qp",
-                plugin,
-                {"h": ca.Sparsity.dense(m, m), "a": ca.Sparsity.dense(n, m)},
-                opts,
-            )
-    return _QP_CACHE[key]
+    """A new QP solver for each run: qpOASES hot-starts from its previous solve's active set, so a
+    solver shared between runs made a run's voltages depend on the runs before it (in the last
+    bits; a sweep worker's cases differed from the same cases run alone). Building one takes
+    about a millisecond."""
+    opts: dict = {"error_on_fail": False}
+    if plugin == "qpoases":
+        opts.update(printLevel="none", sparse=False)
+    elif plugin == "osqp":
+        opts["osqp"] = {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12, "polish": True}
+    with native_stdout_silenced():  # qpOASES prints its banner whatever printLevel says
+        return ca.conic("two_stage_qp", plugin, {"h": ca.Sparsity.dense(m, m), "a": ca.Sparsity.dense(n, m)}, opts)
 
 
 # --------------------------------------------------------------------------------------------
