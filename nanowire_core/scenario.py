@@ -2,7 +2,7 @@
 
 A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the bus)::
 
-    name = "paper-mpc-4"                 # required; letters, digits, ".", "_", "-"
+    name = "paper-mpc-4"                 # required; letters, digits, ".", "_", "-"; at most 100
     description = "..."                  # optional, default ""
 
     [device]                             # required
@@ -37,7 +37,7 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
     name = "mpc"                         # non-empty string; every other key is a setting of that
                                          # controller (numbers, strings, booleans, arrays, tables)
 
-    [[wires]]                            # required, one table per wire, at least one
+    [[wires]]                            # required, one table per wire, 1 to 99
     x_um, y_um, theta_deg                # start (the plant's truth from here on)
     target_x_um, target_y_um
     zeta_par_V, zeta_perp_V, epsilon
@@ -51,7 +51,9 @@ A scenario is a TOML file (or the same structure as a dict, e.g. JSON from the b
 
 Positions are relative to the centre of electrode (row 0, col 0); x along columns, y along rows.
 Starts and targets must lie inside the array's bounding box extended by one pitch on every side, the
-starts of any two wires at least 10 um apart, and so the targets.
+starts of any two wires at least 10 um apart, and so the targets. Every other number has a physical
+range (``nanowire_core.limits``: e.g. pitch_um 1..10000, viscosity_Pa_s 1e-4..1e4, u_bound_V
+1e-3..1e4), which an error names with what the number is.
 
 Extensions beyond the design's key list:
 
@@ -62,8 +64,8 @@ Extensions beyond the design's key list:
 - ``[[wires]] kappa`` (>= 0, default 1.0): the wire's DC alignment factor (docs/physics.md section 3).
 
 Loading validates every value and fails with ``ScenarioError`` naming the file, the dotted key
-(``device.rows``, ``wires[2].epsilon`` with wires counted from 0, ``nominal.epsilon[1]``) and the
-problem. Values are kept in the file's units (um, V, degrees); the ``plant_parameters``,
+(``device.rows``, ``wires[2].epsilon`` with wires counted from 0, ``nominal.epsilon[1]``), the
+problem and a hint. Values are kept in the file's units (um, V, degrees); the ``plant_parameters``,
 ``initial_state`` and ``targets_m`` helpers give SI for the plant and the controllers.
 """
 
@@ -83,6 +85,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from nanowire_core import limits
+from nanowire_core.limits import MAX_NAME_LENGTH, MAX_WIRES, Range
 from plant_fmu import chip
 from plant_fmu.chip import AC_ELECTRODES, COVERS, MAX_SOLVED_CONDUCTORS
 
@@ -106,8 +110,6 @@ DEFAULT_SCENARIO = "paper-mpc-4"
 
 MODES = ("lockstep", "realtime")
 MIN_WIRE_DISTANCE_UM = 10.0
-MAX_ARRAY_SIDE = 20
-MAX_SUBSTEPS = 100_000
 UM = 1e-6
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -237,10 +239,6 @@ class Sensing:
         return not (self.position_noise_um or self.heading_noise_deg or self.latency_steps or self.dropout)
 
 
-MAX_LATENCY_STEPS = 100
-MAX_DROPOUT = 0.9
-
-
 @dataclass(frozen=True)
 class Wire:
     x_um: float
@@ -296,6 +294,10 @@ def _type_name(value: Any) -> str:
     if isinstance(value, (datetime.datetime, datetime.date, datetime.time)):
         return f"date/time {value}"
     return type(value).__name__
+
+
+def _num(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
 
 
 class _Checker:
@@ -369,17 +371,18 @@ class _Checker:
             self.fail(key, f"expected a string, got {_type_name(value)}")
         return value
 
-    def positive(self, x: float, key: str) -> None:
-        if not x > 0:
-            self.fail(key, f"must be > 0, got {x:g}")
-
-    def nonnegative(self, x: float, key: str) -> None:
-        if not x >= 0:
-            self.fail(key, f"must be >= 0, got {x:g}")
-
-    def in_range(self, x: float, key: str, lo: float, hi: float) -> None:
-        if not lo <= x <= hi:
-            self.fail(key, f"must be in {lo:g}..{hi:g}, got {x:g}")
+    def within(self, x: float, key: str, r: Range) -> None:
+        """x in the physical range r (nanowire_core.limits), else an error that gives the range."""
+        if r.lo <= x <= r.hi:
+            return
+        if x > r.hi:
+            problem = f"must be <= {_num(r.hi)}, got {_num(x)}"
+        elif x <= 0 < r.lo and isinstance(r.lo, float):
+            problem = f"must be > 0, got {_num(x)}"
+        else:
+            problem = f"must be >= {_num(r.lo)}, got {_num(x)}"
+        unit = f" {r.unit}" if r.unit else ""
+        self.fail(key, problem, f"use a value in {_num(r.lo)}..{_num(r.hi)}{unit} ({r.what})")
 
     def free_value(self, value: Any, key: str) -> Any:
         """A controller setting: numbers, strings, booleans, arrays and tables of them."""
@@ -418,43 +421,46 @@ def _parse_field_model(c: _Checker, value: Any, key: str) -> str:
     return value
 
 
+def _quantity(c: _Checker, t: Mapping, name: str, where: str, ranges: Mapping[str, Range], default: Any = None) -> Any:
+    """t[name], or the default where it is absent, as a number in its range (nanowire_core.limits);
+    a range of integers takes integers only."""
+    key = f"{where}.{name}"
+    r = ranges[name]
+    if name in t:
+        x = c.integer(t[name], key) if isinstance(r.lo, int) else c.number(t[name], key)
+    else:
+        x = default
+    c.within(x, key, r)
+    return x
+
+
 def _parse_device(c: _Checker, raw: Any) -> Device:
     t = c.table(raw, "device", "[device]")
     names = _field_names(Device)
-    optional = tuple(_defaults(Device))
-    required = tuple(k for k in names if k not in optional)
+    defaults = _defaults(Device)
+    required = tuple(k for k in names if k not in defaults)
     c.keys(t, "device", names, required)
-    rows = c.integer(t["rows"], "device.rows")
-    c.in_range(rows, "device.rows", 1, MAX_ARRAY_SIDE)
-    cols = c.integer(t["cols"], "device.cols")
-    c.in_range(cols, "device.cols", 1, MAX_ARRAY_SIDE)
-    vals = {k: c.number(t[k], f"device.{k}") for k in required[2:]}
-    for k in ("pitch_um", "height_um", "u_bound_V"):
-        c.positive(vals[k], f"device.{k}")
+    vals = {k: _quantity(c, t, k, "device", limits.DEVICE, defaults.get(k)) for k in names if k in limits.DEVICE}
     r, p = vals["electrode_radius_um"], vals["pitch_um"]
-    if not 0 < r < p / 2:
+    if not r < p / 2:
         c.fail(
             "device.electrode_radius_um",
             f"must be > 0 and < pitch_um / 2 = {p / 2:g} (electrodes may not touch), got {r:g}",
         )
-    extra = _defaults(Device)
+    extra = {k: v for k, v in defaults.items() if k not in vals}
     if "field" in t:
         extra["field"] = _parse_field_model(c, t["field"], "device.field")
     if "ac_electrodes" in t:
         extra["ac_electrodes"] = c.boolean(t["ac_electrodes"], "device.ac_electrodes")
-    for k in ("ac_electrode_radius_um", "ac_electrode_gap_um", "cover_height_um"):
-        if k in t:
-            extra[k] = c.number(t[k], f"device.{k}")
-        c.positive(extra[k], f"device.{k}")
     if "cover" in t:
         cover = c.string(t["cover"], "device.cover")
         if cover not in COVERS:
             c.fail("device.cover", f"unknown cover {cover!r}", f"use one of: {', '.join(COVERS)}")
         extra["cover"] = cover
-    if extra["cover"] != "none" and not extra["cover_height_um"] > vals["height_um"]:
+    if extra["cover"] != "none" and not vals["cover_height_um"] > vals["height_um"]:
         c.fail("device.cover_height_um", f"must be above height_um = {vals['height_um']:g} (the wires move under "
-               f"the cover), got {extra['cover_height_um']:g}")  # fmt: skip
-    device = Device(rows=rows, cols=cols, **vals, **extra)
+               f"the cover), got {vals['cover_height_um']:g}")  # fmt: skip
+    device = Device(**vals, **extra)
     _check_solvable(c, "device.field", device.field, device)
     return device
 
@@ -468,55 +474,29 @@ def _check_solvable(c: _Checker, key: str, field_model: str, device: Device) -> 
 
 def _parse_fluid(c: _Checker, raw: Any) -> Fluid:
     t = c.table(raw, "fluid", "[fluid]")
-    names = _field_names(Fluid)
-    c.keys(t, "fluid", names, ())
-    vals = _defaults(Fluid)
-    for k in names:
-        if k in t:
-            vals[k] = c.number(t[k], f"fluid.{k}")
-        c.positive(vals[k], f"fluid.{k}")
-    return Fluid(**vals)
+    c.keys(t, "fluid", _field_names(Fluid), ())
+    return Fluid(**{k: _quantity(c, t, k, "fluid", limits.FLUID, v) for k, v in _defaults(Fluid).items()})
 
 
 def _parse_ac(c: _Checker, raw: Any) -> AC:
     t = c.table(raw, "ac", "[ac]")
     c.keys(t, "ac", _field_names(AC), ())
-    omega = c.number(t["omega_rad_s"], "ac.omega_rad_s") if "omega_rad_s" in t else AC().omega_rad_s
-    return AC(omega_rad_s=omega)
+    return AC(**{k: _quantity(c, t, k, "ac", limits.AC, v) for k, v in _defaults(AC).items()})
 
 
 def _parse_run(c: _Checker, raw: Any) -> Run:
     t = c.table(raw, "run", "[run]")
     c.keys(t, "run", _field_names(Run), ())
     v = _defaults(Run)
-    if "dt_s" in t:
-        v["dt_s"] = c.number(t["dt_s"], "run.dt_s")
-    c.positive(v["dt_s"], "run.dt_s")
-    if "max_steps" in t:
-        v["max_steps"] = c.integer(t["max_steps"], "run.max_steps")
-    if v["max_steps"] < 1:
-        c.fail("run.max_steps", f"must be >= 1, got {v['max_steps']}")
-    if "tolerance_um" in t:
-        v["tolerance_um"] = c.number(t["tolerance_um"], "run.tolerance_um")
-    c.positive(v["tolerance_um"], "run.tolerance_um")
+    v.update({k: _quantity(c, t, k, "run", limits.RUN, v[k]) for k in limits.RUN})
     if "noise" in t:
         v["noise"] = c.boolean(t["noise"], "run.noise")
-    if "seed" in t:
-        v["seed"] = c.integer(t["seed"], "run.seed")
-    if v["seed"] < 0:
-        c.fail("run.seed", f"must be an integer >= 0, got {v['seed']}")
     if "mode" in t:
         v["mode"] = c.string(t["mode"], "run.mode")
     if v["mode"] not in MODES:
         close = difflib.get_close_matches(v["mode"], MODES, n=1, cutoff=0.5)
         hint = f"did you mean {close[0]!r}?" if close else None
         c.fail("run.mode", f"must be \"lockstep\" or \"realtime\", got {v['mode']!r}", hint)
-    if "substeps" in t:
-        v["substeps"] = c.integer(t["substeps"], "run.substeps")
-    c.in_range(v["substeps"], "run.substeps", 1, MAX_SUBSTEPS)
-    if "command_timeout_s" in t:
-        v["command_timeout_s"] = c.number(t["command_timeout_s"], "run.command_timeout_s")
-    c.positive(v["command_timeout_s"], "run.command_timeout_s")
     return Run(**v)
 
 
@@ -525,17 +505,7 @@ def _parse_sensing(c: _Checker, raw: Any) -> Sensing | None:
         return None
     t = c.table(raw, "sensing", "[sensing]")
     c.keys(t, "sensing", _field_names(Sensing), ())
-    v = _defaults(Sensing)
-    for k in ("position_noise_um", "heading_noise_deg", "dropout"):
-        if k in t:
-            v[k] = c.number(t[k], f"sensing.{k}")
-    if "latency_steps" in t:
-        v["latency_steps"] = c.integer(t["latency_steps"], "sensing.latency_steps")
-    c.in_range(v["position_noise_um"], "sensing.position_noise_um", 0.0, 100.0)
-    c.in_range(v["heading_noise_deg"], "sensing.heading_noise_deg", 0.0, 90.0)
-    c.in_range(v["latency_steps"], "sensing.latency_steps", 0, MAX_LATENCY_STEPS)
-    c.in_range(v["dropout"], "sensing.dropout", 0.0, MAX_DROPOUT)
-    return Sensing(**v)
+    return Sensing(**{k: _quantity(c, t, k, "sensing", limits.SENSING, v) for k, v in _defaults(Sensing).items()})
 
 
 def _parse_controller(c: _Checker, raw: Any) -> dict[str, Any]:
@@ -555,24 +525,34 @@ def _parse_controller(c: _Checker, raw: Any) -> dict[str, Any]:
     return out
 
 
+def _parse_wires(c: _Checker, raw: Any) -> tuple[Wire, ...]:
+    if not isinstance(raw, (list, tuple)):
+        c.fail("wires", f"expected an array of tables, got {_type_name(raw)}", "write each wire as a [[wires]] table")
+    if not raw:
+        c.fail("wires", "at least one wire is needed", "add a [[wires]] table")
+    if len(raw) > MAX_WIRES:
+        c.fail("wires", f"{len(raw)} wires are more than the {MAX_WIRES} a plant FMU is built for",
+               f"steer at most {MAX_WIRES} wires in one scenario")  # fmt: skip
+    return tuple(_parse_wire(c, w, i) for i, w in enumerate(raw))
+
+
 def _parse_wire(c: _Checker, raw: Any, i: int) -> Wire:
     key = f"wires[{i}]"
     t = c.table(raw, key, "[[wires]]")
     names = _field_names(Wire)
-    required = tuple(n for n in names if n not in _defaults(Wire))
-    c.keys(t, key, names, required)
-    vals = _defaults(Wire)
+    defaults = _defaults(Wire)
+    c.keys(t, key, names, tuple(n for n in names if n not in defaults))
+    vals = {}
     for k in names:
-        if k in t:
+        if k in limits.WIRE:
+            vals[k] = _quantity(c, t, k, key, limits.WIRE, defaults.get(k))
+        else:  # a position: the array's region (_check_positions)
             vals[k] = c.number(t[k], f"{key}.{k}")
-    c.nonnegative(vals["kappa"], f"{key}.kappa")
     _check_geometry(c, key, vals["length_um"], vals["diameter_um"])
     return Wire(**vals)
 
 
 def _check_geometry(c: _Checker, key: str, length: float, diameter: float) -> None:
-    if not diameter > 0:
-        c.fail(f"{key}.diameter_um", f"must be > 0, got {diameter:g}")
     if not length > diameter:
         c.fail(
             f"{key}.length_um",
@@ -598,18 +578,38 @@ def _check_positions(c: _Checker, device: Device, wires: tuple[Wire, ...]) -> No
                     f"{y:g} is outside the array region ({region}: the array plus one pitch)",
                 )
     for what, kx, ky in (("start", "x_um", "y_um"), ("target", "target_x_um", "target_y_um")):
-        for i in range(len(wires)):
-            for j in range(i):
-                a, b = wires[j], wires[i]
-                d = math.hypot(getattr(a, kx) - getattr(b, kx), getattr(a, ky) - getattr(b, ky))
-                if d < MIN_WIRE_DISTANCE_UM:
-                    c.fail(
-                        f"wires[{i}]",
-                        f"{what} ({getattr(b, kx):g}, {getattr(b, ky):g}) um is {d:.3g} um from "
-                        f"the {what} of wires[{j}]; wires must be at least "
-                        f"{MIN_WIRE_DISTANCE_UM:g} um apart",
-                        f"move {kx}/{ky} of one of them",
-                    )
+        points = [(getattr(w, kx), getattr(w, ky)) for w in wires]
+        close = first_close_pair(points, MIN_WIRE_DISTANCE_UM)
+        if close is not None:
+            i, j, d = close
+            c.fail(
+                f"wires[{i}]",
+                f"{what} ({points[i][0]:g}, {points[i][1]:g}) um is {d:.3g} um from "
+                f"the {what} of wires[{j}]; wires must be at least "
+                f"{MIN_WIRE_DISTANCE_UM:g} um apart",
+                f"move {kx}/{ky} of one of them",
+            )
+
+
+def first_close_pair(points: list[tuple[float, float]], distance: float) -> tuple[int, int, float] | None:
+    """(i, j, d) of the first two points closer than distance, j < i, i the smallest such and j the
+    smallest for it (a double loop's order), or None.
+
+    The points go into a grid of cells distance wide: a closer pair lies in one cell or two next to
+    each other, and a cell holds at most four points that are not closer, so each point is measured
+    against a few others, not against all (4,000 points take milliseconds).
+    """
+    cells: dict[tuple[int, int], list[int]] = {}
+    for i, (x, y) in enumerate(points):
+        cx, cy = math.floor(x / distance), math.floor(y / distance)
+        near = [(j, math.hypot(points[j][0] - x, points[j][1] - y))
+                for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in cells.get((cx + dx, cy + dy), ())]  # fmt: skip
+        near = [(j, d) for j, d in near if d < distance]
+        if near:
+            j, d = min(near)
+            return i, j, d
+        cells.setdefault((cx, cy), []).append(i)
+    return None
 
 
 def _parse_nominal(c: _Checker, raw: Any, wires: tuple[Wire, ...]) -> dict[str, tuple[float, ...]]:
@@ -630,14 +630,11 @@ def _parse_nominal(c: _Checker, raw: Any, wires: tuple[Wire, ...]) -> dict[str, 
             c.fail(key, f"has {len(v)} value(s) but the scenario has {n} wire(s)",
                    "give one value per [[wires]] entry, in the same order")
         out[k] = tuple(c.number(x, f"{key}[{i}]") for i, x in enumerate(v))
-        if k == "kappa":
-            for i, x in enumerate(out[k]):
-                c.nonnegative(x, f"{key}[{i}]")
+        for i, x in enumerate(out[k]):
+            c.within(x, f"{key}[{i}]", limits.WIRE[k])
     lengths = out.get("length_um", tuple(w.length_um for w in wires))
     diameters = out.get("diameter_um", tuple(w.diameter_um for w in wires))
     for i, (length, diameter) in enumerate(zip(lengths, diameters)):
-        if not diameter > 0:
-            c.fail(f"nominal.diameter_um[{i}]", f"must be > 0, got {diameter:g}")
         if not length > diameter:
             key = "length_um" if "length_um" in out else "diameter_um"
             c.fail(
@@ -685,19 +682,16 @@ class Scenario:
         if not _NAME_RE.match(name):
             c.fail("name", f"{name!r} is not a valid scenario name",
                    "use letters, digits, '.', '_' and '-', starting with a letter or digit")
+        if len(name) > MAX_NAME_LENGTH:
+            c.fail("name", f"is {len(name)} characters long, more than {MAX_NAME_LENGTH}",
+                   "shorten it: the recordings' file names are made from it")
         description = c.string(d.get("description", ""), "description")
         device = _parse_device(c, d["device"])
         fluid = _parse_fluid(c, d.get("fluid", {}))
         ac = _parse_ac(c, d.get("ac", {}))
         run = _parse_run(c, d.get("run", {}))
         controller = _parse_controller(c, d["controller"])
-        raw_wires = d["wires"]
-        if not isinstance(raw_wires, (list, tuple)):
-            c.fail("wires", f"expected an array of tables, got {_type_name(raw_wires)}",
-                   "write each wire as a [[wires]] table")
-        if not raw_wires:
-            c.fail("wires", "at least one wire is needed", "add a [[wires]] table")
-        wires = tuple(_parse_wire(c, w, i) for i, w in enumerate(raw_wires))
+        wires = _parse_wires(c, d["wires"])
         _check_positions(c, device, wires)
         raw_nominal = d.get("nominal", {})
         nominal_field = None

@@ -1,5 +1,5 @@
 """The chip's layout in plain Python: its conductors, its covers, where the wires may be, and the
-sizes an FMU is built for.
+sizes and limits an FMU is built with.
 
 No CasADi here: the scenario (``nanowire_core.scenario``) validates a file against these, and every
 client that reads a scenario imports this module only. ``physics``, ``coupling`` and ``model`` take
@@ -20,6 +20,8 @@ MAX_SOLVED_CONDUCTORS = 100
 # identifier; the per-wire C grows with wires x conductors, and the controllers' problems with the
 # wires' 3 states each).
 MAX_STRUCTURE_SIZE = 99
+# The most RK4 substeps an FMU takes in one step (plant_fmu.model.substeps_for).
+MAX_SUBSTEPS = 100_000
 
 
 def electrode_centres(rows: int, cols: int, pitch) -> list[tuple]:

@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from plant_fmu import coupling, physics
-from plant_fmu.chip import AC_ELECTRODES, COVERS, MAX_SOLVED_CONDUCTORS, MAX_STRUCTURE_SIZE
+from plant_fmu.chip import AC_ELECTRODES, COVERS, MAX_SOLVED_CONDUCTORS, MAX_STRUCTURE_SIZE, MAX_SUBSTEPS
 
 # Per-wire parameter blocks, in P order, each n long.
 WIRE_PARAMS = ("zeta_par", "zeta_perp", "epsilon", "kappa", "length", "diameter")
@@ -146,9 +146,8 @@ def rk4_step(f, x, h):
 
 # RK4 resolves the fastest heading relaxation, kappa (eps/mu) |E|^2: h * rate stays within this
 # (2.78 is RK4's stability limit; 0.2 keeps 1e-3 um and 1e-4 rad against 1,000 substeps at 700 V
-# in oil and 200 V in water), and a step takes at most MAX_SUBSTEPS.
+# in oil and 200 V in water), and a step takes at most chip.MAX_SUBSTEPS.
 STIFF_H_RATE = 0.2
-MAX_SUBSTEPS = 100_000
 
 # What one wire's dynamics read besides its own state and parameters (s_ac is an input).
 _WIRE_GLOBALS = ("pitch", "electrode_radius", "ac_electrode_radius", "ac_electrode_gap", "height", "cover_height",
