@@ -3,9 +3,9 @@ wires and run settings to the FMU's variables (``plant_fmu.variables``), in SI.
 
 ``model_parameters`` gives the model's physical parameters (the names ``model.pack_params`` takes):
 the plant's truth or, with ``nominal``, what the controllers believe; ``field_geometry`` the chip's
-as ``coupling.array_field_gain`` takes them. ``fmu_parameters`` adds the
-initial pose and the run's settings: every parameter an FMU is initialised with, each as the type
-the variables table gives it (Float64 arrays or floats, Int32 and UInt64 ints, Booleans).
+as ``coupling.array_field_gain`` takes them. ``fmu_parameters`` adds the initial pose and the run's
+settings: every parameter an FMU is initialised with, each as the type the variables table gives it
+(Float64 arrays or floats, Int32 and UInt64 ints, Booleans).
 """
 
 from __future__ import annotations
