@@ -186,6 +186,21 @@ def test_non_physical_parameters_give_an_error_with_reason(fmu_2x3, name, value,
         assert np.all(np.isfinite(good.step(np.zeros(6), 0.1)))
 
 
+def test_runner_reads_its_structure_and_sets_parameters_by_their_type(fmu_2x3):
+    """The structure comes from the model identifier; each parameter is set through its type's setter
+    (the variables table), and a name that is not a parameter is refused before the FMU sees it."""
+    s = Structure(2, 3, 2)
+    for name in ("u", "x", "bogus"):
+        with PlantRunner(fmu_2x3) as plant:
+            assert plant.structure == s
+            with pytest.raises(PlantError, match=f"unknown plant parameter '{name}'"):
+                plant.initialize({name: 1.0})
+    with PlantRunner(fmu_2x3) as plant:  # UInt64 at its top, Boolean, Int32 and Float64 arrays
+        plant.initialize(start_parameters(s, seed=2**64 - 1, noise=True, substeps=3, x0=[1e-4, 2e-4]))
+        np.testing.assert_array_equal(plant.outputs[0], [1e-4, 2e-4])
+        assert np.all(np.isfinite(plant.step(np.zeros(6), 0.1)))
+
+
 def test_bad_step_size_and_late_parameter_are_refused(fmu_2x3):
     import ctypes
 
