@@ -57,11 +57,11 @@ range (``nanowire_core.limits``: e.g. pitch_um 1..10000, viscosity_Pa_s 1e-4..1e
 
 Extensions beyond the design's key list:
 
-- ``[run] substeps`` (integer 1..100000, default 10): the fewest RK4 substeps of the plant per
-  ``dt_s``; a step takes more where the field makes the headings stiff.
-- ``[run] command_timeout_s`` (> 0, default 0.5): in realtime mode a command older than this gives
+- ``[run] substeps`` (integer, default 10): the fewest RK4 substeps of the plant per ``dt_s``; a
+  step takes more where the field makes the headings stiff.
+- ``[run] command_timeout_s`` (s, default 0.5): in realtime mode a command older than this gives
   way to the safe state (all electrodes at zero).
-- ``[[wires]] kappa`` (>= 0, default 1.0): the wire's DC alignment factor (docs/physics.md section 3).
+- ``[[wires]] kappa`` (default 1.0): the wire's DC alignment factor (docs/physics.md section 3).
 
 Loading validates every value and fails with ``ScenarioError`` naming the file, the dotted key
 (``device.rows``, ``wires[2].epsilon`` with wires counted from 0, ``nominal.epsilon[1]``), the
