@@ -75,69 +75,66 @@ def _size(n: int) -> str:
     return f"{n} B"
 
 
+_LABEL_WIDTH = 19
+
+
 def format_info(d: Mapping[str, Any]) -> str:
     """``info()`` as text, in the manner of ``ros2 bag info``."""
-    w = 19
-    lines = []
-
-    def row(label: str, value: Any) -> None:
-        lines.append(f"{label + ':':<{w}}{value}")
-
-    row("File", d["path"])
     status = "yes" if d["complete"] else "no (truncated; recover() makes it complete)"
-    row("Complete", status)
+    lines = _rows("File", d["path"]) + _rows("Complete", status)
     if d.get("size_bytes") is not None:
-        row("Size", _size(d["size_bytes"]))
-    row("Scenario", d.get("scenario") or "-")
-    row("Controllers", ", ".join(d.get("controllers") or []) or "-")
-    row("Duration", f"{d['duration_s']:.3f} s")
-    row("Start", d.get("start_time") or "-")
-    row("End", d.get("end_time") or "-")
-    row("Messages", d.get("messages", sum(d["topics"].values())))
-    topics = d.get("topics") or {}
-    if topics:
-        schemas = d.get("schemas") or {}
-        tw = max(len(t) for t in topics)
-        cw = max(len(str(c)) for c in topics.values())
-        for i, (t, c) in enumerate(sorted(topics.items())):
-            text = f"{t:<{tw}} | Count: {c:>{cw}} | Schema: {schemas.get(t, '-')}"
-            if i == 0:
-                row("Topic information", text)
-            else:
-                lines.append(" " * w + text)
-    else:
-        row("Topic information", "-")
+        lines += _rows("Size", _size(d["size_bytes"]))
+    lines += _rows("Scenario", d.get("scenario") or "-")
+    lines += _rows("Controllers", ", ".join(d.get("controllers") or []) or "-")
+    lines += _rows("Duration", f"{d['duration_s']:.3f} s")
+    lines += _rows("Start", d.get("start_time") or "-") + _rows("End", d.get("end_time") or "-")
+    lines += _rows("Messages", d.get("messages", sum(d["topics"].values())))
+    lines += _rows("Topic information", *_topic_lines(d.get("topics") or {}, d.get("schemas") or {}))
     att = d.get("attachments") or {}
-    row("Attachments", ", ".join(f"{n} ({_size(s)})" for n, s in att.items()) or "-")
-    events = d.get("events") or []
-    if events:
-        counts: dict[str, int] = {}
-        for e in events:
-            counts[str(e.get("kind"))] = counts.get(str(e.get("kind")), 0) + 1
-        row("Events", ", ".join(f"{k} x{n}" for k, n in counts.items()))
-        shown = events if len(events) <= 20 else events[:10] + [None] + events[-9:]
-        for e in shown:
-            lines.append(" " * w + ("..." if e is None else f"step {e.get('step')}: {e.get('kind')}"))
-    else:
-        row("Events", "-")
-    s = d.get("summary")
-    if s:
-        solve = s.get("solve_ms") or {}
-
-        def num(x: Any, fmt: str = ".3g") -> str:
-            return format(x, fmt) if isinstance(x, (int, float)) and not isinstance(x, bool) else "-"
-
-        row("Summary", f"{'success' if s.get('success') else 'no success'}, "
-                       f"{s.get('steps')} steps, controller {s.get('controller')}")
-        lines.append(" " * w + f"max final error {num(s.get('max_final_error_um'))} um, "
-                                f"sim {num(s.get('sim_time_s'))} s, wall {num(s.get('wall_s'))} s")
-        lines.append(" " * w + f"solve ms median {num(solve.get('median'))}, "
-                                f"p95 {num(solve.get('p95'))}, max {num(solve.get('max'))}")
-    else:
-        row("Summary", "-")
+    lines += _rows("Attachments", ", ".join(f"{n} ({_size(s)})" for n, s in att.items()) or "-")
+    lines += _rows("Events", *_event_lines(d.get("events") or []))
+    lines += _rows("Summary", *_summary_lines(d.get("summary")))
     versions = d.get("versions") or {}
     if versions:
-        row("Versions", ", ".join(f"{k} {v}" for k, v in versions.items()))
+        lines += _rows("Versions", ", ".join(f"{k} {v}" for k, v in versions.items()))
     if d.get("stopped_because") and not d["complete"]:
-        row("Read stopped at", d["stopped_because"])
+        lines += _rows("Read stopped at", d["stopped_because"])
     return "\n".join(lines)
+
+
+def _rows(label: str, first: Any = "-", *more: str) -> list[str]:
+    """The label and its first value on one line, further values indented below it."""
+    return [f"{label + ':':<{_LABEL_WIDTH}}{first}"] + [" " * _LABEL_WIDTH + m for m in more]
+
+
+def _topic_lines(topics: Mapping[str, int], schemas: Mapping[str, str]) -> list[str]:
+    if not topics:
+        return []
+    tw = max(len(t) for t in topics)
+    cw = max(len(str(c)) for c in topics.values())
+    return [f"{t:<{tw}} | Count: {c:>{cw}} | Schema: {schemas.get(t, '-')}" for t, c in sorted(topics.items())]
+
+
+def _event_lines(events: list[dict]) -> list[str]:
+    if not events:
+        return []
+    counts: dict[str, int] = {}
+    for e in events:
+        counts[str(e.get("kind"))] = counts.get(str(e.get("kind")), 0) + 1
+    shown = events if len(events) <= 20 else events[:10] + [None] + events[-9:]
+    return [", ".join(f"{k} x{n}" for k, n in counts.items())] + [
+        "..." if e is None else f"step {e.get('step')}: {e.get('kind')}" for e in shown]
+
+
+def _summary_lines(s: Mapping[str, Any] | None) -> list[str]:
+    if not s:
+        return []
+    solve = s.get("solve_ms") or {}
+
+    def num(x: Any, fmt: str = ".3g") -> str:
+        return format(x, fmt) if isinstance(x, (int, float)) and not isinstance(x, bool) else "-"
+
+    return [f"{'success' if s.get('success') else 'no success'}, {s.get('steps')} steps, controller {s.get('controller')}",
+            f"max final error {num(s.get('max_final_error_um'))} um, sim {num(s.get('sim_time_s'))} s, "
+            f"wall {num(s.get('wall_s'))} s",
+            f"solve ms median {num(solve.get('median'))}, p95 {num(solve.get('p95'))}, max {num(solve.get('max'))}"]  # fmt: skip

@@ -225,14 +225,7 @@ def recover(part_path: Path | str, out_path: Path | str | None = None, *,
     output is only replaced with ``overwrite=True``. Returns the output path.
     """
     part_path = Path(part_path)
-    if out_path is None:
-        if part_path.name.endswith(PART_SUFFIX):
-            out_path = part_path.with_name(part_path.name[: -len(PART_SUFFIX)])
-        else:
-            out_path = part_path.with_name(
-                (part_path.name[:-5] if part_path.name.endswith(".mcap") else part_path.name)
-                + ".recovered.mcap")
-    out_path = Path(out_path)
+    out_path = _recovered_path(part_path) if out_path is None else Path(out_path)
     if out_path.resolve() == part_path.resolve():
         raise ValueError("recover() needs an output different from its input")
     if out_path.exists() and not overwrite:
@@ -272,3 +265,11 @@ def recover(part_path: Path | str, out_path: Path | str | None = None, *,
         os.fsync(fh.fileno())
     os.replace(tmp, out_path)
     return out_path
+
+
+def _recovered_path(part_path: Path) -> Path:
+    """The input without ``.part``; ``<name>.recovered.mcap`` for any other name."""
+    if part_path.name.endswith(PART_SUFFIX):
+        return part_path.with_name(part_path.name[: -len(PART_SUFFIX)])
+    stem = part_path.name[:-5] if part_path.name.endswith(".mcap") else part_path.name
+    return part_path.with_name(stem + ".recovered.mcap")
