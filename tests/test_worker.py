@@ -1,0 +1,124 @@
+"""The supervised worker with real processes: what crosses its pipe, what a replacement costs a
+lockstep run, and the fallback flag when a controller's own solver process dies."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from controller_service.base import Observation
+from controller_service.mpc import MPCController
+from controller_service.worker import SupervisedController
+from nanowire_core.scenario import load_scenario
+
+
+def first_observation(s, step: int = 0) -> Observation:
+    x0 = s.initial_state()
+    n = s.n_wires
+    return Observation(step, step * s.run.dt_s, x0[:n], x0[n : 2 * n], x0[2 * n :])
+
+
+def children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
+    return [int(p) for p in out]
+
+
+@pytest.fixture
+def supervised():
+    made = []
+
+    def make(name: str, scenario, **kwargs) -> SupervisedController:
+        w = SupervisedController(name, **kwargs)
+        made.append(w)
+        w.reset(scenario)
+        return w
+
+    yield make
+    for w in made:
+        w.close()
+
+
+def test_the_whole_command_crosses_the_pipe_its_diagnostics_extra_included(supervised):
+    s = load_scenario("one-wire")
+    obs = first_observation(s)
+    inline = MPCController()
+    inline.reset(s)
+    expected = inline.step(obs)
+    result = supervised("mpc", s).step(obs, 30.0)
+    assert not result.fallback
+    cmd = result.command
+    assert np.array_equal(cmd.u_V, expected.u_V) and cmd.ac_scale == expected.ac_scale
+    assert np.array_equal(cmd.plan_u_V, expected.plan_u_V)
+    assert cmd.diagnostics.status == expected.diagnostics.status
+    assert cmd.diagnostics.extra == expected.diagnostics.extra
+    assert {"solver", "compiled", "apart", "iterations"} <= set(cmd.diagnostics.extra)
+
+
+@pytest.mark.parametrize("fault", ["SIGKILL", "SIGSTOP"])
+def test_in_lockstep_the_steps_after_a_replacement_wait_for_the_fresh_worker(supervised, fault):
+    """The step that finds the worker dead or stuck falls back within its budget; the next waits
+    for the fresh worker's reset and is the controller's answer, never "resetting; zero volts"."""
+    s = load_scenario("one-wire")
+    w = supervised("independent", s)
+    budget = 0.5
+    assert not w.step(first_observation(s, 0), budget).fallback
+    worker = w._proc.pid
+    os.kill(worker, getattr(signal, fault))
+    results, t0 = [], time.monotonic()
+    for k in range(1, 40):
+        results.append(w.step(first_observation(s, k), budget))
+        if w.restarts and not results[-1].fallback:
+            break
+    assert w.restarts == 1 and w._proc.pid != worker
+    fallbacks = [r.command.diagnostics.status for r in results if r.fallback]
+    assert all(f.startswith("fallback:") for f in fallbacks)
+    assert "replaced" in fallbacks[-1], fallbacks
+    assert not any("resetting" in f for f in fallbacks), fallbacks
+    # before the replacement: one fallback per budget, at most four budgets (2 s) of them
+    assert len(fallbacks) <= (1 if fault == "SIGKILL" else 2.0 / budget + 2), fallbacks
+    last = results[-1]
+    assert not last.fallback and last.command.diagnostics.status == "ok"
+    assert time.monotonic() - t0 < 60
+
+
+def test_in_realtime_the_steps_after_a_replacement_fall_back_at_once(supervised):
+    s = load_scenario("one-wire").with_changes(run={"mode": "realtime"})
+    w = supervised("independent", s)
+    w.step(first_observation(s, 0), 0.05)
+    os.kill(w._proc.pid, signal.SIGKILL)
+    replaced = w.step(first_observation(s, 1), 0.05)
+    assert replaced.fallback and "replaced" in replaced.command.diagnostics.status
+    t = time.monotonic()
+    resetting = w.step(first_observation(s, 2), 0.05)
+    assert time.monotonic() - t < 0.5, "the realtime clock does not wait for a reset"
+    assert resetting.fallback and "resetting" in resetting.command.diagnostics.status
+
+
+def _kill(pid: int) -> None:
+    os.kill(pid, signal.SIGKILL)
+    time.sleep(0.2)  # until it is gone and its end of the pipe closed
+
+
+def test_a_dead_solver_process_is_a_fallback_in_process_and_through_the_worker(supervised):
+    s = load_scenario("one-wire")
+    ctrl = MPCController()
+    ctrl.reset(s)
+    assert not ctrl.step(first_observation(s, 0)).diagnostics.fallback
+    _kill(ctrl.problem._child.pid)  # the forked process that runs the solver
+    d = ctrl.step(first_observation(s, 1)).diagnostics
+    assert d.fallback and d.status.startswith("fallback:") and "died" in d.status, d.status
+    again = ctrl.step(first_observation(s, 2)).diagnostics
+    assert not again.fallback and again.status == "ok", "a fresh solver process answers the next step"
+
+    w = supervised("mpc", s)
+    assert not w.step(first_observation(s, 0), 30.0).fallback
+    (solver,) = children(w._proc.pid)
+    _kill(solver)
+    r = w.step(first_observation(s, 1), 30.0)
+    assert r.fallback and "died" in r.command.diagnostics.status, r.command.diagnostics.status
+    assert not w.step(first_observation(s, 2), 30.0).fallback
