@@ -6,9 +6,11 @@ Three lanes, taken in this order:
 - active: payloads on the active controller's command key, first in, first out. A short lane:
   when it overflows the oldest goes (in lockstep only one command is current anyway).
 - other: every other command, and diagnostics. Bounded in length and in rate (foreign commands
-  2,000 a second, diagnostics 10,000, bursts of 256); beyond, what arrives is dropped and
-  counted, so a flood on foreign keys can neither grow memory nor keep the run thread from the
-  active lane. Putting here rings no bell: the run thread takes these items in batches whenever
+  2,000 a second; the active controller's diagnostics 10,000; those of every other controller
+  20 a second per name and 256 KiB a second together, so that a standby with valid credentials
+  that floods its own key can neither slow the run nor fill the disk; bursts of 256); beyond,
+  what arrives is dropped and counted (per controller for diagnostics), so a flood on foreign
+  keys can neither grow memory nor keep the run thread from the active lane. Putting here rings no bell: the run thread takes these items in batches whenever
   it is awake (at least every 0.1 s) and after each step.
 
 A payload changes threads at most once: from the callback to the run thread, or not at all
@@ -38,19 +40,24 @@ class _Bucket:
         self.rate, self.burst = rate, float(burst)
         self.tokens, self.refilled = float(burst), time.monotonic()
 
-    def take(self) -> bool:
+    def take(self, amount: float = 1.0) -> bool:
         now = time.monotonic()
         self.tokens = min(self.burst, self.tokens + (now - self.refilled) * self.rate)
         self.refilled = now
-        if self.tokens < 1.0:
+        if self.tokens < amount:
             return False
-        self.tokens -= 1.0
+        self.tokens -= amount
         return True
+
+
+COUNTED_NAMES = 64  # controllers whose dropped diagnostics are counted by name; the rest as "*"
 
 
 class Inbox:
     def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096,
-                 other_per_s: float = 2000.0, diagnostics_per_s: float = 10_000.0) -> None:  # fmt: skip
+                 other_per_s: float = 2000.0, diagnostics_per_s: float = 10_000.0,
+                 standby_diagnostics_per_s: float = 20.0,
+                 standby_diagnostics_bytes_per_s: float = 256 * 1024) -> None:  # fmt: skip
         # Lanes are deques (append and popleft are atomic); a SimpleQueue rings a bell per item
         # put, the cheapest wake-up between threads that Python has.
         self._lanes = {"control": deque(), "active": deque(), "other": deque()}
@@ -62,6 +69,10 @@ class Inbox:
         self.commands_bucket = _Bucket(other_per_s, other_max)
         # the active controller's diagnostics come once a step, faster than foreign commands may
         self.diagnostics_bucket = _Bucket(diagnostics_per_s, other_max)
+        self._standby_rate = standby_diagnostics_per_s
+        self._standby_buckets: dict[str, _Bucket] = {}
+        self._standby_bytes = _Bucket(standby_diagnostics_bytes_per_s, standby_diagnostics_bytes_per_s)
+        self.dropped_diagnostics: dict[str, int] = {}  # by controller, since the last report
 
     def _drop(self, lane: str) -> None:
         with self._lock:
@@ -111,6 +122,31 @@ class Inbox:
                 return False
             self.dropped["other"] += 1
             return True
+
+    def diagnostics_full(self, name: str, size: int, active: bool) -> bool:
+        """Whether diagnostics of this controller are taken no more now: the lane is full, or its
+        budget is spent (the active controller's own rate; any other's rate and their bytes
+        together). A refusal is counted, by controller."""
+        with self._lock:
+            if len(self._lanes["other"]) < self._max["other"]:
+                if active:
+                    if self.diagnostics_bucket.take():
+                        return False
+                else:
+                    bucket = self._standby_buckets.get(name)
+                    if bucket is None and len(self._standby_buckets) < COUNTED_NAMES:
+                        bucket = self._standby_buckets[name] = _Bucket(self._standby_rate, self._standby_rate)
+                    if bucket is not None and bucket.take() and self._standby_bytes.take(size):
+                        return False
+            self.dropped["other"] += 1
+            counted = name if name in self.dropped_diagnostics or len(self.dropped_diagnostics) < COUNTED_NAMES else "*"
+            self.dropped_diagnostics[counted] = self.dropped_diagnostics.get(counted, 0) + 1
+            return True
+
+    def take_dropped_diagnostics(self) -> dict[str, int]:
+        with self._lock:
+            out, self.dropped_diagnostics = self.dropped_diagnostics, {}
+            return out
 
     def get(self, timeout: float) -> Item | None:
         """The next item by lane priority, or None after timeout seconds (one consumer only)."""

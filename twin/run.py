@@ -16,6 +16,8 @@ and the failure in the summary: a plant that refused one step would refuse every
 from __future__ import annotations
 
 import logging
+import re
+import threading
 import time
 from typing import Callable, Protocol
 
@@ -34,6 +36,10 @@ log = logging.getLogger("twin.run")
 SAFE = "safe"  # controller name recorded for the run's own safe-voltage commands
 COLLISION_DISTANCE_M = MIN_WIRE_DISTANCE_UM * 1e-6  # closer than two starts may be: a collision
 REJECTION_EVENTS_PER_S = 100  # beyond this, rejections are recorded but announced as a count
+# Beyond this many a second on one key, a refused payload is counted, not recorded whole: a peer
+# that floods (even the active controller's own key) must not fill the disk or hold the run.
+REJECTIONS_RECORDED_PER_KEY_PER_S = 100
+COUNTED_KEYS = 64  # keys counted one by one in a second; the rest under "*"
 
 
 class Sink(Protocol):
@@ -73,6 +79,11 @@ class Run:
         self._window_start = time.monotonic()
         self._window_events = 0
         self._suppressed = 0
+        self._recorded_per_key: dict[str, int] = {}
+        self._pending: dict[str, int] = {}  # passed on by count_rejection, to be recorded whole
+        self._unrecorded: dict[str, int] = {}
+        self._uncounted_events = 0  # rejections counted elsewhere, never announced one by one
+        self._counts = threading.Lock()  # the counts above: a command callback counts beside the run
 
     # ---- ports ----
 
@@ -170,11 +181,38 @@ class Run:
 
     # ---- what arrives from controllers ----
 
+    def count_rejection(self, key: str) -> bool:
+        """From another thread, without the run's lock: True when a refused payload on key is only
+        counted (the key's budget of whole records is spent this second), False when it is to be
+        rejected in full by the run's thread."""
+        with self._counts:
+            if self._recorded_per_key.get(key, 0) + self._pending.get(key, 0) < REJECTIONS_RECORDED_PER_KEY_PER_S:
+                self._pending[key] = self._pending.get(key, 0) + 1
+                return False
+            self.rejected += 1
+            self._uncounted_events += 1
+            self._count_unrecorded(key)
+            return True
+
+    def _count_unrecorded(self, key: str) -> None:
+        counted = key if key in self._unrecorded or len(self._unrecorded) < COUNTED_KEYS else "*"
+        self._unrecorded[counted] = self._unrecorded.get(counted, 0) + 1
+
     def reject(self, reason: str, key: str, controller: str, step: int | None, raw: bytes) -> None:
         """Record a refused command or diagnostics message and announce it, at a bounded rate."""
-        self.rejected += 1
-        self.write(self.keys.rejected, encode_json({"reason": reason, "key": key, "controller": controller,
-                                                    "step": step, "received": bounded_payload(raw)}))  # fmt: skip
+        with self._counts:
+            self.rejected += 1
+            if key in self._pending:
+                self._pending[key] = max(0, self._pending[key] - 1)
+            recorded = self._recorded_per_key.get(key, 0)
+            whole = recorded < REJECTIONS_RECORDED_PER_KEY_PER_S and (recorded or len(self._recorded_per_key) < COUNTED_KEYS)
+            if whole:
+                self._recorded_per_key[key] = recorded + 1
+            else:
+                self._count_unrecorded(key)
+        if whole:
+            self.write(self.keys.rejected, encode_json({"reason": reason, "key": key, "controller": controller,
+                                                        "step": step, "received": bounded_payload(raw)}))  # fmt: skip
         if self._window_events < REJECTION_EVENTS_PER_S:
             self._window_events += 1
             self.event("rejection", reason=reason, controller=controller, command_step=step)
@@ -199,9 +237,15 @@ class Run:
         return True
 
     def report_suppressed(self) -> None:
-        if self._suppressed:
-            self.event("rejections_suppressed", count=self._suppressed, per_s=REJECTION_EVENTS_PER_S)
+        """The rejections not announced one by one, and per key those not recorded whole."""
+        with self._counts:
+            suppressed, self._uncounted_events = self._suppressed + self._uncounted_events, 0
+            unrecorded, self._unrecorded = self._unrecorded, {}
             self._suppressed = 0
+            self._recorded_per_key, self._pending = {}, {}
+        if suppressed or unrecorded:
+            self.event("rejections_suppressed", count=suppressed, per_s=REJECTION_EVENTS_PER_S,
+                       unrecorded=unrecorded, recorded_per_key_per_s=REJECTIONS_RECORDED_PER_KEY_PER_S)
 
     # ---- the end ----
 
@@ -218,6 +262,16 @@ class Run:
         self.event("finish", **detail)
         self.send(self.keys.summary, encode_json(summary.to_dict()))
         return summary
+
+
+_STEP = re.compile(rb'"step"\s*:\s*(-?\d{1,16})\s*[,}]')
+
+
+def peek_step(payload: bytes) -> int | None:
+    """The step a command names, read without decoding it (None when it is not plainly there);
+    only ever used to refuse, never to accept: an accepted command is decoded in full."""
+    m = _STEP.search(payload, 0, 4096)
+    return int(m.group(1)) if m else None
 
 
 def reject_key(keys: Keys, kind: str, name: str) -> str:

@@ -29,7 +29,7 @@ from nanowire_core.messages import (
 from twin.arbitration import Arbiter, Decision
 from twin.inbox import Inbox, Item
 from twin.plant import open_plant
-from twin.run import SAFE, Run, reject_key
+from twin.run import SAFE, Run, peek_step, reject_key
 from twin.summary import RunSummary
 
 log = logging.getLogger("twin.service")
@@ -160,12 +160,27 @@ class TwinService:
             name = str(sample.key_expr)[self._command_chunk:]
             if name == self.arb.active:
                 item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
+                if self._wrong_step(item):
+                    return
                 if not self._handle_here(item):
                     self.inbox.put_active(item)
             elif not self.inbox.other_full():
                 self.inbox.put_other(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
         except Exception:  # a callback that raises would only be logged by Zenoh; keep it quiet
             log.exception("command callback")
+
+    def _wrong_step(self, item: Item) -> bool:
+        """Lockstep: a command on the active key for another step than the current one, counted
+        in the callback without taking the run lock, so that a flood on the active key cannot
+        hold the run; the first of each second still go to the run thread to be recorded whole.
+        Safe against a race with the step: Command k+1 can only follow State k+1, which goes out
+        after the step counter moved."""
+        if self.mode != "lockstep" or self.phase != RUNNING or self.run_core is None:
+            return False
+        step = peek_step(item.payload)
+        if step is None or step == self.run_core.step:
+            return False  # not a number, or the current step: the full check decides
+        return self.run_core.count_rejection(reject_key(self.keys, "command", item.name))
 
     def _handle_here(self, item: Item) -> bool:
         """The active controller's command, handled in the callback itself when the run thread is
@@ -188,8 +203,8 @@ class TwinService:
     def _on_diagnostics(self, sample) -> None:
         try:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            # diagnostics have a bucket of their own: the active controller sends one a step
-            if not self.inbox.other_full(self.inbox.diagnostics_bucket):
+            # the active controller's diagnostics come once a step; any other's are kept to a budget
+            if not self.inbox.diagnostics_full(name, len(sample.payload), name == self.arb.active):
                 self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
         except Exception:
             log.exception("diagnostics callback")
@@ -507,5 +522,5 @@ class TwinService:
         dropped = self.inbox.total_dropped
         if dropped > self._dropped_reported:
             self.event("overload", dropped=dropped - self._dropped_reported, dropped_total=dropped,
-                       lanes=dict(self.inbox.dropped))  # fmt: skip
+                       lanes=dict(self.inbox.dropped), diagnostics=self.inbox.take_dropped_diagnostics())  # fmt: skip
             self._dropped_reported = dropped

@@ -1,0 +1,114 @@
+"""Steps per second and recording growth of a lockstep run, quiet and under a flood, side by side
+in one run: a standby controller flooding valid 30 KB Diagnostics on its own key, and wrong-step
+Commands on the active controller's key. Open mode (the run thread's budgets are the same in
+secure mode; access control only decides who may put where).
+
+Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
+Prints, per attack, the median over --runs of the quiet rate, the rate under attack, their ratio,
+and the recording's growth per second during the attack. Goals (issue: abuse by peers with
+credentials): >= 0.8 x the quiet rate, recording growth <= 1 MB/s.
+Usage: python bench/abuse.py [--runs R] [--seconds S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+from busutil import StateWatcher, cli, client_session, start_controller, start_twin, stop_all  # noqa: E402
+from nanowire_core.messages import encode_command, encode_json  # noqa: E402
+
+
+def _diagnostics(name: str, n: int) -> bytes:
+    """Valid Diagnostics of about 30 KB: an estimate of n wires."""
+    per_wire = [0.123456789012345] * n
+    est = {k: per_wire for k in ("zeta_par", "zeta_perp", "epsilon", "kappa", "zeta_par_std", "zeta_perp_std",
+                                 "epsilon_std", "kappa_std")}  # fmt: skip
+    return encode_json({"controller": name, "step": 1, "solve_time_s": 0.001, "cost": None, "status": "ok",
+                        "fallback": False, "worker_restarts": 0, "estimate": {"updates": 1, **est}})  # fmt: skip
+
+
+def _flood(session, key: str, payloads, rate: float, stop: threading.Event) -> None:
+    pub = session.declare_publisher(key)
+    gap, t_next, i = 1.0 / rate, time.perf_counter(), 0
+    while not stop.is_set():
+        pub.put(payloads(i))
+        i += 1
+        t_next += gap
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -0.1:  # behind: do not burst to catch up
+            t_next = time.perf_counter()
+
+
+def _rate(watcher: StateWatcher, seconds: float) -> float:
+    a = watcher.last_step
+    time.sleep(seconds)
+    return (watcher.last_step - a) / seconds
+
+
+def one(attack: str, seconds: float) -> tuple[float, float, float]:
+    tmp = Path(tempfile.mkdtemp())
+    rec = tmp / "run.mcap"
+    twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero", record=rec)
+    ctrl = start_controller("zero", endpoint)
+    stop = threading.Event()
+    try:
+        with client_session(endpoint) as s:
+            w = StateWatcher(s, n_wires=1)
+            w.wait_step(200, timeout_s=120)
+            quiet = _rate(w, seconds)
+            part = rec.with_name(rec.name + ".part")
+            if attack == "standby-diagnostics":
+                blob = _diagnostics("other", 360)
+                target = (s, "nanowire/twin0/diagnostics/other", lambda i: blob, 6000.0, stop)
+            else:
+                target = (s, "nanowire/twin0/command/zero",
+                          lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
+            th = threading.Thread(target=_flood, args=target, daemon=True)
+            size0 = part.stat().st_size
+            th.start()
+            time.sleep(0.5)
+            t0, s0 = time.monotonic(), part.stat().st_size
+            attacked = _rate(w, seconds)
+            growth = (part.stat().st_size - s0) / (time.monotonic() - t0) / 1e6
+            stop.set()
+            th.join(5)
+            w.close()
+            del size0
+    finally:
+        stop_all(twin, ctrl)
+    return quiet, attacked, growth
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--attack", choices=["standby-diagnostics", "active-key-commands"], action="append")
+    args = ap.parse_args()
+    print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
+    for attack in args.attack or ["standby-diagnostics", "active-key-commands"]:
+        rows = np.array([one(attack, args.seconds) for _ in range(args.runs)])
+        q, a, g = np.median(rows, axis=0)
+        ratio = np.median(rows[:, 1] / rows[:, 0])
+        print(f"{attack:22s} quiet {q:7.0f} steps/s  attacked {a:7.0f} steps/s  ratio {ratio:4.2f} "
+              f"(runs {', '.join(f'{r:.2f}' for r in rows[:, 1] / rows[:, 0])})  recording +{g:.2f} MB/s")
+
+
+if __name__ == "__main__":
+    main()
