@@ -365,8 +365,7 @@ def encode_json(message: Any) -> bytes:
     """Any message the twin or a controller sends (a message struct, or dicts, lists, numbers);
     non-finite floats are refused, so nothing on the bus is JSON that strict readers cannot read
     (msgspec itself would write them as null)."""
-    _check_finite(msgspec.to_builtins(message) if isinstance(message, msgspec.Struct) else message)
-    return _encoder.encode(message)
+    return _encoder.encode(_check_finite(message))
 
 
 def _check_finite(message: Any) -> Any:
@@ -378,6 +377,9 @@ def _check_finite(message: Any) -> Any:
     elif isinstance(message, (list, tuple)):
         for v in message:
             _check_finite(v)
+    elif isinstance(message, msgspec.Struct):
+        for name in message.__struct_fields__:
+            _check_finite(getattr(message, name))
     return message
 
 

@@ -184,3 +184,18 @@ def test_the_design_table_names_each_structs_fields(row):
         outer, inner = NESTED[row]
         nested = [f.split(".", 1)[1] for f in named if f.startswith(outer + ".")]
         assert nested == _struct_fields(inner), f"{row}: the table names {outer} ({nested})"
+
+
+def test_every_message_struct_is_in_the_table():
+    defined = {v for v in vars(messages).values()
+               if isinstance(v, type) and issubclass(v, msgspec.Struct) and v.__module__ == messages.__name__}  # fmt: skip
+    parts = {messages.EventDetail, messages.Received}  # read or recorded only inside another message
+    assert defined - parts == set(TABLE.values())
+
+
+def test_encode_json_refuses_non_finite_numbers_inside_structs():
+    estimate = messages.Estimate(1, *([[0.1]] * 7), [float("nan")])
+    with pytest.raises(ValueError, match="non-finite"):
+        messages.encode_json(messages.Diagnostics("mpc", 1, 0.01, estimate=estimate))
+    with pytest.raises(ValueError, match="non-finite"):
+        messages.encode_json({"events": [messages.Event("finish", 1, float("inf"), {})]})
