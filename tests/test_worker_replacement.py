@@ -1,0 +1,70 @@
+"""A lockstep run over real processes whose controller's worker is stopped or killed: after the
+replacement the run waits for the fresh worker and goes on under control, never on zero volts."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from busutil import ENV, cli, client_session, start_twin, StateWatcher, stop_all, stop_twin
+from test_bus import write_scenario
+from twin.recording import read_recording
+
+BUDGET_S = 0.2  # the worker is replaced after four budgets, at least 2 s
+
+
+def _workers(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout.split()
+    found = []
+    for p in out:
+        try:
+            if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text():
+                found.append(int(p))
+        except OSError:  # it ended between the two looks
+            pass
+    return found
+
+
+@pytest.mark.parametrize("controller, fault", [("independent", signal.SIGSTOP), ("mpc", signal.SIGKILL)],
+                         ids=["stopped", "killed-mpc"])  # fmt: skip
+def test_after_a_replacement_a_lockstep_run_waits_for_the_fresh_worker(tmp_path, controller, fault):
+    rec = tmp_path / "replaced.mcap"
+    endless = write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True})
+    twin, ep = start_twin(str(endless), "--controller", controller, "--max-steps", "1000000", record=rec)
+    ctrl = subprocess.Popen(cli("controller", "--controller", controller, "--connect", ep, "--step-budget", str(BUDGET_S)),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session, n_wires=1)
+            watcher.wait_step(20, timeout_s=180)
+            (worker,) = _workers(ctrl.pid)
+            os.kill(worker, fault)
+            deadline = time.monotonic() + 60
+            while _workers(ctrl.pid) in ([], [worker]):
+                assert time.monotonic() < deadline, "the worker was not replaced"
+                time.sleep(0.1)
+            replaced_at = watcher.last_step
+            watcher.wait_step(replaced_at + 50, timeout_s=120)  # the fresh worker drives the run
+            stop_twin(twin, watcher)
+    finally:
+        stop_all(twin, ctrl)
+    r = read_recording(rec)
+    diags = {d["step"]: d for d in r.diagnostics()}
+    applied = [c for c in r.commands() if c["controller"] == controller]
+    assert applied[-1]["step"] > replaced_at + 40
+    fallbacks = {k: d["status"] for k, d in diags.items() if d["fallback"]}
+    assert all(s.startswith("fallback:") for s in fallbacks.values()), fallbacks
+    assert not [s for s in fallbacks.values() if "resetting" in s], "no step raced ahead on a resetting worker"
+    (replaced,) = [k for k, s in fallbacks.items() if "replaced" in s]
+    # Before the replacement one fallback per budget (stopped) or none (killed); after it none:
+    # every applied step after it is the fresh worker's answer.
+    before = [k for k in fallbacks if k < replaced]
+    assert len(before) <= (2.0 / BUDGET_S + 2 if fault == signal.SIGSTOP else 0), fallbacks
+    after = [c["step"] for c in applied if c["step"] > replaced]
+    assert after and all(k in diags and not diags[k]["fallback"] for k in after), fallbacks
+    assert {d["worker_restarts"] for k, d in diags.items() if k > replaced} == {1}
