@@ -33,7 +33,8 @@ Typical use::
 from twin.recording.info import format_info, info
 from twin.recording.reader import Recording, read_recording, recover
 from twin.recording.schemas import (
-    KEY_PREFIX, MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_NAMES, SCHEMAS, schema_for, schema_key,
+    CHANNELS, KEY_PREFIX, MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_NAMES, SCHEMAS, recorded_schema, schema_for,
+    schema_key,
 )  # fmt: skip
 from twin.recording.writer import (
     ATTACHMENT_MEDIA_TYPE_FMU, PART_SUFFIX, Recorder, _dumps, _json_default, default_path, software_versions,
@@ -41,6 +42,7 @@ from twin.recording.writer import (
 
 __all__ = [
     "ATTACHMENT_MEDIA_TYPE_FMU",
+    "CHANNELS",
     "KEY_PREFIX",
     "MESSAGE_ENCODING",
     "PART_SUFFIX",
@@ -53,6 +55,7 @@ __all__ = [
     "format_info",
     "info",
     "read_recording",
+    "recorded_schema",
     "recover",
     "schema_for",
     "schema_key",
