@@ -1,7 +1,8 @@
 """Recording every run to MCAP, reading recordings back, recovering crashed ones.
 
 The package by idea: ``schemas`` (the JSON Schema of each channel, generated from the message
-structs), ``writer`` (``Recorder``), ``reader`` (``read_recording``, ``recover``) and ``info``.
+structs: ``nanowire_core.messages`` and, for the Foxglove channels, ``foxglove``), ``writer``
+(``Recorder``), ``reader`` (``read_recording``, ``recover``) and ``info``.
 
 One MCAP file holds one run: every message of the key space (``nanowire/<twin>/state``,
 ``.../command``, ``.../command/rejected``, ``.../events``, ``.../diagnostics/<controller>``,
