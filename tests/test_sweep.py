@@ -25,7 +25,7 @@ SPEC = """
 seed = 3
 time_limit_s = 120
 scenarios = ["one-wire"]
-controllers = ["independent", { name = "mpc", max_solve_time_s = -1 }]   # the second is broken on purpose
+controllers = ["independent", "zero"]
 
 [[family]]
 name = "tiny"
@@ -120,13 +120,13 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_sweep_on_a_local_cluster_records_every_case_errors_included_and_resumes(tmp_path):
+def test_sweep_on_a_local_cluster_records_every_case_errors_included_and_resumes(tmp_path, monkeypatch):
     spec, out = _spec(tmp_path), tmp_path / "out"
     rows = run_sweep(spec, out, workers=2, progress=False)
     ids = {c.id for c in expand(load_spec(spec))}
     assert {r["case"] for r in rows} == ids and len(rows) == len(ids), "one row per case"
-    broken = [r for r in rows if r["controller"].startswith("mpc")]
-    assert broken and all("max_solve_time_s" in r["error"] and r["success"] == "False" for r in broken)
+    idle = [r for r in rows if r["controller"] == "zero"]
+    assert idle and all(r["success"] == "False" and not r["error"] for r in idle), "zero volts move nothing"
     good = [r for r in rows if r["controller"] == "independent"]
     assert all(r["success"] == "True" and not r["error"] and float(r["steps_per_floor"]) >= 1 for r in good)
     assert all(float(r["floor_steps"]) > 0 for r in good)
@@ -138,9 +138,16 @@ def test_sweep_on_a_local_cluster_records_every_case_errors_included_and_resumes
     assert str(json.loads(res.stdout.strip().splitlines()[-1])["steps"]) == case["steps"]
     # resume: nothing is redone; a row taken out is run again, alone
     before = (out / "results.csv").read_text()
-    t = time.monotonic()
-    assert len(run_sweep(spec, out, workers=2, progress=False)) == len(ids)
-    assert (out / "results.csv").read_text() == before and time.monotonic() - t < 5, "no cluster for nothing to do"
+    import distributed
+
+    def no_cluster(*args, **kwargs):
+        raise AssertionError("a cluster was started for nothing to do")
+
+    with monkeypatch.context() as m:  # on the classes: whichever name they were imported by
+        m.setattr(distributed.LocalCluster, "__init__", no_cluster)
+        m.setattr(distributed.Client, "__init__", no_cluster)
+        assert len(run_sweep(spec, out, workers=2, progress=False)) == len(ids)
+    assert (out / "results.csv").read_text() == before
     kept = [r for r in _rows(out / "results.csv") if r["case"] != case["case"]]
     with (out / "results.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -213,3 +220,17 @@ def test_a_4x4_array_with_16_wires_builds_validates_and_the_mpc_steps():
     end = result.states[-1].reshape(3, 16)[:2]
     targets = scenario.targets_m().T
     assert np.mean(np.hypot(*(end - targets))) < np.mean(np.hypot(*(start - targets))), "the wires close in"
+
+
+def test_a_sweep_refuses_an_unknown_controller_or_bad_settings_before_any_case(tmp_path):
+    """A misspelt controller or a setting it refuses is the spec's error, with a did-you-mean, before
+    a single case runs (it used to turn half a campaign into per-case errors, and exit 0)."""
+    for entry, message in (('"mcp"', "unknown controller 'mcp'; did you mean 'mpc'?"),
+                           ('{ name = "mpc", max_solve_time_s = -1 }', "controller.max_solve_time_s")):
+        spec = _spec(tmp_path, SPEC.replace('"zero"]', f'"zero", {entry}]'))
+        with pytest.raises(SpecError, match=re.escape(message)):
+            run_sweep(spec, tmp_path / "out", workers=1, progress=False)
+        assert not (tmp_path / "out" / "results.csv").exists(), "no case may run"
+    res = subprocess.run([sys.executable, "-m", "twin.cli", "sweep", str(spec), "-o", str(tmp_path / "cli")],
+                         capture_output=True, text=True, env=ENV, timeout=120)
+    assert res.returncode == 2 and "max_solve_time_s" in res.stderr, res.stderr
