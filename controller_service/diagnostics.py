@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import math
 
+import msgspec
+
 from controller_service.base import Command
-from nanowire_core.messages import encode_json
+from nanowire_core.messages import UNSET, Diagnostics, Estimate, encode_json
 
 STATUS_CHARS = 1000  # the schema allows 1024: a controller's long status is cut, not refused
 
@@ -17,20 +19,14 @@ def diagnostics_payload(controller: str, step: int, command: Command, fallback: 
     estimate that holds one is left out rather than the whole message."""
     d = command.diagnostics
     cost = d.cost if d.cost is not None and math.isfinite(d.cost) else None
-    message = {
-        "controller": controller,
-        "step": int(step),
-        "solve_time_s": float(d.solve_time_s) if math.isfinite(d.solve_time_s) else 0.0,
-        "cost": None if cost is None else float(cost),
-        "status": str(d.status)[:STATUS_CHARS],
-        "fallback": bool(fallback),
-        "worker_restarts": int(worker_restarts),
-    }
+    message = Diagnostics(controller, int(step), float(d.solve_time_s) if math.isfinite(d.solve_time_s) else 0.0,
+                          None if cost is None else float(cost), str(d.status)[:STATUS_CHARS], bool(fallback),
+                          int(worker_restarts))  # fmt: skip
     estimate = d.extra.get("estimate")
     if estimate is not None and not fallback:
-        message["estimate"] = estimate
-    try:
-        return encode_json(message)
-    except ValueError:  # a non-finite estimate: the diagnostics go without it
-        message.pop("estimate", None)
-        return encode_json(message)
+        try:
+            message.estimate = msgspec.convert(estimate, Estimate)
+            return encode_json(message)
+        except (ValueError, msgspec.ValidationError):  # a non-finite or malformed estimate: sent without it
+            message.estimate = UNSET
+    return encode_json(message)

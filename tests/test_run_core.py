@@ -7,12 +7,12 @@ import dataclasses
 import time
 
 import numpy as np
-import pytest
 
 from controller_service.base import Command, Controller, Observation
 from busutil import finish, start_controller, start_twin, stop_all, summary_of
 from nanowire_core.bus import Keys
 from nanowire_core.scenario import dict_to_toml, load_scenario
+from nanowire_core.messages import Switched
 from twin.arbitration import Arbiter
 from twin.camera import camera_for
 from twin.inprocess import run_in_process
@@ -129,7 +129,7 @@ def test_the_start_takes_a_selection_then_the_first_preferred_then_with_failover
     a2 = Arbiter(["a", "b"])
     a2.seen("a", True), a2.seen("b", True)
     reply, _ = a2.select("b", "starting", 0)
-    assert reply["ok"] and a2.selected == "b"
+    assert reply.ok and a2.selected == "b"
     assert a2.initial(timed_out=False).reason == "selected" and a2.active == "b"
 
 
@@ -168,11 +168,11 @@ def test_a_selection_of_a_dead_or_finished_controller_is_refused_with_the_reason
     a = Arbiter(["x"])
     a.seen("x", True)
     reply, d = a.select("ghost", "running", 3)
-    assert not reply["ok"] and "not alive (alive: x)" in reply["error"] and d.active is None
+    assert not reply.ok and "not alive (alive: x)" in reply.error and d.active is None
     reply, d = a.select("x", "finished", 3)
-    assert not reply["ok"] and "finished" in reply["error"]
+    assert not reply.ok and "finished" in reply.error
     a.seen("y", True)
     a.initial(timed_out=False)
     reply, d = a.select("y", "running", 9)
-    assert reply == {"ok": True, "active": "y", "previous": "x", "step": 9}
+    assert reply == Switched(True, "y", "x", 9)
     assert (d.active, d.kind, d.reason) == ("y", "switch", "request")

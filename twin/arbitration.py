@@ -10,6 +10,8 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 
+from nanowire_core.messages import Refused, Switched
+
 
 @dataclass(frozen=True)
 class Decision:
@@ -88,24 +90,24 @@ class Arbiter:
             others = bool(self.alive - {name})
         return not alive or (self.failover and others)
 
-    def select(self, name: str, phase: str, step: int) -> tuple[dict, Decision]:
+    def select(self, name: str, phase: str, step: int) -> tuple[Switched | Refused, Decision]:
         """A selection query: the reply, and what the run thread is to do."""
         with self.lock:
             alive = name in self.alive
             names = ", ".join(sorted(self.alive)) or "none"
             if not alive:
-                return {"ok": False, "error": f"controller {name!r} is not alive (alive: {names})"}, Decision()
+                return Refused(False, f"controller {name!r} is not alive (alive: {names})"), Decision()
             if phase == "starting":
                 self.selected = name
-                return {"ok": True, "active": name, "previous": None, "step": 0}, Decision()
+                return Switched(True, name, None, 0), Decision()
             if phase != "running":
-                return {"ok": False, "error": "the run is finished"}, Decision()
+                return Refused(False, "the run is finished"), Decision()
             previous = self.active
             if name == previous:
-                return {"ok": True, "active": name, "previous": name, "step": step}, Decision()
+                return Switched(True, name, name, step), Decision()
             # The new controller answers the State of this step, republished just now.
             decision = self._activate(name, previous, "switch", "request")
-            return {"ok": True, "active": name, "previous": previous, "step": step}, decision
+            return Switched(True, name, previous, step), decision
 
     def _activate(self, name: str, previous: str | None, kind: str, reason: str | None) -> Decision:
         self.active = name  # the caller holds the lock

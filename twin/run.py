@@ -25,7 +25,8 @@ import numpy as np
 
 from nanowire_core.bus import Keys
 from nanowire_core.messages import (
-    CommandMessage, MessageRejected, bounded_payload, check_command, encode_command, encode_json, encode_state,
+    CommandMessage, Event, MessageRejected, Received, Rejected, check_command, encode_command, encode_json,
+    encode_state,
 )  # fmt: skip
 from nanowire_core.scenario import MIN_WIRE_DISTANCE_UM
 from twin.camera import camera_for
@@ -99,7 +100,7 @@ class Run:
             self.record.write_raw(key, payload, t_ns)
 
     def event(self, kind: str, **detail) -> None:
-        self.send(self.keys.events, encode_json({"kind": kind, "step": self.step, "t_s": self.t_s, "detail": detail}))
+        self.send(self.keys.events, encode_json(Event(kind, self.step, self.t_s, detail)))
         log.info("event %s %s", kind, detail)
 
     def safe_event(self, kind: str, **detail) -> None:
@@ -211,8 +212,7 @@ class Run:
             else:
                 self._count_unrecorded(key)
         if whole:
-            self.write(self.keys.rejected, encode_json({"reason": reason, "key": key, "controller": controller,
-                                                        "step": step, "received": bounded_payload(raw)}))  # fmt: skip
+            self.write(self.keys.rejected, encode_json(Rejected(reason, key, controller, step, Received.of(raw))))
         if self._window_events < REJECTION_EVENTS_PER_S:
             self._window_events += 1
             self.event("rejection", reason=reason, controller=controller, command_step=step)
@@ -260,7 +260,7 @@ class Run:
         if self.error is not None:
             detail["error"] = self.error
         self.event("finish", **detail)
-        self.send(self.keys.summary, encode_json(summary.to_dict()))
+        self.send(self.keys.summary, encode_json(summary))
         return summary
 
 

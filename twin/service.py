@@ -23,7 +23,7 @@ import numpy as np
 
 from nanowire_core.bus import JSON, Keys
 from nanowire_core.messages import (
-    DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, decode_command, decode_diagnostics, decode_select,
+    DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, Refused, Status, Switched, decode_command, decode_diagnostics, decode_select,
     encode_json,
 )  # fmt: skip
 from twin.arbitration import Arbiter, Decision
@@ -55,7 +55,7 @@ class _Selection:
     lock: threading.Lock = field(default_factory=threading.Lock)
     done: threading.Event = field(default_factory=threading.Event)
     cancelled: bool = False
-    reply: dict | None = None
+    reply: Switched | Refused | None = None
 
 
 @dataclass
@@ -225,49 +225,36 @@ class TwinService:
 
     def _on_control_query(self, query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
-        reply = self.status() if not raw.strip() else {
-            "ok": False, "error": f"{self.keys.control} answers status only (an empty query); "
-                                  f"send {{\"select\": NAME}} to {self.keys.select}"}  # fmt: skip
+        reply = self.status() if not raw.strip() else Refused(
+            False, f"{self.keys.control} answers status only (an empty query); send {{\"select\": NAME}} to {self.keys.select}")
         query.reply(self.keys.control, encode_json(reply), encoding=JSON)
 
     def _on_select_query(self, query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
         query.reply(self.keys.select, encode_json(self._select_request(raw)), encoding=JSON)
 
-    def status(self) -> dict:
+    def status(self) -> Status:
         alive, active = self.arb.snapshot()
-        return {
-            "twin": self.keys.twin,
-            "scenario": self.scenario.name,
-            "mode": self.mode,
-            "phase": self.phase,
-            "step": self.step,
-            "running": self.phase == RUNNING,
-            "finished": self.phase == FINISHED,
-            "active": active,
-            "alive": alive,
-            "failover": self.failover,
-            "rejected": self.rejected,
-            "dropped": self.inbox.total_dropped,
-        }
+        return Status(self.keys.twin, self.scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
+                      self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped)
 
-    def _select_request(self, raw: bytes) -> dict:
+    def _select_request(self, raw: bytes) -> Switched | Refused:
         try:
             name = decode_select(raw, self.limits)
         except MessageRejected as exc:
-            return {"ok": False, "error": f'{exc}; expected {{"select": NAME}}'}
+            return Refused(False, f'{exc}; expected {{"select": NAME}}')
         if self.phase == FINISHED:
-            return {"ok": False, "error": "the run is finished"}
+            return Refused(False, "the run is finished")
         sel = _Selection(name)
         if not self.inbox.put_control(Item("select", name, sel)):
-            return {"ok": False, "error": "the twin is overloaded; try again"}
+            return Refused(False, "the twin is overloaded; try again")
         if not sel.done.wait(SELECT_TIMEOUT_S):
             with sel.lock:
                 if sel.reply is None:
                     sel.cancelled = True
                     if self.phase == FINISHED:
-                        return {"ok": False, "error": "the run is finished"}
-                    return {"ok": False, "error": f"the twin did not take the selection within {SELECT_TIMEOUT_S:g} s"}
+                        return Refused(False, "the run is finished")
+                    return Refused(False, f"the twin did not take the selection within {SELECT_TIMEOUT_S:g} s")
         return sel.reply
 
     # ---- the run ----
