@@ -9,7 +9,7 @@ solve time median / p95 / max, solver statuses.
     python bench/mpc_probe.py one-wire --json
 
 ``--set KEY=VALUE`` overrides a [controller] setting for the run (VALUE is read as JSON, else as
-a string); the settings themselves are documented in controller_service/mpc.py.
+a string); the settings themselves are documented in docs/controllers.md.
 """
 
 from __future__ import annotations
