@@ -23,6 +23,9 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 class ConfigError(ValueError):
     """A Zenoh configuration file that cannot be used; the message says why."""
 DEFAULT_PORT = 7447
+# The Zenoh attachment of every message `twin replay` puts: a live twin and its recording can tell
+# a replayed message from a live one on the same key (is_replayed).
+REPLAY_ATTACHMENT = b'{"replay": true}'
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # above every payload limit of nanowire_core.messages
 
 
@@ -121,6 +124,12 @@ class Keys:
 
     def controller_from_alive_key(self, key: str) -> str:
         return str(key).rsplit("/", 1)[-1]
+
+
+def is_replayed(sample) -> bool:
+    """Whether a received sample was put by `twin replay` (by its attachment)."""
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == REPLAY_ATTACHMENT
 
 
 def new_zid() -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nanowire_core.bus import JSON, Keys
+from nanowire_core.bus import JSON, REPLAY_ATTACHMENT, Keys
 from twin.recording import read_recording
 
 # Channels that exist only in recordings (and the Foxglove view): never published on the bus.
@@ -63,15 +63,18 @@ def _items(rec, chosen: list[str], start_s: float) -> list[tuple[int, str, bytes
 
 def replay(path, session, rate: float = 1.0, loop: bool = False, topics: list[str] | None = None,
            start_s: float = 0.0, progress=None, stop=None) -> int:  # fmt: skip
-    """Publish the recorded messages on the bus with their original timing divided by rate;
-    returns the count sent."""
+    """Publish the recorded messages on the bus with their original timing divided by rate, each
+    marked as replayed (REPLAY_ATTACHMENT); returns the count sent."""
     if not rate > 0:
         raise ValueError("--rate must be > 0")
     rec = read_recording(path)
     chosen = select_topics(list(rec.messages), topics)
     pubs = {topic: session.declare_publisher(topic, encoding=JSON) for topic in chosen}
-    return _timed(_items(rec, chosen, start_s), lambda topic, payload, t_ns: pubs[topic].put(payload),
-                  rate, loop, progress, stop)  # fmt: skip
+
+    def send(topic: str, payload: bytes, t_ns: int) -> None:
+        pubs[topic].put(payload, attachment=REPLAY_ATTACHMENT)
+
+    return _timed(_items(rec, chosen, start_s), send, rate, loop, progress, stop)
 
 
 def twin_keys(topics) -> Keys:
