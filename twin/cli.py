@@ -15,8 +15,7 @@ EXIT_ERROR = 1
 EXIT_USAGE = 2  # bad scenario or arguments
 
 
-class UsageError(Exception):
-    """Bad input from the user: printed without a traceback, exit code 2."""
+from twin.config import UsageError  # noqa: E402  (bad input: printed without a traceback, exit code 2)
 
 
 def _scenario(name_or_path: str | None):
@@ -65,18 +64,15 @@ def cmd_build_fmu(args) -> int:
 
 
 def _check_record_path(args) -> None:
-    """An existing recording is never overwritten by accident."""
-    if getattr(args, "record", None) and not args.no_record and Path(args.record).exists() and not args.force:
-        raise UsageError(f"{args.record} exists: pass --force to replace it, or choose another --record path")
+    from twin.serve import check_record_path
+
+    check_record_path(getattr(args, "record", None), args.no_record, getattr(args, "force", False))
 
 
 def _check_names(names: list[str]) -> None:
-    from nanowire_core.messages import check_name
+    from twin.serve import check_names
 
-    for name in names:
-        reason = check_name(name)
-        if reason:
-            raise UsageError(reason)
+    check_names(names)
 
 
 def _check_controllers(names: list[str], scenario=None) -> None:
@@ -106,7 +102,6 @@ def cmd_run(args) -> int:
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be >= 0")
     progress = not args.json and sys.stderr.isatty()
-    extra = []
     if args.foxglove is not None:
         if args.in_process:
             raise UsageError("--foxglove shows a run over the bus; leave out --in-process")
@@ -116,7 +111,6 @@ def cmd_run(args) -> int:
             with socket.socket() as sock:
                 sock.bind((args.foxglove_host, 0))
                 args.foxglove = sock.getsockname()[1]
-        extra = ["--foxglove", str(args.foxglove), "--foxglove-host", args.foxglove_host]
         print(f"twin: Foxglove live view on ws://{args.foxglove_host}:{args.foxglove}", file=sys.stderr)
     if args.in_process:
         if len(names) > 1:
@@ -125,7 +119,8 @@ def cmd_run(args) -> int:
     else:
         summary, code, err = run_over_bus(
             scenario, scenario_argument(args.scenario), names, record=args.record, no_record=args.no_record,
-            failover=args.failover, max_steps=args.max_steps, progress=progress, extra_serve_args=extra,
+            failover=args.failover, max_steps=args.max_steps, progress=progress, foxglove=args.foxglove,
+            foxglove_host=args.foxglove_host,
         )  # fmt: skip
         if summary is None:
             sys.stderr.write(err)
@@ -136,33 +131,15 @@ def cmd_run(args) -> int:
 
 
 def _install_stop_handlers(stop) -> None:
-    import signal
+    from twin.serve import stop_on_signals
 
-    def handler(signum, frame):
-        stop()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
-
-def _live_topics(keys, controllers: list[str]) -> list[str]:
-    """The channels a live view advertises from the start, so a viewer can subscribe at once."""
-    return [keys.state, keys.command, keys.events, keys.summary, keys.scene, keys.log, keys.errors,
-            *(keys.diagnostics(name) for name in controllers)]  # fmt: skip
+    stop_on_signals(stop)
 
 
 def _start_foxglove(args, topics: list[str]):
-    from twin.live import FoxgloveError, FoxgloveLive
+    from twin.serve import start_foxglove
 
-    if not 0 <= args.foxglove <= 65535:
-        raise UsageError(f"--foxglove {args.foxglove}: a port is 0-65535 (0 picks a free one)")
-    try:
-        live = FoxgloveLive(args.foxglove, host=args.foxglove_host, topics=topics)
-    except FoxgloveError as exc:
-        raise UsageError(str(exc)) from None
-    print(f"twin: Foxglove live view on ws://{args.foxglove_host}:{live.port} "
-          "(Foxglove: Open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)  # fmt: skip
-    return live
+    return start_foxglove(args.foxglove, args.foxglove_host, topics)
 
 
 def add_foxglove_arguments(s) -> None:
@@ -175,77 +152,14 @@ def add_foxglove_arguments(s) -> None:
 
 
 def cmd_serve(args) -> int:
-    import logging
+    from twin.config import TwinConfig
+    from twin.serve import serve
 
-    from plant_fmu.build import cached_fmu
-    from nanowire_core.bus import DEFAULT_PORT, Keys, loopback_endpoint, make_config, open_session
-    from twin.service import TwinService, TwinStartError
-
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="twin: %(message)s")
-    scenario = _scenario(args.scenario)
-    changes = {}
-    if args.mode:
-        changes["run"] = {"mode": args.mode}
-    if args.max_steps is not None:
-        changes.setdefault("run", {})["max_steps"] = args.max_steps
-    if changes:
-        scenario = scenario.with_changes(**changes)
-    # expected controllers run elsewhere: they need not be registered in this process
-    names = args.controller or [scenario.controller["name"]]
-    _check_names(names)
-    _check_record_path(args)
-    limits = _limits(args)
-    secure = _use_secure(args, "twin")
-    fmu = Path(args.fmu) if args.fmu else cached_fmu(scenario.structure)
-    listen = args.listen or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
-    if not args.zenoh_config:
-        _open_listen(listen)
-    make_config(listen, args.connect, args.zenoh_config)  # a bad configuration fails before any file is made
-    recorder = live = None
-    keys = Keys(args.twin_id)
-    if args.foxglove is not None:
-        from twin.camera import camera_for
-
-        truth = [keys.truth] if camera_for(scenario) is not None else []
-        live = _start_foxglove(args, _live_topics(keys, names) + truth)
-    if not args.no_record:
-        from twin.recording import Recorder, default_path
-
-        path = Path(args.record) if args.record else default_path(scenario.name)
-        recorder = Recorder(path, scenario.to_dict(), metadata={"command": "serve", "controllers": ",".join(names),
-                            "twin_id": args.twin_id}, fmu_path=fmu, flush_interval_s=0.5)  # fmt: skip
-    outputs = None
-    if recorder is not None or live is not None:
-        from twin.camera import camera_for
-        from twin.outputs import RunOutputs
-
-        outputs = RunOutputs(scenario, keys, [recorder, live], scene=not args.no_scene,
-                             truth=camera_for(scenario) is not None)  # fmt: skip
-    if secure:
-        print(f"twin: secure mode: users, passwords and access rules from {args.secure}", file=sys.stderr)
-    elif not args.zenoh_config:
-        print(f"twin: open mode on {', '.join(listen)}: any process that reaches it may command this twin; "
-              "use --secure DIR for credentials and access control", file=sys.stderr)  # fmt: skip
-    try:
-        with open_session(listen=listen, connect=args.connect, config_file=args.zenoh_config) as session:
-            service = TwinService(scenario, session, keys, controllers=names, failover=args.failover,
-                                  recorder=outputs, fmu_path=fmu, command_timeout_s=args.command_timeout,
-                                  start_timeout_s=args.start_timeout, limits=limits)  # fmt: skip
-            _install_stop_handlers(service.stop)
-            try:
-                summary = service.run()
-            except TwinStartError as exc:
-                print(f"error: {exc}", file=sys.stderr)
-                return EXIT_ERROR
-            time.sleep(0.2)  # let the summary and finish event leave before the session closes
-    finally:
-        if recorder is not None:
-            recorder.close()
-        if live is not None:
-            live.close()
-    if recorder is not None:
-        summary.recording = str(recorder.path)
-    print(summary.to_json() if args.json else summary.table())
+    config = TwinConfig.read(args.config) if args.config else TwinConfig.from_args(args)
+    summary = serve(config)
+    if summary is None:
+        return EXIT_ERROR
+    print(summary.to_json() if config.json else summary.table())
     return 0
 
 
@@ -298,24 +212,15 @@ def _use_secure(args, kind: str, name: str | None = None) -> bool:
 
 
 def _open_listen(endpoints: list[str]) -> list[str]:
-    """Open mode listens on loopback only: anything else needs credentials (--secure) or a
-    configuration of one's own (--zenoh-config)."""
-    import re
+    from twin.serve import open_listen
 
-    for ep in endpoints:
-        if not re.fullmatch(r"(tcp|udp|tls|quic)/(127\.\d+\.\d+\.\d+|localhost|\[::1\]):\d+", ep):
-            raise UsageError(f"--listen {ep}: open mode listens on loopback only (e.g. tcp/127.0.0.1:7447); "
-                             "for other machines use --secure DIR (see the README, Security)")  # fmt: skip
-    return endpoints
+    return open_listen(endpoints)
 
 
 def _limits(args):
-    from nanowire_core.messages import Limits
+    from twin.serve import limits
 
-    try:
-        return Limits(command_bytes=args.max_command_bytes) if getattr(args, "max_command_bytes", None) else Limits()
-    except ValueError as exc:
-        raise UsageError(f"--max-command-bytes: {exc}") from None
+    return limits(getattr(args, "max_command_bytes", None))
 
 
 def _client_listen(args) -> list[str]:
@@ -505,17 +410,23 @@ def cmd_layout(args) -> int:
 
 
 def cmd_secure_init(args) -> int:
-    from twin.secure import SecureError, init
+    from twin.secure import SecureError, credentials_in, init
 
+    older = {p.resolve() for p in credentials_in(args.directory)}
     try:
         files = init(args.directory, args.controller, args.operator or [], args.observer or ["observer"],
                      twin_id=args.twin_id, listen=args.listen, connect=args.connect, tls=args.tls,
-                     hosts=args.host or ["127.0.0.1", "localhost"])  # fmt: skip
+                     hosts=args.host or ["127.0.0.1", "localhost"], force=args.force)  # fmt: skip
     except SecureError as exc:
         raise UsageError(str(exc)) from None
     print(f"wrote {len(files)} files to {args.directory} (readable by you only):")
     for f in files:
         print(f"  {f.name}")
+    removed = sorted(older - {f.resolve() for f in files})
+    if older:
+        print(f"replaced the older credentials (restart every process that used them)"
+              + (f"; removed {', '.join(str(p.relative_to(Path(args.directory).resolve())) for p in removed)}"
+                 if removed else ""))  # fmt: skip
     print(f"start the twin with 'twin serve SCENARIO --secure {args.directory}' and each controller with "
           f"'twin controller --controller NAME --secure {args.directory}'")  # fmt: skip
     return 0
@@ -607,6 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave the Foxglove scene, log and errors channels out of the recording and live view")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("-v", "--verbose", action="store_true", help="log events")
+    s.add_argument("--config", metavar="FILE",
+                   help="the whole configuration as one JSON file (as 'twin run' writes it for its twin); "
+                        "the other options are then ignored")
     s.set_defaults(func=cmd_serve)
 
     s = sub.add_parser("controller", help="run a controller service on the bus")
@@ -653,6 +567,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", action="append", metavar="NAME",
                    help="with --tls: a host name or IP the certificates are valid for (repeat; default 127.0.0.1, localhost)")
     s.add_argument("--twin-id", default="twin0", help="twin id in the key space (default twin0)")
+    s.add_argument("--force", action="store_true",
+                   help="replace the credentials DIR holds (new passwords; the older role files are removed)")
     s.set_defaults(func=cmd_secure_init)
 
     s = sub.add_parser("sweep", help="run a campaign of cases on Dask and summarise it; 'sweep report' plots one",

@@ -1,6 +1,7 @@
 """Secure mode: credentials and access control for the bus, with Zenoh's own mechanisms only.
 
-``twin secure init DIR`` writes, readable by their owner only:
+``twin secure init DIR`` writes, readable by their owner only (into a DIR without credentials, or
+with ``--force`` replacing all of an older init's files: new passwords lock out every old file):
 
 - ``users.txt``: one ``user:password`` per line (random passwords), read by the twin alone;
 - ``twin.json5``: the twin listens, checks every peer's user and password
@@ -35,6 +36,7 @@ USERS_FILE = "users.txt"
 TWIN_USER = "twin"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 TLS_DIR = "tls"
+ROLE_PATTERNS = ("twin.json5", "controller-*.json5", "operator-*.json5", "observer-*.json5")
 
 
 class SecureError(ValueError):
@@ -47,6 +49,38 @@ def write_private(path: Path, data: str | bytes) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
     with os.fdopen(fd, "wb") as f:
         f.write(data.encode() if isinstance(data, str) else data)
+
+
+def credentials_in(directory: Path | str) -> list[Path]:
+    """The files an init wrote into directory: users, role configurations, certificates and keys."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    found = [directory / USERS_FILE] if (directory / USERS_FILE).is_file() else []
+    for pattern in ROLE_PATTERNS:
+        found += sorted(p for p in directory.glob(pattern) if p.is_file())
+    tls = directory / TLS_DIR
+    if tls.is_dir():
+        found += sorted(p for p in tls.iterdir() if p.is_file() and p.suffix in (".pem", ".key"))
+    return found
+
+
+def _clear_credentials(directory: Path, force: bool) -> None:
+    """A new init makes new passwords: every file of an older one would lock its holder out, so a
+    folder with credentials is replaced whole (force) or not at all."""
+    old = credentials_in(directory)
+    if not old:
+        return
+    if not force:
+        names = ", ".join(str(p.relative_to(directory)) for p in old[:6]) + (", ..." if len(old) > 6 else "")
+        raise SecureError(f"{directory} already holds credentials ({names}); new ones would lock out every "
+                          "process that uses these files. Choose another DIR, or pass --force to replace them "
+                          "(the older role files are removed)")  # fmt: skip
+    for path in old:
+        path.unlink()
+    tls = directory / TLS_DIR
+    if tls.is_dir() and not any(tls.iterdir()):
+        tls.rmdir()
 
 
 def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> dict:
@@ -150,8 +184,10 @@ def init(
     connect: str | None = None,
     tls: bool = False,
     hosts: list[str] = ("127.0.0.1", "localhost"),
+    force: bool = False,
 ) -> list[Path]:
-    """Write credentials and one Zenoh configuration per role into directory; returns the files."""
+    """Write credentials and one Zenoh configuration per role into directory; returns the files.
+    A directory that holds credentials already is refused, or with force emptied of them first."""
     directory = Path(directory)
     names = [*controllers, *operators, *observers]
     if not controllers:
@@ -168,6 +204,7 @@ def init(
     for ep in (listen, connect):
         if not ep.startswith(f"{scheme}/"):
             raise SecureError(f"endpoint {ep!r} must start with {scheme}/ {'(with --tls)' if tls else ''}".strip())
+    _clear_credentials(directory, force)
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     directory = directory.resolve()
