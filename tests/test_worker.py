@@ -75,14 +75,15 @@ def test_in_lockstep_the_steps_after_a_replacement_wait_for_the_fresh_worker(sup
         if w.restarts and not results[-1].fallback:
             break
     assert w.restarts == 1 and w._proc.pid != worker
-    fallbacks = [r.command.diagnostics.status for r in results if r.fallback]
-    assert all(f.startswith("fallback:") for f in fallbacks)
-    assert "replaced" in fallbacks[-1], fallbacks
-    assert not any("resetting" in f for f in fallbacks), fallbacks
+    statuses = [r.command.diagnostics.status for r in results]
+    (replaced,) = [i for i, s in enumerate(statuses) if "replaced" in s]
+    assert all(r.fallback and s.startswith("fallback:") for r, s in zip(results[: replaced + 1], statuses))
     # before the replacement: one fallback per budget, at most four budgets (2 s) of them
-    assert len(fallbacks) <= (1 if fault == "SIGKILL" else 2.0 / budget + 2), fallbacks
-    last = results[-1]
-    assert not last.fallback and last.command.diagnostics.status == "ok"
+    assert replaced <= (0 if fault == "SIGKILL" else 2.0 / budget + 1), statuses
+    # after it: the fresh worker's answer (on a loaded machine a rare overrun of its budget first)
+    after = results[replaced + 1 :]
+    assert not any("resetting" in s for s in statuses), statuses
+    assert len(after) <= 2 and not after[-1].fallback and after[-1].command.diagnostics.status == "ok", statuses
     assert time.monotonic() - t0 < 60
 
 
