@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import threading
 import time
 
 import numpy as np
+import zenoh
 
 from controller_service.base import Command, Diagnostics, Observation
 from controller_service.worker import StepResult, SupervisedController, WorkerError
@@ -34,6 +34,9 @@ log = logging.getLogger("controller_service")
 LOCKSTEP_BUDGET_S = 2.0  # default step budget in lockstep; realtime takes REALTIME_BUDGET_FRACTION of dt
 REALTIME_BUDGET_FRACTION = 0.5
 QUERY_TIMEOUT_S = 1.0  # every wait is short, so that a stop request is heard within 2 s
+# Samples of states and of events that wait for the service, the newest kept: it needs only the
+# newest state, and an event only makes it ask the twin (at most 4 x 4 MiB, the bus's limit).
+RING = 4
 
 
 class ServiceError(RuntimeError):
@@ -76,7 +79,7 @@ class ControllerService:
         self.step_budget_s = step_budget_s
         self.limits = limits
         self._done = threading.Event()
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._inbox = _Inbox()
         self.controller = SupervisedController(name, stop=self._done.is_set)
         self._garbage = RateLimitedLog(log)
         self.commands_sent = 0
@@ -85,19 +88,23 @@ class ControllerService:
 
     def stop(self) -> None:
         self._done.set()
-        self._inbox.put(("stop", None))
+        self._inbox.put("stop")
 
     # ---- Zenoh callbacks: hand over, never raise ----
 
     def _on_state(self, sample) -> None:
         run = self._run
-        if run is not None and self.controller.inline:  # answered here: no hand-over between threads
-            try:
-                run.offer(sample.payload.to_bytes())
-            except Exception:  # nothing from the bus may take the service down
-                log.exception("answering a state")
-        else:
-            self._inbox.put(("state", sample.payload.to_bytes()))
+        if run is None:  # between runs: the next run starts from the twin's next state
+            return
+        try:
+            if self.controller.inline:  # answered here: no hand-over between threads
+                run.offer(sample.payload)
+            elif run.note(sample.payload):
+                # Decoded here, so that nothing queues while a step is being answered: the run
+                # keeps the newest good state, the service's thread answers it when it is free.
+                self._inbox.put("state")
+        except Exception:  # nothing from the bus may take the service down
+            log.exception("answering a state")
 
     def _on_event(self, sample) -> None:
         try:
@@ -106,13 +113,11 @@ class ControllerService:
             self._garbage.warn("event", f"ignored an event: {exc}")
             return
         if ev.kind in ("switch", "failover", "controller_lost", "finish"):
-            self._inbox.put(("check", ev.kind))
+            self._inbox.put("check", ev.kind)
 
     def _on_twin_liveliness(self, sample) -> None:
-        import zenoh
-
         if sample.kind == zenoh.SampleKind.DELETE:
-            self._inbox.put(("twin_gone", None))
+            self._inbox.put("twin_gone")
 
     # ---- runs ----
 
@@ -185,19 +190,22 @@ class ControllerService:
         if budget is None:
             budget = (REALTIME_BUDGET_FRACTION * scenario.run.dt_s if scenario.run.mode == "realtime"
                       else LOCKSTEP_BUDGET_S)  # fmt: skip
-        self._drain_inbox()
+        if self._inbox.clear():
+            self._done.set()
         pub_cmd = s.declare_publisher(keys.command_for(self.name), encoding=JSON)
         pub_diag = s.declare_publisher(keys.diagnostics(self.name), encoding=JSON)
+        # The run exists before its subscribers, so that every state it hears has a place to go.
+        self._run = run = _Run(self, scenario, budget, pub_cmd, pub_diag, active=False)
         subs = [
-            s.declare_subscriber(keys.state, self._on_state),
-            s.declare_subscriber(keys.events, self._on_event),
+            _subscribe_newest(s, keys.state, self._on_state, RING),
+            _subscribe_newest(s, keys.events, self._on_event, RING),
             s.liveliness().declare_subscriber(keys.alive_twin, self._on_twin_liveliness),
         ]
         token = s.liveliness().declare_token(keys.alive_controller(self.name))
         log.info("controller %s ready for scenario %s (step budget %g s)", self.name, scenario.name, budget)
         self.runs += 1
         try:
-            self._loop(scenario, budget, pub_cmd, pub_diag)
+            self._loop(run)
         finally:
             token.undeclare()
             for sub in subs:
@@ -205,19 +213,10 @@ class ControllerService:
             pub_cmd.undeclare()
             pub_diag.undeclare()
 
-    def _drain_inbox(self) -> None:
-        while True:
-            try:
-                kind, _ = self._inbox.get_nowait()
-            except queue.Empty:
-                return
-            if kind == "stop":
-                self._done.set()
-
-    def _loop(self, scenario, budget: float, pub_cmd, pub_diag) -> None:
-        st = self._status() or {}
-        run = self._run = _Run(self, scenario, budget, pub_cmd, pub_diag, st.get("active") == self.name)
+    def _loop(self, run: _Run) -> None:
         try:
+            st = self._status() or {}
+            run.set_active(st.get("active") == self.name)
             self._serve(run)
         finally:
             self._run = None
@@ -225,27 +224,27 @@ class ControllerService:
 
     def _serve(self, run: _Run) -> None:
         while not self._done.is_set():
-            try:
-                kind, payload = self._inbox.get(timeout=0.5)
-            except queue.Empty:
+            got = self._inbox.get(timeout_s=0.5)
+            if got is None:
                 continue
+            kind, details = got
             if kind == "stop":
                 return
             if kind == "twin_gone":
                 log.info("twin gone")
                 return
-            if kind == "check":
+            if kind == "check":  # one status query for all the events that came since the last
                 st = self._status()
                 if st is None or st.get("phase") == "finished":
-                    if payload == "finish":
+                    if "finish" in details:
                         return  # confirmed, or the twin is gone with its queryables
-                elif payload == "finish":
+                elif "finish" in details:
                     self._garbage.warn("unconfirmed", "ignored a finish event the twin does not confirm")
                 # unconfirmed (no answer): as before; either way the newest state is answered
                 run.set_active(run.active if st is None else st.get("active") == self.name)
             elif kind == "state":
                 try:
-                    run.offer(payload, newest_only=self._inbox.empty())
+                    run.answer_newest()
                 except Exception:  # e.g. the session closing under a put: this run is over, not the service
                     log.exception("answering a state")
                     return
@@ -302,19 +301,28 @@ class _Run:
         self.active = active
         self.newest: StateMessage | None = None
         self.answered = -1
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # held while a state is answered
+        self._newest_lock = threading.Lock()  # never held long: states keep arriving meanwhile
 
-    def offer(self, payload: bytes, newest_only: bool = True) -> None:
+    def note(self, payload: zenoh.ZBytes) -> bool:
+        """Keep a State as the newest if it is good; True if it was."""
         try:
-            state = decode_state(payload, self.n_wires, self.s.limits)
+            state = decode_state(_bounded_bytes(payload, self.s.limits.state_bytes), self.n_wires, self.s.limits)
         except MessageRejected as exc:  # the newest good state stays the one to answer
             self.s._garbage.warn("state", f"ignored a state: {exc}")
-            state = None
+            return False
+        with self._newest_lock:
+            self.newest = state
+        return True
+
+    def offer(self, payload: zenoh.ZBytes) -> None:
+        if self.note(payload):
+            self.answer_newest()
+
+    def answer_newest(self) -> None:
+        """Answer the newest state (older ones are already past)."""
         with self.lock:
-            if state is not None:
-                self.newest = state
-            if newest_only:  # with more queued, answer only the newest: older ones are already past
-                self._answer_newest()
+            self._answer_newest()
 
     def set_active(self, active: bool) -> None:
         # States and events arrive on different subscribers, in either order: once active,
@@ -328,8 +336,68 @@ class _Run:
             self.active = False
 
     def _answer_newest(self) -> None:
-        state = self.newest
+        with self._newest_lock:
+            state = self.newest
         if state is None or not self.active or state.step == self.answered:
             return  # (the same step again: the twin republished it after a switch)
         self.answered = state.step
         self.s._answer(state, self)
+
+
+def _subscribe_newest(session, key: str, on_sample, capacity: int):
+    """A subscriber whose samples wait in a ring of capacity (the oldest dropped when it is full)
+    for a thread of its own to hand them to on_sample. A Python callback instead would get
+    zenoh-python's queue of 256 samples of up to 4 MiB each, filled while the service is busy."""
+    sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+
+    def pump() -> None:
+        for sample in sub:  # ends when the subscriber is undeclared
+            try:
+                on_sample(sample)
+            except Exception:  # nothing from the bus may end the subscription
+                log.exception("handling a sample on %s", key)
+
+    threading.Thread(target=pump, name=f"subscriber {key}", daemon=True).start()
+    return sub
+
+
+def _bounded_bytes(payload: zenoh.ZBytes, limit: int) -> bytes | zenoh.ZBytes:
+    """Zenoh's payload as bytes when the decoder can take it; beyond limit, the payload itself,
+    which the decoder refuses for its size unread. Copies of a flood of large forged messages
+    would otherwise stay with the allocator long after they are refused."""
+    return payload.to_bytes() if len(payload) <= limit else payload
+
+
+class _Inbox:
+    """What the service's thread has to do, bounded whatever arrives: each kind at most once,
+    with the set of its details (a State waits in its run, so one "state" stands for any number)."""
+
+    ORDER = ("stop", "twin_gone", "check", "state")
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._pending: dict[str, set] = {}
+
+    def put(self, kind: str, detail: str | None = None) -> None:
+        with self._cond:
+            details = self._pending.setdefault(kind, set())
+            if detail is not None:
+                details.add(detail)
+            self._cond.notify()
+
+    def get(self, timeout_s: float) -> tuple[str, set] | None:
+        """The most urgent kind pending and its details, or None after timeout_s."""
+        with self._cond:
+            if not self._pending:
+                self._cond.wait(timeout_s)
+            for kind in self.ORDER:
+                if kind in self._pending:
+                    return kind, self._pending.pop(kind)
+            return None
+
+    def clear(self) -> bool:
+        """Forget what is pending (it belonged to the last run); True if a stop was among it."""
+        with self._cond:
+            stop = "stop" in self._pending
+            self._pending.clear()
+            return stop

@@ -1,0 +1,73 @@
+"""A controller's memory under a flood of large forged States while its step waits: what queues is
+bounded (the newest good state only), whatever arrives."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import psutil
+import zenoh
+
+from busutil import ENV, StateWatcher, cli, client_session, start_twin, stop_all
+from test_bus import write_scenario
+
+MB = 1_000_000
+
+
+def _workers(pid: int) -> list[int]:
+    return [c.pid for c in psutil.Process(pid).children() if "spawn_main" in " ".join(c.cmdline())]
+
+
+def _peak_rss(pid: int) -> int:
+    """The process's resident high-water mark, bytes."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmHWM")
+
+
+def _forged_state(n_bytes: int) -> bytes:
+    n = n_bytes // 24
+    state = {"step": 10**9, "t_s": 0.0, "x_m": [1e-4] * n, "y_m": [0.0], "theta_rad": [0.0],
+             "field_V_per_m": [[0.0, 0.0]]}  # fmt: skip
+    return json.dumps(state).encode()
+
+
+def test_forged_states_while_a_step_waits_grow_the_controller_by_at_most_50_mb(tmp_path):
+    endless = write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True})
+    twin, ep = start_twin(str(endless), "--controller", "independent", "--max-steps", "1000000")
+    ctrl = subprocess.Popen(cli("controller", "--controller", "independent", "--connect", ep, "--step-budget", "20"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    worker = None
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session, n_wires=1)
+            watcher.wait_step(20, timeout_s=120)
+            (worker,) = _workers(ctrl.pid)
+            os.kill(worker, signal.SIGSTOP)  # the controller's next step waits for its budget
+            time.sleep(0.5)
+            step = watcher.last_step
+            before = psutil.Process(ctrl.pid).memory_info().rss
+            pub = session.declare_publisher("nanowire/twin0/state", congestion_control=zenoh.CongestionControl.BLOCK)
+            forged = _forged_state(3 * MB)
+            t0 = time.monotonic()
+            for _ in range(200):
+                pub.put(forged)
+            time.sleep(2.0)  # for the last of them to arrive
+            assert time.monotonic() - t0 < 18, "the flood took longer than the step's budget"
+            assert watcher.last_step == step, "the flood came while the controller's step waited"
+            growth = _peak_rss(ctrl.pid) - before
+            os.kill(worker, signal.SIGCONT)
+            watcher.wait_step(step + 20, timeout_s=60)  # and the controller serves on
+            assert ctrl.poll() is None
+            watcher.close()
+    finally:
+        if worker is not None and psutil.pid_exists(worker):
+            os.kill(worker, signal.SIGCONT)
+        stop_all(twin, ctrl)
+    assert growth <= 50 * MB, f"the controller grew by {growth / MB:.0f} MB"
