@@ -228,25 +228,46 @@ def _client_listen(args) -> list[str]:
     return [] if args.zenoh_config else ["tcp/127.0.0.1:0"]
 
 
-def _query_twin(args, key: str, payload: str | None):
-    from controller_service.service import query_json
+def _twin_session(args):
     from nanowire_core.bus import DEFAULT_PORT, loopback_endpoint, open_session
 
-    connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
-    with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
-        reply = query_json(session, key, payload, timeout_s=args.timeout)
-    if not isinstance(reply, dict):
-        print(f"error: no twin '{args.twin_id}' answered on {key} within {args.timeout:g} s", file=sys.stderr)
-        raise SystemExit(EXIT_ERROR)
-    return reply
+    args.connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    return open_session(listen=_client_listen(args), connect=args.connect, config_file=args.zenoh_config)
+
+
+def _no_answer(args, key: str, selecting: bool = False) -> SystemExit:
+    from twin.client import no_answer_message
+
+    print("error: " + no_answer_message(args.twin_id, key, args.timeout, connect=args.connect,
+                                        config_file=args.zenoh_config, secure_dir=getattr(args, "secure", None),
+                                        selecting=selecting), file=sys.stderr)  # fmt: skip
+    return SystemExit(EXIT_ERROR)
+
+
+def _query_twin(args, key: str, payload: str | None):
+    from twin.client import NoAnswer, ask
+
+    try:
+        with _twin_session(args) as session:
+            return ask(session, key, payload, args.timeout)
+    except NoAnswer:
+        raise _no_answer(args, key) from None
 
 
 def cmd_switch(args) -> int:
     from nanowire_core.bus import Keys
+    from twin.client import NoAnswer, select_when_alive
 
     _check_names([args.name])
+    if not args.wait >= 0:
+        raise UsageError("--wait must be >= 0 seconds")
     _use_secure(args, "operator", args.as_name)
-    reply = _query_twin(args, Keys(args.twin_id).select, json.dumps({"select": args.name}))
+    try:
+        with _twin_session(args) as session:
+            reply = select_when_alive(session, Keys(args.twin_id), args.name, wait_s=args.wait, timeout_s=args.timeout,
+                                      say=lambda text: print(f"twin: {text}", file=sys.stderr, flush=True))  # fmt: skip
+    except NoAnswer as exc:
+        raise _no_answer(args, exc.key, selecting=True) from None
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):
@@ -465,6 +486,8 @@ def cmd_sweep(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from twin.client import DEFAULT_SWITCH_WAIT_S
+
     p = argparse.ArgumentParser(
         prog="twin",
         description="Digital twin of a microfluidic chip that steers many nanowires with one shared field.",
@@ -539,7 +562,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("name", help="controller name")
     add_bus_arguments(s)
     s.add_argument("--as", dest="as_name", metavar="NAME", help="with --secure: the operator to act as")
-    s.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    s.add_argument("--timeout", type=float, default=5.0, metavar="S", help="how long to wait for the twin's answer")
+    s.add_argument("--wait", type=float, default=DEFAULT_SWITCH_WAIT_S, metavar="S",
+                   help="how long to wait for a controller that is still starting, e.g. compiling "
+                        f"(default {DEFAULT_SWITCH_WAIT_S:g}; 0: refuse at once)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_switch)
 

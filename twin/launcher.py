@@ -17,6 +17,7 @@ from pathlib import Path
 from twin import secure
 from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
 from nanowire_core.messages import MessageRejected, decode_state
+from twin.config import TwinConfig
 from twin.progress import RunProgress
 from twin.summary import RunSummary
 
@@ -70,7 +71,8 @@ def run_over_bus(
     max_steps: int | None = None,
     progress: bool = True,
     twin_id: str = "twin0",
-    extra_serve_args: list[str] | None = None,
+    foxglove: int | None = None,
+    foxglove_host: str = "127.0.0.1",
 ) -> tuple[RunSummary | None, int, str]:
     """Start twin and controllers as separate processes; returns (summary, exit code, stderr of the twin)."""
     from plant_fmu.build import cached_fmu
@@ -83,9 +85,11 @@ def run_over_bus(
             # Fresh credentials for this run alone: no other process on the machine can drive it.
             creds = Path(tempfile.mkdtemp(prefix="nanowire-run-"))
             secure.init(creds, controllers=list(dict.fromkeys(controllers)), twin_id=twin_id, listen=endpoint)
-            return _run(scenario, scenario_arg, controllers, creds, record=record, no_record=no_record,
-                        failover=failover, max_steps=max_steps, progress=progress, twin_id=twin_id,
-                        extra_serve_args=extra_serve_args)  # fmt: skip
+            config = TwinConfig(scenario=scenario_arg, controllers=tuple(controllers), failover=failover,
+                                max_steps=max_steps, record=record, force=True, no_record=no_record,
+                                foxglove=foxglove, foxglove_host=foxglove_host, secure=str(creds), twin_id=twin_id,
+                                json=True)  # twin run has checked the record path itself  # fmt: skip
+            return _run(scenario, config, creds, progress=progress)
         except _Stopped as stop:  # before the twin could say how its run ended
             return None, 128 + stop.signum, ""
         finally:
@@ -93,20 +97,9 @@ def run_over_bus(
                 shutil.rmtree(creds, ignore_errors=True)
 
 
-def _run(scenario, scenario_arg, controllers, creds: Path, *, record, no_record, failover, max_steps, progress,
-         twin_id, extra_serve_args) -> tuple[RunSummary | None, int, str]:  # fmt: skip
-    serve = ["serve", scenario_arg, "--secure", str(creds), "--json", "--twin-id", twin_id]
-    for name in controllers:
-        serve += ["--controller", name]
-    if failover:
-        serve.append("--failover")
-    if no_record:
-        serve.append("--no-record")
-    elif record:
-        serve += ["--record", record, "--force"]  # twin run has checked the path itself
-    if max_steps is not None:
-        serve += ["--max-steps", str(max_steps)]
-    serve += extra_serve_args or []
+def _run(scenario, config: TwinConfig, creds: Path, *, progress: bool) -> tuple[RunSummary | None, int, str]:
+    serve = ["serve", "--config", str(config.write(creds / "twin-config.json"))]
+    controllers, twin_id, max_steps = config.controllers, config.twin_id, config.max_steps
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     logs = [tempfile.TemporaryFile("w+") for _ in controllers]
     children: list[subprocess.Popen] = []  # each one stopped on the way out, however the way goes
