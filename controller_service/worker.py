@@ -241,7 +241,9 @@ class SupervisedController:
         if not self._ready:
             self._drain(0.0)
             if not self._ready and self._lockstep and not self.reset_error:
-                return self._await_reset(obs)
+                unable = self._await_reset(obs)
+                if unable is not None:
+                    return unable
         if self.reset_error:
             return self._fallback(obs, "reset", f"controller could not reset: {self.reset_error}")
         if not self._ready:

@@ -87,6 +87,17 @@ def test_in_lockstep_the_steps_after_a_replacement_wait_for_the_fresh_worker(sup
     assert time.monotonic() - t0 < 60
 
 
+def test_a_replacement_that_cannot_reset_is_a_fallback_that_says_so(supervised):
+    s = load_scenario("one-wire")
+    w = supervised("independent", s)
+    w.step(first_observation(s, 0), 0.5)
+    w._scenario = {"device": "not a table"}  # what the fresh worker will be reset with
+    os.kill(w._proc.pid, signal.SIGKILL)
+    assert "replaced" in w.step(first_observation(s, 1), 0.5).command.diagnostics.status
+    r = w.step(first_observation(s, 2), 0.5)
+    assert r.fallback and "could not reset" in r.command.diagnostics.status, r.command.diagnostics.status
+
+
 def test_in_realtime_the_steps_after_a_replacement_fall_back_at_once(supervised):
     s = load_scenario("one-wire").with_changes(run={"mode": "realtime"})
     w = supervised("independent", s)
