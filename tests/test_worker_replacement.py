@@ -72,3 +72,29 @@ def test_after_a_replacement_a_lockstep_run_waits_for_the_fresh_worker(tmp_path,
     answered = [c["step"] for c in applied if c["step"] > replaced and c["step"] in diags]
     assert len(answered) >= 40
     assert {diags[k]["worker_restarts"] for k in answered} == {1}
+
+
+def test_a_dead_solver_process_is_recorded_as_a_fallback(tmp_path):
+    """The MPC's forked solver process killed during a run: that step's diagnostics say fallback."""
+    rec = tmp_path / "solver.mcap"
+    endless = write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9})
+    twin, ep = start_twin(str(endless), "--controller", "mpc", "--max-steps", "1000000", record=rec)
+    ctrl = subprocess.Popen(cli("controller", "--controller", "mpc", "--connect", ep),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session, n_wires=1)
+            watcher.wait_step(20, timeout_s=180)
+            (worker,) = _workers(ctrl.pid)
+            out = subprocess.run(["pgrep", "-P", str(worker)], capture_output=True, text=True).stdout.split()
+            (solver,) = [int(p) for p in out]
+            os.kill(solver, signal.SIGKILL)
+            watcher.wait_step(watcher.last_step + 30, timeout_s=60)
+            stop_twin(twin, watcher)
+    finally:
+        stop_all(twin, ctrl)
+    diags = read_recording(rec).diagnostics()
+    died = [d for d in diags if "died" in d["status"]]
+    assert len(died) == 1 and died[0]["fallback"] is True, died
+    assert died[0]["status"].startswith("fallback:")
+    assert not any(d["fallback"] for d in diags if d["step"] > died[0]["step"]), "a fresh solver process answers"
