@@ -52,7 +52,7 @@ class Run:
 
     def __init__(self, scenario, plant, keys: Keys | None = None, *, record: Sink | None = None,
                  publish: Callable[[str, bytes], None] | None = None, max_steps: int | None = None,
-                 stop_on_success: bool = True) -> None:  # fmt: skip
+                 stop_on_success: bool = True, publish_applied: bool = False) -> None:  # fmt: skip
         self.scenario = scenario
         self.plant = plant
         self.keys = keys or Keys()
@@ -60,6 +60,8 @@ class Run:
         self._publish = publish
         self.max_steps = scenario.run.max_steps if max_steps is None else max_steps
         self.stop_on_success = stop_on_success
+        # the applied command on the bus too, for a shadow that follows this run (a device's twin)
+        self.publish_applied = publish_applied
         self.camera = camera_for(scenario)
         self.targets = scenario.targets_m()
         self.n_electrodes = scenario.n_electrodes
@@ -148,7 +150,11 @@ class Run:
         self.step += 1
         self.publish_state()
         # recorded after the State is out, with the time it was applied
-        self.write(self.keys.command, encode_command(controller, self.step - 1, u, ac_scale), applied_ns)
+        applied = encode_command(controller, self.step - 1, u, ac_scale)
+        if self.publish_applied:
+            self.send(self.keys.command, applied, t_ns=applied_ns)
+        else:
+            self.write(self.keys.command, applied, applied_ns)
         self._check_collisions()
         self._check_done()
 

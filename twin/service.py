@@ -84,8 +84,13 @@ class TwinService:
         start_timeout_s: float = 60.0,
         limits: Limits = DEFAULT_LIMITS,
         inbox: Inbox | None = None,
+        published_scenario=None,
+        publish_applied: bool = False,
     ) -> None:
         self.scenario = scenario
+        # what controllers are told: a device's twin steps the hidden truth, and says the nominal
+        self.published_scenario = published_scenario or scenario
+        self.publish_applied = publish_applied
         self.session = session
         self.keys = keys
         self.preferred = list(controllers or [scenario.controller["name"]])
@@ -221,7 +226,7 @@ class TwinService:
             log.exception("liveliness callback")
 
     def _on_scenario_query(self, query) -> None:
-        query.reply(self.keys.scenario, encode_json(self.scenario.to_dict()), encoding=JSON)
+        query.reply(self.keys.scenario, encode_json(self.published_scenario.to_dict()), encoding=JSON)
 
     def _on_control_query(self, query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
@@ -235,7 +240,7 @@ class TwinService:
 
     def status(self) -> Status:
         alive, active = self.arb.snapshot()
-        return Status(self.keys.twin, self.scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
+        return Status(self.keys.twin, self.published_scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
                       self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped)
 
     def _select_request(self, raw: bytes) -> Switched | Refused:
@@ -263,7 +268,8 @@ class TwinService:
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
-            self.run_core = Run(self.scenario, plant, keys, record=self.recorder, publish=self._publish)
+            self.run_core = Run(self.scenario, plant, keys, record=self.recorder, publish=self._publish,
+                                publish_applied=self.publish_applied)  # fmt: skip
             # Everything a controller may ask for exists before the token says the twin is here.
             declared = [
                 s.declare_subscriber(keys.commands, self._on_command),
