@@ -43,6 +43,7 @@ def test_after_a_replacement_a_lockstep_run_waits_for_the_fresh_worker(tmp_path,
             watcher = StateWatcher(session, n_wires=1)
             watcher.wait_step(20, timeout_s=180)
             (worker,) = _workers(ctrl.pid)
+            faulted_at = watcher.last_step
             os.kill(worker, fault)
             deadline = time.monotonic() + 60
             while _workers(ctrl.pid) in ([], [worker]):
@@ -65,10 +66,9 @@ def test_after_a_replacement_a_lockstep_run_waits_for_the_fresh_worker(tmp_path,
     # killed); after it, every applied step is the fresh worker's answer (on a loaded machine, a
     # rare step over its budget aside: a fallback within budget, not a race).
     overrun = ("over the step budget", "still solving")
-    before = [s for k, s in fallbacks.items() if k < replaced]
-    after = [s for k, s in fallbacks.items() if k > replaced]
-    assert len(before) <= 2.0 / BUDGET_S + 2 and all(any(o in s for o in overrun) for s in before), fallbacks
-    assert len(after) <= 3 and all(any(o in s for o in overrun) for s in after), fallbacks
+    assert all(any(o in s for o in overrun) for k, s in fallbacks.items() if k != replaced), fallbacks
+    assert len([k for k in fallbacks if faulted_at <= k < replaced]) <= 2.0 / BUDGET_S + 2, fallbacks
+    assert len([k for k in fallbacks if k > replaced]) <= 3, fallbacks
     answered = [c["step"] for c in applied if c["step"] > replaced and c["step"] in diags]
     assert len(answered) >= 40
     assert {diags[k]["worker_restarts"] for k in answered} == {1}
