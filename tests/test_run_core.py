@@ -73,9 +73,12 @@ def test_in_process_sweep_case_and_bus_give_the_same_run(tmp_path):
     assert len(a[1]) == STEPS + 1 and len(a[3]) == STEPS
     # the camera's poses are not the plant's: the comparison above is of two different channels
     assert a[1][5]["x_m"] != a[2][5]["x_m"]
-    # every channel counts the same messages; the scene alone is drawn at a frame rate of wall time
-    counts = [{t: n for t, n in x[0].items() if t != Keys().scene} for x in (a, b, c)]
+    # every channel counts the same messages; the scene alone is drawn at a frame rate of wall time,
+    # and over the bus the last step's diagnostics may leave the controller after the run ended
+    diagnostics = Keys().diagnostics("two-stage")
+    counts = [{t: n for t, n in x[0].items() if t not in (Keys().scene, diagnostics)} for x in (a, b, c)]
     assert counts[0] == counts[1] == counts[2]
+    assert a[0][diagnostics] == b[0][diagnostics] == STEPS and c[0][diagnostics] in (STEPS - 1, STEPS)
 
 
 class _Constant(Controller):
