@@ -20,6 +20,11 @@ over plain TCP a controller trusts the twin's id, which a peer holding a control
 could claim while the twin is down. For links between machines use ``--tls``: every role then
 gets a certificate from a CA made here (only the twin's may serve), links are mutual TLS, and
 every client binds the twin to its certificate.
+
+A put the rules deny is dropped by Zenoh without a trace the twin could count: zenoh-python is
+built without Zenoh's ``stats`` feature (its admin space's metrics hold the build's version alone,
+where the feature would count drops by reason, access control among them), and Zenoh logs a
+denial at TRACE level only, which would mean every message of the run logged through Python.
 """
 
 from __future__ import annotations
