@@ -101,13 +101,13 @@ def test_a_replacement_that_cannot_reset_is_a_fallback_that_says_so(supervised):
 def test_in_realtime_the_steps_after_a_replacement_fall_back_at_once(supervised):
     s = load_scenario("one-wire").with_changes(run={"mode": "realtime"})
     w = supervised("independent", s)
-    w.step(first_observation(s, 0), 0.05)
+    w.step(first_observation(s, 0), 0.5)
     os.kill(w._proc.pid, signal.SIGKILL)
-    replaced = w.step(first_observation(s, 1), 0.05)
+    replaced = w.step(first_observation(s, 1), 0.5)
     assert replaced.fallback and "replaced" in replaced.command.diagnostics.status
     t = time.monotonic()
-    resetting = w.step(first_observation(s, 2), 0.05)
-    assert time.monotonic() - t < 0.5, "the realtime clock does not wait for a reset"
+    resetting = w.step(first_observation(s, 2), 0.5)
+    assert time.monotonic() - t < 0.3, "the realtime clock does not wait for a reset"
     assert resetting.fallback and "resetting" in resetting.command.diagnostics.status
 
 
