@@ -77,7 +77,7 @@ def test_in_lockstep_the_steps_after_a_replacement_wait_for_the_fresh_worker(sup
     assert w.restarts == 1 and w._proc.pid != worker
     statuses = [r.command.diagnostics.status for r in results]
     (replaced,) = [i for i, s in enumerate(statuses) if "replaced" in s]
-    assert all(r.fallback and s.startswith("fallback:") for r, s in zip(results[: replaced + 1], statuses))
+    assert all(r.fallback and r.command.diagnostics.status.startswith("fallback:") for r in results[: replaced + 1])
     # before the replacement: one fallback per budget, at most four budgets (2 s) of them
     assert replaced <= (0 if fault == "SIGKILL" else 2.0 / budget + 1), statuses
     # after it: the fresh worker's answer (on a loaded machine a rare overrun of its budget first)

@@ -36,7 +36,8 @@ def test_after_a_replacement_a_lockstep_run_waits_for_the_fresh_worker(tmp_path,
     rec = tmp_path / "replaced.mcap"
     endless = write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True})
     twin, ep = start_twin(str(endless), "--controller", controller, "--max-steps", "1000000", record=rec)
-    ctrl = subprocess.Popen(cli("controller", "--controller", controller, "--connect", ep, "--step-budget", str(BUDGET_S)),
+    ctrl = subprocess.Popen(cli("controller", "--controller", controller, "--connect", ep,
+                                "--step-budget", str(BUDGET_S)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
     try:
         with client_session(ep) as session:
