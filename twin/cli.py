@@ -334,16 +334,17 @@ def cmd_recover(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from twin.plot import RecordingError, animate_recording, plot_recording
+    from twin.plot import RecordingError, animate_recording, check_film_path, plot_recording
 
-    if not args.output and not args.animate:
-        raise UsageError("give -o FILE.png for the figure and/or --animate FILE.gif|FILE.mp4 for a film")
     path = _recording_path(args.recording)
     try:
-        if args.output:
-            print(f"wrote {plot_recording(path, args.output, snapshot_step=args.step)}")
         if args.animate:
-            print(f"wrote {animate_recording(path, args.animate, fps=args.fps)}")
+            check_film_path(args.animate)  # before the figure is drawn
+        out = plot_recording(path, args.output, snapshot_step=args.step)
+        print(f"wrote {out}" + ("" if args.output else " (the figure, beside the recording; -o FILE.png to choose)"))
+        if args.animate:
+            film = animate_recording(path, args.animate, fps=args.fps, progress=sys.stderr.isatty())
+            print(f"wrote {film}")
     except RecordingError as exc:
         raise UsageError(str(exc)) from None
     return 0
@@ -626,7 +627,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("plot", help="plot a recording: layout and trajectories, errors, voltages, field")
     s.add_argument("recording")
-    s.add_argument("-o", "--output", metavar="FILE.png", help="the figure: layout, errors, voltages, field")
+    s.add_argument("-o", "--output", metavar="FILE.png",
+                   help="the figure: layout, errors, voltages, field (default: the recording's name with .png, beside it)")
     s.add_argument("--step", type=int, help="step of the field snapshot (default: mid-run)")
     s.add_argument("--animate", metavar="FILE.gif|FILE.mp4", help="also a film of the run (MP4 needs imageio-ffmpeg)")
     s.add_argument("--fps", type=int, default=20, help="frames per second of the film (default 20)")

@@ -1,5 +1,10 @@
 """Plot a recording like the paper's Figs. 4-8: layout and trajectories, errors, voltages, field;
-and a film of the run (``animate_recording``)."""
+and a film of the run (``animate_recording``).
+
+Wires move tens of micrometres on a chip over a millimetre wide: the trajectory panel and the film
+are framed on the motion (``motion_frame``: starts, targets with their tolerance rings and paths,
+with a margin), and the whole chip is an inset with that frame outlined.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +13,15 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+from tqdm import tqdm
 
 from plant_fmu import coupling
 from controller_service.estimation import ESTIMATED
 from twin.recording import read_recording
 
 FILM_FORMATS = (".gif", ".mp4")
+FIGURE_SUFFIX = ".png"  # the figure's default file: the recording's name with this suffix, beside it
+ROD_UM = 25.0  # half the length of a wire as drawn (film and field snapshot)
 
 
 class RecordingError(ValueError):
@@ -91,6 +99,54 @@ def _field_function(scenario) -> ca.Function:
     return ca.Function("gain", [x, y], [coupling.array_field_gain(x, y, **scenario.field_geometry())])
 
 
+def default_figure_path(recording) -> Path:
+    """Where the figure goes without -o: beside the recording, under its name."""
+    return Path(recording).with_suffix(FIGURE_SUFFIX)
+
+
+def check_film_path(output) -> Path:
+    """A film's file, refused before anything is drawn when its format cannot be written."""
+    output = Path(output)
+    if output.suffix.lower() not in FILM_FORMATS:
+        raise RecordingError(f"{output}: a film is written as {' or '.join(FILM_FORMATS)}")
+    return output
+
+
+def motion_frame(run: Run, extra_um: float = 0.0) -> tuple[tuple[float, float], tuple[float, float]]:
+    """x and y limits (um) holding every start, path point and target with its tolerance ring (and
+    extra_um around the paths, e.g. a drawn rod), with a margin that keeps the rings clear of the edge."""
+    tol = float(run.scenario.run.tolerance_um)
+    targets = run.scenario.targets_m() * 1e6
+    lo = np.array([np.nanmin(run.x) - extra_um, np.nanmin(run.y) - extra_um])
+    hi = np.array([np.nanmax(run.x) + extra_um, np.nanmax(run.y) + extra_um])
+    lo, hi = np.minimum(lo, targets.min(axis=0) - tol), np.maximum(hi, targets.max(axis=0) + tol)
+    margin = max(tol, 0.08 * float(np.max(hi - lo)))
+    return (float(lo[0] - margin), float(hi[0] + margin)), (float(lo[1] - margin), float(hi[1] + margin))
+
+
+def _frame_on_motion(ax, run: Run, extra_um: float = 0.0) -> tuple:
+    (x0, x1), (y0, y1) = frame = motion_frame(run, extra_um)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    return frame
+
+
+def _chip_inset(ax, run: Run, frame, colors) -> None:
+    """The whole chip beside the panel, the paths on it and the panel's frame outlined."""
+    from matplotlib.patches import Rectangle
+
+    inset = ax.inset_axes([1.02, 0.0, 0.42, 0.42])
+    _draw_chip(inset, run.scenario, labels=False)
+    for i in range(run.x.shape[1]):
+        inset.plot(run.x[:, i], run.y[:, i], "-", color=colors[i], lw=0.8)
+    (x0, x1), (y0, y1) = frame
+    inset.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="k", lw=1.0, zorder=5))
+    inset.set_xlabel("")
+    inset.set_ylabel("")
+    inset.tick_params(labelsize=6)
+    inset.set_title("the whole chip; box: the panel", fontsize=7)
+
+
 def _snapshot_step(run: Run, step: int | None) -> int:
     """The field snapshot's step: mid-run by default; a given one must have a recorded command."""
     if run.command_steps.size == 0:
@@ -103,20 +159,24 @@ def _snapshot_step(run: Run, step: int | None) -> int:
     return step
 
 
-def _draw_chip(ax, scenario, dc_fill: bool = True) -> None:
+def _draw_chip(ax, scenario, dc_fill: bool = True, labels: bool = True) -> None:
+    """The electrodes, and the whole chip as the axes' limits."""
     from matplotlib.patches import Circle, Rectangle
 
     d = scenario.device
     for j, (cx, cy) in enumerate(d.electrode_centres_um()):
         ax.add_patch(Circle((cx, cy), d.electrode_radius_um, facecolor="#f2d492" if dc_fill else "none",
                             edgecolor="#b08930", alpha=0.6 if dc_fill else 1.0, zorder=0))  # fmt: skip
-        ax.annotate(f"{j + 1}", (cx, cy), ha="center", va="center", fontsize=7, color="#8a6a20", zorder=0)
+        if labels:
+            ax.annotate(f"{j + 1}", (cx, cy), ha="center", va="center", fontsize=7, color="#8a6a20", zorder=0)
     for k, (x, y, w, h) in enumerate(d.ac_electrodes_um()):
         if d.ac_electrodes:  # conductors of the DC field, disks as the model has them
             ax.add_patch(Circle((x + w / 2, y + h / 2), w / 2, facecolor="#c9d6ea", edgecolor="#5b7bb0", zorder=0))
         else:
             ax.add_patch(Rectangle((x, y), w, h, facecolor="#c9d6ea", edgecolor="#5b7bb0", zorder=0))
-        ax.annotate(f"AC{k + 1}", (x + w / 2, y + h / 2), ha="center", va="center", fontsize=7, color="#2d4d80")
+        if labels:
+            ax.annotate(f"AC{k + 1}", (x + w / 2, y + h / 2), ha="center", va="center", fontsize=7,
+                        color="#2d4d80")  # fmt: skip
     x0, y0, w, h = np.array(d.ac_electrodes_um()).T
     ax.set_xlim(float(np.min(x0)) - 20, float(np.max(x0 + w)) + 20)
     ax.set_ylim(float(np.min(y0)) - 20, float(np.max(y0 + h)) + 20)
@@ -134,15 +194,30 @@ def _title(run: Run) -> str:
             f"max final error {s.get('max_final_error_um', float('nan')):.2f} um")  # fmt: skip
 
 
-def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
-    """Layout and trajectories, position errors, voltages (electrode x step) and a field snapshot."""
+def plot_recording(path, output=None, snapshot_step: int | None = None) -> Path:
+    """Layout and trajectories, position errors, voltages (electrode x step) and a field snapshot,
+    written to output (default: beside the recording, ``default_figure_path``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = figure(load_run(path), snapshot_step)
+    output = Path(output) if output is not None else default_figure_path(path)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output, dpi=110)
+    plt.close(fig)
+    return output
+
+
+def figure(run: Run, snapshot_step: int | None = None):
+    """The figure of a run; its first axes are the trajectory panel, framed on the motion."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    run = load_run(path)
     scenario, d = run.scenario, run.scenario.device
     k = _snapshot_step(run, snapshot_step) if run.command_steps.size or snapshot_step is not None else None
     targets = scenario.targets_m() * 1e6
@@ -158,7 +233,8 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
         ax.plot(run.x[0, i], run.y[0, i], "*", color=colors[i], ms=12)
         ax.plot(targets[i, 0], targets[i, 1], "o", mfc="none", color=colors[i], ms=10, mew=1.5)
         ax.add_patch(Circle(tuple(targets[i]), scenario.run.tolerance_um, fill=False, ls=":", color=colors[i]))
-    ax.set_title("trajectories (* start, o target, dotted: tolerance); DC electrodes numbered, AC quadrupole"
+    _chip_inset(ax, run, _frame_on_motion(ax, run), colors)
+    ax.set_title("trajectories (* start, o target, dotted: tolerance), framed on the motion"
                  + ("\nthe plant's true poses (the controllers saw a camera's)" if run.measured else ""))
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
 
@@ -203,7 +279,7 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
         row = min(int(np.searchsorted(run.steps, k)), run.steps.size - 1)
         for i in range(n):
             cx, cy, t = run.x[row, i], run.y[row, i], run.theta[row, i]
-            L = 25.0
+            L = ROD_UM
             ax.plot([cx - L * np.cos(t), cx + L * np.cos(t)], [cy - L * np.sin(t), cy + L * np.sin(t)],
                     color=colors[i], lw=3)  # fmt: skip
         _draw_chip(ax, scenario, dc_fill=False)
@@ -216,11 +292,7 @@ def plot_recording(path, output, snapshot_step: int | None = None) -> Path:
 
     fig.suptitle(_title(run))
     fig.tight_layout()
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output, dpi=110)
-    plt.close(fig)
-    return output
+    return fig
 
 
 def _plot_estimates(axes, run: Run, colors) -> None:
@@ -245,9 +317,10 @@ def _plot_estimates(axes, run: Run, colors) -> None:
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
 
 
-def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_steps: int = 200) -> Path:
-    """A film of the run over the chip: wires as rods with fading trails, targets with their
-    tolerance; GIF (Pillow) or MP4 (ffmpeg, from imageio-ffmpeg)."""
+def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_steps: int = 200,
+                      progress: bool = False) -> Path:  # fmt: skip
+    """A film of the run, framed on the motion: wires as rods with fading trails, targets with their
+    tolerance; GIF (Pillow) or MP4 (ffmpeg, from imageio-ffmpeg); a bar of frames drawn on stderr."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -255,9 +328,7 @@ def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_
     from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
     from matplotlib.patches import Circle
 
-    output = Path(output)
-    if output.suffix.lower() not in FILM_FORMATS:
-        raise RecordingError(f"{output}: a film is written as {' or '.join(FILM_FORMATS)}")
+    output = check_film_path(output)
     if output.suffix.lower() == ".mp4":
         try:
             import imageio_ffmpeg
@@ -273,13 +344,14 @@ def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_
 
     fig, ax = plt.subplots(figsize=(8, 6))
     _draw_chip(ax, scenario)
+    _frame_on_motion(ax, run, extra_um=ROD_UM)
     for i in range(n):
         ax.add_patch(Circle(tuple(targets[i]), scenario.run.tolerance_um, fill=False, ls=":", color=colors[i]))
         ax.plot(targets[i, 0], targets[i, 1], "o", mfc="none", color=colors[i], ms=8)
     trails = [ax.plot([], [], "-", color=colors[i], lw=1, alpha=0.5)[0] for i in range(n)]
     rods = [ax.plot([], [], "-", color=colors[i], lw=4, solid_capstyle="round")[0] for i in range(n)]
     label = ax.set_title("")
-    L = 25.0
+    L = ROD_UM
 
     def draw(f):
         lo = max(0, f - trail_steps)
@@ -293,6 +365,7 @@ def animate_recording(path, output, fps: int = 20, max_frames: int = 400, trail_
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     writer = PillowWriter(fps=fps) if output.suffix.lower() == ".gif" else FFMpegWriter(fps=fps)
     output.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(output), writer=writer, dpi=80)
+    with tqdm(total=len(frames), unit="frame", desc=f"film {output.name}", disable=not progress, leave=False) as bar:
+        anim.save(str(output), writer=writer, dpi=80, progress_callback=lambda i, total: bar.update(1))
     plt.close(fig)
     return output
