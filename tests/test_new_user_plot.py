@@ -62,7 +62,7 @@ def test_a_small_move_keeps_its_tolerance_rings_visible(recording):
     run.x = np.linspace(t[:, 0] - 3.0, t[:, 0], 10)  # wires within 3 um of their targets
     run.y = np.tile(t[:, 1], (10, 1))
     tol = run.scenario.run.tolerance_um
-    (fx0, fx1), (fy0, fy1) = motion_frame(run)
+    _, (fy0, fy1) = motion_frame(run)
     assert fy0 <= t[:, 1].min() - 2 * tol and fy1 >= t[:, 1].max() + 2 * tol
     single = load_run(recording)
     single.x, single.y = run.x[:, :1], run.y[:, :1]

@@ -52,7 +52,7 @@ def test_wait_zero_refuses_at_once_and_a_negative_wait_is_a_usage_error(tmp_path
     twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "10000000")
     try:
         t0 = time.monotonic()
-        out, err = finish(_switch(ep, "independent", "--wait", "0"), timeout_s=60)
+        _, err = finish(_switch(ep, "independent", "--wait", "0"), timeout_s=60)
         assert "not alive" in err and "waiting" not in err and time.monotonic() - t0 < 30
         res = subprocess.run(cli("switch", "zero", "--connect", ep, "--wait", "-1"), capture_output=True,
                              text=True, env=ENV, timeout=60)  # fmt: skip
