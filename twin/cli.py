@@ -541,6 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-scene", action="store_true",
                    help="leave the Foxglove scene, log and errors channels out of the recording and live view")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s.add_argument("--publish-applied", action="store_true",
+                   help="put the command applied at each step on <prefix>/command, for 'twin shadow' to follow")
     s.add_argument("-v", "--verbose", action="store_true", help="log events")
     s.add_argument("--config", metavar="FILE",
                    help="the whole configuration as one JSON file (as 'twin run' writes it for its twin); "

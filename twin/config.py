@@ -38,6 +38,7 @@ class TwinConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     fmu: str | None = None  # this plant FMU instead of the cached build
     json: bool = False  # the summary as one JSON object
     verbose: bool = False
+    publish_applied: bool = False  # put the applied command on <p>/command, for a shadow that follows
 
     @classmethod
     def from_args(cls, args) -> TwinConfig:
@@ -49,7 +50,7 @@ class TwinConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
                    connect=tuple(args.connect or ()), zenoh_config=args.zenoh_config, twin_id=args.twin_id,
                    command_timeout_s=args.command_timeout, start_timeout_s=args.start_timeout,
                    max_command_bytes=args.max_command_bytes, fmu=args.fmu, json=args.json,
-                   verbose=args.verbose)  # fmt: skip
+                   verbose=args.verbose, publish_applied=args.publish_applied)  # fmt: skip
 
     def write(self, path: Path) -> Path:
         path.write_bytes(msgspec.json.encode(self))

@@ -155,7 +155,8 @@ def serve(config: TwinConfig) -> RunSummary | None:
         with open_session(listen=listen, connect=list(config.connect), config_file=zenoh_config) as session:
             service = TwinService(scenario, session, keys, controllers=names, failover=config.failover,
                                   recorder=outputs, fmu_path=fmu, command_timeout_s=config.command_timeout_s,
-                                  start_timeout_s=config.start_timeout_s, limits=lim)  # fmt: skip
+                                  start_timeout_s=config.start_timeout_s, limits=lim,
+                                  publish_applied=config.publish_applied)  # fmt: skip
             stop_on_signals(service.stop)
             try:
                 summary = service.run()
