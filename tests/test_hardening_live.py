@@ -54,7 +54,7 @@ def test_a_foreign_origin_is_refused_a_loopback_one_is_served():
                 ws.send("not a Foxglove message")
             time.sleep(1.0)
     finally:
-        out, err = stop_twin(twin)
+        _, err = stop_twin(twin)
         stop_all(twin)
     lines = [line for line in err.splitlines() if "Invalid message" in line]
     assert 1 <= len(lines) <= 3, f"{len(lines)} lines for 300 bad messages"
@@ -66,7 +66,7 @@ def test_a_foreign_origin_is_refused_a_loopback_one_is_served():
     ("http://[::1]:3000", True), ("http://LOCALHOST:1", True), (None, True),
     ("http://evil.example", False), ("null", False), ("http://127.0.0.1.evil.example", False),
     ("http://localhost.evil.example:80", False), ("file://", False), ("ftp://localhost", False),
-    ("http://localhost:notaport", False), ("https://app.foxglove.dev", False),
+    ("http://localhost:notaport", False), ("https://app.foxglove.dev", False), ("http://me@localhost", False),
 ])  # fmt: skip
 def test_the_default_policy_takes_loopback_pages_only(origin, allowed):
     assert OriginPolicy().allows(origin) is allowed

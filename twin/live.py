@@ -30,7 +30,7 @@ from twin.recording import MESSAGE_ENCODING, SCHEMA_ENCODING, _dumps, schema_for
 
 DEFAULT_PORT = 8765
 CLOSE_DRAIN_S = 0.5  # the server sends from its queues in its own threads: time for them to empty
-LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "[::1]")  # the pages allowed by default, on any port
+LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "::1")  # the pages allowed by default, on any port
 MAX_HEAD_BYTES = 16 * 1024  # an HTTP upgrade request's head
 HEAD_TIMEOUT_S = 5.0
 MAX_VIEWERS = 32  # connections at once through the gate
@@ -138,11 +138,11 @@ class OriginPolicy:
             return True
         try:
             parts = urlsplit(origin)
-            parts.port  # a port that is not a number makes it no origin of ours
+            port_ok = parts.port is None or parts.port > 0  # .port raises on one that is no number
         except ValueError:
             return False
-        host = parts.netloc.rsplit(":", 1)[0] if not parts.netloc.endswith("]") else parts.netloc
-        return parts.scheme in ("http", "https") and host in LOOPBACK_HOSTS and not parts.path
+        return (parts.scheme in ("http", "https") and parts.hostname in LOOPBACK_HOSTS and port_ok
+                and parts.username is None and not parts.path)  # fmt: skip
 
 
 def _origin_of(head: bytes) -> str | None:
