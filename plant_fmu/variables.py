@@ -16,6 +16,9 @@ import numpy as np
 from plant_fmu.model import GLOBAL_PARAMS, MAX_SUBSTEPS, OPTIONAL_PARAMS, STIFF_H_RATE, WIRE_PARAMS, Structure
 
 FMI2_VR_STRIDE = 1000
+# Wire parameters that may change between steps (a device's drift): set in step mode, they take
+# effect at the next doStep. Nothing computed at initialisation depends on them.
+TUNABLE = ("zeta_par", "zeta_perp", "epsilon", "kappa")
 
 
 @dataclass(frozen=True)
@@ -34,7 +37,7 @@ class Variable:
     @property
     def variability(self) -> str:
         if self.causality == "parameter":
-            return "fixed"
+            return "tunable" if self.name in TUNABLE else "fixed"
         return "continuous" if self.type == "Float64" else "discrete"
 
 
@@ -154,6 +157,8 @@ def config_header(s: Structure, token: str) -> str:
         f'#define INSTANTIATION_TOKEN "{token}"',
     ]
     lines += [f"#define VR_{v.name.upper()} {v.vr}" for v in VARIABLES]
+    tunable = " || ".join(f"(var) == VR_{name.upper()}" for name in TUNABLE)
+    lines.append(f"#define IS_TUNABLE(var) ({tunable})")
     lines += [f"#define OFF_{name.upper()} {s.param_offset(name)}" for name in WIRE_PARAMS + GLOBAL_PARAMS]
     for name in WIRE_PARAMS + ("x0", "y0", "theta0"):
         lines.append(f"#define DEFAULT_{name.upper()} {_c_array(start[name])}")

@@ -127,6 +127,12 @@ class PlantRunner:
         array = (ctype * values.size)(*values.tolist())
         self._check(self._fmu._functions[setter](self._inst, _vr_array((name,)), 1, array, values.size), f"set {name}")
 
+    def set_tunable(self, parameters: dict) -> None:
+        """Set tunable parameters (``plant_fmu.variables.TUNABLE``) in step mode: they take effect
+        at the next step (a device's drift)."""
+        for name, value in parameters.items():
+            self._set_parameter(name, value)
+
     def reset(self) -> None:
         self._check(self._fmu._functions["fmi3Reset"](self._inst), "reset")
         self.initialized = False

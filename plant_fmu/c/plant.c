@@ -438,7 +438,7 @@ static PlantStatus check_settable(Plant *p, unsigned var, VarKind kind) {
         plant_log(p, PLANT_ERROR, "logStatusError", "variable %u is an output and cannot be set", var);
         return PLANT_ERROR;
     }
-    if (kind == KIND_PARAMETER && p->mode == PLANT_STEPPING) {
+    if (kind == KIND_PARAMETER && p->mode == PLANT_STEPPING && !IS_TUNABLE(var)) {
         plant_log(p, PLANT_ERROR, "logStatusError",
                   "parameter %u is fixed: set it before exitInitializationMode (or reset the instance)", var);
         return PLANT_ERROR;
@@ -464,6 +464,16 @@ PlantStatus plant_check_float64(Plant *p, unsigned var, size_t first, size_t cou
                       "rejected non-finite value %g for variable %u element %zu; nothing was set", values[k], var,
                       first + k + 1);
             return PLANT_ERROR;
+        }
+    }
+    /* in initialization mode exitInitializationMode checks kappa with the other parameters */
+    if (var == VR_KAPPA && p->mode == PLANT_STEPPING) {
+        for (size_t k = 0; k < count; k++) {
+            if (!(values[k] >= 0.0)) {
+                plant_log(p, PLANT_ERROR, "logStatusError", "wire %zu: kappa must be >= 0, got %g; nothing was set",
+                          first + k + 1, values[k]);
+                return PLANT_ERROR;
+            }
         }
     }
     if (var == VR_U_BOUND && !(values[0] > 0.0)) {
