@@ -98,10 +98,15 @@ def test_one_library_per_structure(tmp_path, monkeypatch):
     assert len(sorted((tmp_path / "nlp").glob("*.so"))) == 4
 
 
+# The interpreted solver's cold first solve is 3-5 times the compiled one's: on a loaded machine
+# it may pass the 1 s solve limit, which is not what these tests are about.
+INTERPRETED_TIME = {"max_solve_time_s": 30.0}
+
+
 def test_without_a_compiler_the_interpreted_solver_steps(tmp_path, monkeypatch):
     monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    s = load_scenario("paper-mpc-4")
+    s = load_scenario("paper-mpc-4").with_changes(controller=INTERPRETED_TIME)
     ctrl = MPCController()
     ctrl.reset(s)
     assert ctrl.problem.compiled.startswith("no: ") and "no-such-compiler" in ctrl.problem.compiled
@@ -127,7 +132,7 @@ def test_an_unusable_cache_falls_back_to_the_interpreted_solver(tmp_path, monkey
     blocker = tmp_path / "not-a-directory"
     blocker.write_text("")
     monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(blocker / "cache"))
-    s = load_scenario("paper-mpc-4")
+    s = load_scenario("paper-mpc-4").with_changes(controller=INTERPRETED_TIME)
     ctrl = MPCController()
     ctrl.reset(s)
     assert ctrl.problem.compiled.startswith("no: "), ctrl.problem.compiled
