@@ -20,7 +20,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 STATES = Path(__file__).resolve().parent / "data" / "mpc_hang_states.json"
 STEP_BOUND_S = 2.0  # the service's lockstep step budget; the MPC's own solve limit is 1 s
-RUN_TIMEOUT_S = 60.0  # solver build and 25 steps, even if each of them met the solve limit (~27 s)
+# solver build and 25 steps, even if each of them met the solve limit (~27 s), with room for the
+# build to wait for the compiled-NLP cache's lock while tests beside it compile theirs
+RUN_TIMEOUT_S = 180.0
 
 # One line of JSON per step: the elapsed time, the voltages and the status.
 SCRIPT = r"""
