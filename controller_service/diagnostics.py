@@ -18,6 +18,7 @@ def diagnostics_payload(controller: str, step: int, command: Command, fallback: 
     """The Diagnostics JSON; non-finite numbers become null or 0 (strict readers read it), and an
     estimate that holds one is left out rather than the whole message."""
     d = command.diagnostics
+    fallback = fallback or d.fallback  # the controller's own fallback (a failed solve) is one too
     cost = d.cost if d.cost is not None and math.isfinite(d.cost) else None
     message = Diagnostics(controller, int(step), float(d.solve_time_s) if math.isfinite(d.solve_time_s) else 0.0,
                           None if cost is None else float(cost), str(d.status)[:STATUS_CHARS], bool(fallback),

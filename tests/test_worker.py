@@ -134,3 +134,16 @@ def test_a_dead_solver_process_is_a_fallback_in_process_and_through_the_worker(s
     r = w.step(first_observation(s, 1), 30.0)
     assert r.fallback and "died" in r.command.diagnostics.status, r.command.diagnostics.status
     assert not w.step(first_observation(s, 2), 30.0).fallback
+
+
+def test_a_controllers_own_fallback_is_a_fallback_in_its_diagnostics_message():
+    """What the service puts on the bus and an in-process run records, from the same command."""
+    import json
+
+    from controller_service.base import Command, Diagnostics
+    from controller_service.diagnostics import diagnostics_payload
+
+    own = Command(np.zeros(6), 1.0, Diagnostics(status="fallback: failed: the solver died; zero volts", fallback=True))
+    assert json.loads(diagnostics_payload("mpc", 3, own))["fallback"] is True
+    answer = Command(np.zeros(6), 1.0, Diagnostics(status="ok"))
+    assert json.loads(diagnostics_payload("mpc", 3, answer))["fallback"] is False
