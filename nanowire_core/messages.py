@@ -1,8 +1,8 @@
 """The bus messages (UTF-8 JSON, SI units): one typed struct each, strict decoders, encoders, and
 the checks a command must pass before it is applied.
 
-Each message (State, Command, Event, Diagnostics, Selection, Summary, Status, the selection's
-replies and the Rejected record) is one struct below, for encoding as well as decoding; the
+Each message (State, Command, Event, Diagnostics, a shadow's Prediction, Residual and
+ShadowEstimate, Selection, Summary, Status, the selection's replies and the Rejected record) is one struct below, for encoding as well as decoding; the
 recording's JSON Schemas are made from them, and docs/design.md's table lists their fields.
 
 Every payload that arrives over the bus is hostile until decoded here. The decoders are typed
@@ -137,6 +137,42 @@ class Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
     fallback: bool = False
     worker_restarts: Int53 = 0
     estimate: Estimate | None | UnsetType = UNSET  # unset: not sent at all
+
+
+class Prediction(msgspec.Struct, forbid_unknown_fields=True):
+    """A shadow's prediction of the device's measured poses at ``step``, from the poses measured
+    ``horizon`` steps before through the commands the device applied since, with the parameters
+    of ``model`` ("nominal": the scenario's; "estimated": the shadow's online estimates)."""
+
+    shadow: Name
+    step: Int53
+    horizon: Int53
+    model: Literal["nominal", "estimated"]
+    x_m: PerWire
+    y_m: PerWire
+    theta_rad: PerWire
+
+
+class Residual(msgspec.Struct, forbid_unknown_fields=True):
+    """Measured minus predicted poses at ``step`` (heading wrapped to -pi..pi), per wire; ``valid``:
+    the wire was detected at both ends, so the residual says something of the model."""
+
+    shadow: Name
+    step: Int53
+    horizon: Int53
+    model: Literal["nominal", "estimated"]
+    dx_m: PerWire
+    dy_m: PerWire
+    dtheta_rad: PerWire
+    valid: Annotated[list[bool], msgspec.Meta(max_length=4096)]
+
+
+class ShadowEstimate(msgspec.Struct, forbid_unknown_fields=True):
+    """A shadow's online estimate of the device's wire parameters after the State of ``step``."""
+
+    shadow: Name
+    step: Int53
+    estimate: Estimate
 
 
 class Selection(msgspec.Struct, forbid_unknown_fields=True):
