@@ -128,7 +128,8 @@ class Inbox:
         budget is spent (the active controller's own rate; any other's rate and their bytes
         together). A refusal is counted, by controller."""
         with self._lock:
-            if len(self._lanes["other"]) < self._max["other"]:
+            # the active controller's have room beyond what a flood of other items may fill
+            if len(self._lanes["other"]) < self._max["other"] * (2 if active else 1):
                 if active:
                     if self.diagnostics_bucket.take():
                         return False
