@@ -17,6 +17,7 @@ BUILTIN = {
     "two-stage": "controller_service.two_stage:TwoStageController",
     "mpc": "controller_service.mpc:MPCController",
     "independent": "controller_service.independent:IndependentController",
+    "excitation": "controller_service.excitation:ExcitationController",
 }
 
 

@@ -1,0 +1,231 @@
+"""The fit: nonlinear least squares on the controllers' own one-step prediction.
+
+Each measured step of each wire gives three residuals, the measured pose after the step minus the
+model's prediction from the measured pose before it: ``NominalModel.pose_step`` (the full motion:
+velocity along and across the wire, AC rotation, DC alignment; RK4) in the field ``B(p) u`` the
+controllers' field model says the applied voltages made at the measured position. The unknowns
+are each wire's (zeta_par, zeta_perp, epsilon, kappa) and one ``ac_power``, the power of the
+commanded AC scale s in the rotation rate (the model's 2: eps omega s^2); the model is given
+s^(ac_power / 2), so the physics is not written again. ``scipy.optimize.least_squares`` (trust
+region, bounds as the estimator's) with CasADi's exact Jacobian.
+
+The residuals are weighted by each wire's noise, first from the camera and the Brownian motion
+the scenario declares, then (a second round) from the residuals themselves, per wire, for
+positions and heading apart: the standard errors are those of the Jacobian at the optimum,
+scaled by the residual variance, sqrt(diag(s^2 (J'J)^-1)). A measured pose starts one step and
+ends the one before, so the residuals of consecutive steps share its noise and are negatively
+correlated; the sums that estimate a velocity telescope, so these standard errors are, if
+anything, too large.
+
+The diffusion: what the residuals of the positions hold beyond the camera's noise (twice its
+variance, one at each end), as a factor on the Brownian motion of the physics
+(``physics.brownian_coefficients`` with the scenario's wires and fluid); known only when the
+camera's noise does not drown it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import least_squares
+
+from controller_service.estimation import ESTIMATED, RANGE, camera_noise, sensing_of, step_noise
+from controller_service.nominal import NominalModel
+from plant_fmu import physics
+from twin.calibration.data import CalibrationError, Steps
+
+AC_POWER = 2.0  # the model's: the rotation rate goes as the AC scale squared
+AC_POWER_BOUNDS = (0.5, 4.0)
+KAPPA_MAX = 4.0  # kappa at most this times nominal: the model's RK4 substeps are chosen for it
+HEADING_FLOOR = 1e-5  # rad: noise floor of a heading (exact data)
+POSITION_FLOOR = 1e-9  # m: ... of a position
+
+
+@dataclass
+class Fit:
+    """The estimates (4, n) in the order of ESTIMATED with their standard errors, ac_power and
+    the diffusion factor with theirs, the fit's Jacobian's singular values (of the parameters
+    relative to their scale), and what it was fitted on."""
+
+    values: np.ndarray
+    std: np.ndarray
+    ac_power: float
+    ac_power_std: float
+    diffusion: float
+    diffusion_std: float
+    singular_values: np.ndarray
+    rms: np.ndarray  # (n, 2): each wire's residual rms, position (m) and heading (rad)
+    used: np.ndarray  # (n,): measured steps of each wire
+    ac_free: bool  # ac_power was fitted (the run held more than one AC scale)
+    nominal: np.ndarray  # (4, n): the recording's nominal values, where the fit started
+
+
+@lru_cache(maxsize=8)
+def pair_step_function(model: NominalModel, substeps: int) -> ca.Function:
+    """(pose (3,), field (2,), parameters (4,), AC scale) -> (pose one step on, d/d parameters
+    (12, column-major 3 x 4), d/d AC scale (3,), d pose_k / d pose_k (3,)), from
+    ``NominalModel.pose_step``."""
+    x, e, th, s_ac = ca.SX.sym("x", 3), ca.SX.sym("e", 2), ca.SX.sym("p", 4), ca.SX.sym("ac")
+    wires = (th[0], th[1], th[2], th[3], model.eps_fluid, model.viscosity, model.omega_ac, s_ac)
+    nxt = model.pose_step(x, e[0], e[1], substeps, wires=wires)
+    return ca.Function("pair_step", [x, e, th, s_ac], [nxt, ca.vec(ca.jacobian(nxt, th)), ca.jacobian(nxt, s_ac),
+                                                       ca.diag(ca.jacobian(nxt, x))])  # fmt: skip
+
+
+class _Problem:
+    """The residuals and their Jacobian over every used (step, wire) of a run, whitened."""
+
+    def __init__(self, model: NominalModel, steps: Steps, nominal: np.ndarray, ac_free: bool) -> None:
+        self.n = model.n_wires
+        j, i = np.nonzero(steps.use)  # one column per used (step, wire), by step, then wire
+        self.wire, self.step = i, steps.step[j]
+        self.x0 = steps.before[j, i].T  # (3, M)
+        self.x1 = steps.after[j, i].T
+        fields = np.einsum("jnkm,jm->jnk", model.gains(steps.before[:, :, :2]), steps.u)
+        self.e = fields[j, i].T  # (2, M)
+        self.ac = steps.ac[j]
+        self.scale = np.where(nominal != 0, np.abs(nominal), 1.0)  # (4, n)
+        self.ac_free = ac_free
+        self.fn = pair_step_function(model, model.stable_substeps(KAPPA_MAX)).map(len(i))
+        self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def unpack(self, q: np.ndarray) -> tuple[np.ndarray, float]:
+        theta = q[: 4 * self.n].reshape(4, self.n) * self.scale
+        return theta, float(q[4 * self.n]) if self.ac_free else AC_POWER
+
+    def evaluate(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Raw residuals (3, M); d prediction / d q as (3, M, 4) per wire and (3, M) for ac_power;
+        d prediction / d start pose (3, M)."""
+        theta, power = self.unpack(q)
+        s_eff = np.where(self.ac > 0, np.abs(self.ac) ** (power / 2), 0.0)
+        nxt, jac, jac_s, dpose = self.fn(self.x0, self.e, theta[:, self.wire], s_eff)
+        r = self.x1 - np.asarray(nxt)
+        r[2] = (r[2] + np.pi) % (2 * np.pi) - np.pi
+        H = np.asarray(jac).reshape(4, 3, -1).transpose(1, 2, 0) * self.scale[:, self.wire].T[None]  # (3, M, 4)
+        log_ac = np.log(np.where(self.ac > 0, self.ac, 1.0))
+        ds = np.where(self.ac > 0, s_eff * log_ac / 2, 0.0)
+        return r, H, np.asarray(jac_s) * ds[None], np.asarray(dpose)
+
+    def whiten(self, v: np.ndarray) -> np.ndarray:
+        """L^-1 v for rows (3 M, ...) ordered as the raveled (3, M) residuals."""
+        out = np.empty_like(v)
+        for idx, inv in self.blocks:
+            out[idx] = inv @ v[idx]
+        return out
+
+    def residuals(self, q: np.ndarray) -> np.ndarray:
+        return self.whiten(self.evaluate(q)[0].ravel())
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        _, H, Hs, _ = self.evaluate(q)
+        M, n = len(self.wire), self.n
+        J = np.zeros((3, M, 4 * n + (1 if self.ac_free else 0)))
+        cols = np.arange(4)[None, :] * n + self.wire[:, None]  # (M, 4): q index of each wire's parameter
+        J[:, np.arange(M)[:, None], cols] = -H
+        if self.ac_free:
+            J[:, :, 4 * n] = -Hs
+        return self.whiten(J.reshape(3 * M, -1))
+
+    def set_noise(self, camera: np.ndarray, process: np.ndarray, dpose: np.ndarray) -> None:
+        """Whitening blocks from each wire's noise: camera (n, 3) at each measured pose and
+        process (n, 3) over each step. A run of consecutive steps shares its measured poses:
+        r_k = w_k + n_(k+1) - g_k n_k, so var r_k = q + c (1 + g_k^2) and cov(r_k, r_(k+1)) =
+        -c g_(k+1), g the step's derivative by its start pose (1 for a position)."""
+        M = len(self.wire)
+        self.blocks = []
+        for w in range(self.n):
+            cols = np.flatnonzero(self.wire == w)
+            if not cols.size:
+                continue
+            breaks = np.flatnonzero(np.diff(self.step[cols]) != 1) + 1
+            for seg in np.split(cols, breaks):
+                for c in range(3):
+                    g = dpose[c, seg]
+                    cov = np.diag(process[w, c] + camera[w, c] * (1 + g**2))
+                    off = -camera[w, c] * g[1:]
+                    cov[np.arange(1, seg.size), np.arange(seg.size - 1)] = off
+                    cov[np.arange(seg.size - 1), np.arange(1, seg.size)] = off
+                    self.blocks.append((c * M + seg, np.linalg.inv(np.linalg.cholesky(cov))))
+
+
+def fit(model: NominalModel, scenario, steps: Steps) -> Fit:
+    """Estimates and standard errors of every wire's parameters from the measured steps."""
+    n = model.n_wires
+    nominal = np.vstack([np.broadcast_to(getattr(model, k), (n,)) for k in ESTIMATED]).astype(float)
+    used = steps.use.sum(axis=0)
+    if used.sum() < 4 * n + 1:
+        raise CalibrationError(f"only {int(used.sum())} measured wire steps: too few for {4 * n} parameters")
+    ac_free = len(np.unique(steps.ac[steps.ac > 0])) > 1
+    prob = _Problem(model, steps, nominal, ac_free)
+    floor = np.array([POSITION_FLOOR, POSITION_FLOOR, HEADING_FLOOR]) ** 2
+    camera = np.broadcast_to(camera_noise(sensing_of(scenario)), (n, 3)).copy()
+    process = np.maximum(step_noise(model, scenario), floor)
+    lo, hi = _bounds(nominal, prob.scale, ac_free)
+    q = np.clip(np.concatenate([(nominal / prob.scale).ravel(), [AC_POWER] if ac_free else []]), lo, hi)
+    for _ in range(2):  # with the declared noise, then scaled to what the residuals hold
+        prob.set_noise(camera, process, prob.evaluate(q)[3])
+        res = least_squares(prob.residuals, q, jac=prob.jacobian, bounds=(lo, hi), method="trf", x_scale="jac",
+                            xtol=1e-10, ftol=1e-10, max_nfev=100)  # fmt: skip
+        q = res.x
+        factor = _noise_factor(prob, q)
+        camera, process = camera * factor, process * factor
+    prob.set_noise(camera, process, prob.evaluate(q)[3])
+    J, resid = prob.jacobian(q), prob.residuals(q)
+    std, sv = _standard_errors(J, float(resid @ resid) / max(resid.size - J.shape[1], 1))
+    theta, power = prob.unpack(q)
+    r = prob.evaluate(q)[0]
+    diffusion, diffusion_std = _diffusion(model, scenario, r, prob.wire)
+    rms = np.array([[np.sqrt(np.mean(r[:2, prob.wire == w] ** 2)) if used[w] else np.nan,
+                     np.sqrt(np.mean(r[2, prob.wire == w] ** 2)) if used[w] else np.nan] for w in range(n)])  # fmt: skip
+    return Fit(theta, std[: 4 * n].reshape(4, n) * prob.scale, power, float(std[4 * n]) if ac_free else np.inf,
+               diffusion, diffusion_std, sv, rms, used, ac_free, nominal)  # fmt: skip
+
+
+def _noise_factor(prob: _Problem, q: np.ndarray) -> np.ndarray:
+    """(n, 3): how much larger each wire's noise is than assumed, positions pooled (the whitened
+    residuals' mean square, at least a floor so an exact run keeps a finite weight)."""
+    wr = prob.residuals(q).reshape(3, -1)
+    out = np.ones((prob.n, 3))
+    for w in range(prob.n):
+        mine = wr[:, prob.wire == w]
+        if mine.shape[1]:
+            out[w] = [np.mean(mine[:2] ** 2)] * 2 + [np.mean(mine[2] ** 2)]
+    return np.maximum(out, 1e-6)
+
+
+def _bounds(nominal: np.ndarray, scale: np.ndarray, ac_free: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The estimator's range (a sign kept, RANGE either way; kappa up to KAPPA_MAX), relative to scale."""
+    wide = np.vstack([nominal[:3] * RANGE, nominal[3:] * KAPPA_MAX])
+    lo = np.where(nominal != 0, np.minimum(nominal / RANGE, wide), -np.inf) / scale
+    hi = np.where(nominal != 0, np.maximum(nominal / RANGE, wide), np.inf) / scale
+    extra = [AC_POWER_BOUNDS] if ac_free else []
+    return (np.concatenate([lo.ravel(), [b[0] for b in extra]]), np.concatenate([hi.ravel(), [b[1] for b in extra]]))
+
+
+def _standard_errors(J: np.ndarray, s2: float) -> tuple[np.ndarray, np.ndarray]:
+    """sqrt(diag(s^2 (J'J)^-1)) by the singular values, and the singular values: a parameter
+    with a part in a direction the data do not see (singular value ~0) has an infinite one."""
+    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    seen = sv > sv[0] * 1e-12
+    var = np.einsum("kj,k->j", vt[seen] ** 2, 1.0 / sv[seen] ** 2)
+    blind = np.any(vt[~seen] ** 2 > 1e-12, axis=0)
+    return np.where(blind, np.inf, np.sqrt(s2 * var)), sv
+
+
+def _diffusion(model: NominalModel, scenario, r: np.ndarray, wire: np.ndarray) -> tuple[float, float]:
+    """The factor on the physics' Brownian motion that the position residuals hold beyond the
+    camera's noise, with its standard error."""
+    p = scenario.plant_parameters(nominal=True)
+    d_t, _ = physics.brownian_coefficients(p["length"], p["diameter"], model.viscosity, p["temperature"])
+    d_t = np.broadcast_to(physics.as_array(d_t), (model.n_wires,))
+    camera = camera_noise(sensing_of(scenario))[0]
+    per_step = 2 * d_t[wire] * model.dt  # (M,) the variance one step adds per coordinate
+    terms = ((r[:2] ** 2 - 2 * camera) / per_step[None]).ravel()
+    if terms.size < 2:
+        return np.nan, np.inf
+    # consecutive residuals share a measured pose: their squares are correlated (rho^2 = 1/4)
+    inflate = np.sqrt(1.5) if camera > 0 else 1.0
+    return float(np.mean(terms)), float(np.std(terms) / np.sqrt(terms.size) * inflate)
