@@ -163,6 +163,22 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def cmd_rig(args) -> int:
+    from twin.rig import RigConfig, serve_rig
+
+    config = RigConfig(scenario=args.scenario, truth=args.truth, device_id=args.device_id,
+                       controllers=tuple(args.controller or ()), listen=tuple(args.listen or ()),
+                       connect=tuple(args.connect or ()), zenoh_config=args.zenoh_config, secure=args.secure,
+                       record=args.record, force=args.force, max_steps=args.max_steps,
+                       start_timeout_s=args.start_timeout, command_timeout_s=args.command_timeout, fmu=args.fmu,
+                       verbose=args.verbose)  # fmt: skip
+    summary = serve_rig(config)
+    if summary is None:
+        return EXIT_ERROR
+    print(summary.to_json() if args.json else summary.table())
+    return 0
+
+
 def cmd_controller(args) -> int:
     import logging
 
@@ -548,6 +564,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the whole configuration as one JSON file (as 'twin run' writes it for its twin); "
                         "the other options are then ignored")
     s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("rig", help="a stand-in device: a hidden truth behind the device protocol, on its own clock",
+                       description="Speak the device protocol (docs/device.md) as a real rig would: step the plant "
+                       "FMU with the truth's wire parameters on a wall clock at the scenario's dt, measure through "
+                       "the scenario's [sensing] camera, apply each command [amplifier] latency_steps late, change "
+                       "the wires at each [[drift]] step, publish the applied command, and answer the scenario "
+                       "query with the NOMINAL scenario. Controllers connect with --twin-id DEVICE.")  # fmt: skip
+    s.add_argument("scenario", help="the nominal scenario: file or bundled name")
+    s.add_argument("--truth", required=True, metavar="TRUTH.toml",
+                   help="[[wires]] zeta_par_V, zeta_perp_V, epsilon, kappa (one table per wire; missing keys "
+                        "the scenario's), [amplifier] latency_steps, [[drift]] step, wire (from 0), *_factor")
+    s.add_argument("--device-id", default="rig0", metavar="NAME", help="the device's id in the key space (default rig0)")
+    s.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (default: loopback, the bus's default port)")
+    s.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to")
+    s.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (router, TLS, auth)")
+    s.add_argument("--secure", metavar="DIR", help="secure mode: the device's credentials from DIR "
+                   "('twin secure init DIR --device NAME ...')")
+    s.add_argument("--controller", action="append", metavar="NAME",
+                   help="controllers to expect, in order of preference (default: the scenario's)")
+    s.add_argument("--max-steps", type=int, help="override the scenario's max_steps")
+    s.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                   help="how long to wait for the first controller (default 60)")
+    s.add_argument("--command-timeout", type=float, metavar="S",
+                   help="a command older than this gives way to zero volts (default: scenario's command_timeout_s)")
+    s.add_argument("--fmu", metavar="PATH", help="use this plant FMU instead of building one")
+    s.add_argument("--record", metavar="PATH", help="record the run (States, truth, applied commands, events)")
+    s.add_argument("--force", action="store_true", help="replace an existing --record file")
+    s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s.add_argument("-v", "--verbose", action="store_true", help="log events")
+    s.set_defaults(func=cmd_rig)
 
     s = sub.add_parser("controller", help="run a controller service on the bus")
     s.add_argument("--controller", required=True, metavar="NAME", help="registered controller name")
