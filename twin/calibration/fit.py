@@ -42,6 +42,7 @@ AC_POWER_BOUNDS = (0.5, 4.0)
 KAPPA_MAX = 4.0  # kappa at most this times nominal: the model's RK4 substeps are chosen for it
 HEADING_FLOOR = 1e-5  # rad: noise floor of a heading (exact data)
 POSITION_FLOOR = 1e-9  # m: ... of a position
+SMOOTH_HALF = 4  # frames either side averaged for the position the field is evaluated at
 
 
 @dataclass
@@ -84,7 +85,7 @@ class _Problem:
         self.wire, self.step = i, steps.step[j]
         self.x0 = steps.before[j, i].T  # (3, M)
         self.x1 = steps.after[j, i].T
-        fields = np.einsum("jnkm,jm->jnk", model.gains(steps.before[:, :, :2]), steps.u)
+        fields = np.einsum("jnkm,jm->jnk", model.gains(smoothed_positions(steps)), steps.u)
         self.e = fields[j, i].T  # (2, M)
         self.ac = steps.ac[j]
         self.scale = np.where(nominal != 0, np.abs(nominal), 1.0)  # (4, n)
@@ -149,6 +150,19 @@ class _Problem:
                     cov[np.arange(1, seg.size), np.arange(seg.size - 1)] = off
                     cov[np.arange(seg.size - 1), np.arange(1, seg.size)] = off
                     self.blocks.append((c * M + seg, np.linalg.inv(np.linalg.cholesky(cov))))
+
+
+def smoothed_positions(steps: Steps, half: int = SMOOTH_HALF) -> np.ndarray:
+    """(N, n, 2): each wire's measured position before each step, averaged over the frames
+    within ``half`` steps either side (the measured ones): where the field is evaluated. At the
+    measured position itself the field would carry that frame's noise, which the residual carries
+    too (the step starts there), and the two together bias a zeta by about noise^2 / (step's
+    displacement x the field's length scale), a few per cent for a camera of 0.5 um."""
+    pos, seen = steps.before[:, :, :2], steps.use[:, :, None].astype(float)
+    kernel = np.ones(2 * half + 1)
+    num = np.apply_along_axis(lambda a: np.convolve(a, kernel, "same"), 0, np.nan_to_num(pos) * seen)
+    den = np.apply_along_axis(lambda a: np.convolve(a, kernel, "same"), 0, seen)
+    return np.where(den > 0, num / np.maximum(den, 1e-300), np.nan_to_num(pos))
 
 
 def fit(model: NominalModel, scenario, steps: Steps) -> Fit:
