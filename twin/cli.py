@@ -502,6 +502,12 @@ def cmd_sweep(args) -> int:
 # ---- parser ----
 
 
+def cmd_calibrate(args) -> int:
+    from twin.calibration.command import calibrate_command
+
+    return calibrate_command(args, _scenario)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from twin.client import DEFAULT_SWITCH_WAIT_S
 
@@ -705,6 +711,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --foxglove: how long to wait for a viewer before giving up (default 300)")
     add_bus_arguments(s, listen_default=True)
     s.set_defaults(func=cmd_replay)
+
+    s = sub.add_parser("calibrate", help="estimate the wires' parameters from a recording, or --plan an excitation run")
+    s.add_argument("recording", nargs="?", help="the recording (a twin's, a device's or a shadow's)")
+    s.add_argument("--plan", metavar="SCENARIO", help="write the scenario of a run that excites every parameter")
+    s.add_argument("-o", "--output", metavar="FILE.toml",
+                   help="scenario to write (default: <recording>-calibrated.toml, or <scenario>-excitation.toml)")
+    s.add_argument("--steps", type=int, default=300, help="with --plan: the run's steps (default 300)")
+    s.add_argument("--twin-id", help="the twin or device whose States to use, when the recording holds several")
+    s.add_argument("--force", action="store_true", help="replace an existing FILE")
+    s.set_defaults(func=cmd_calibrate)
     return p
 
 
