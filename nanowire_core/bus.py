@@ -87,6 +87,19 @@ class Keys:
         """Each wire's distance to its target per step."""
         return f"{self.prefix}/errors"
 
+    # A shadow's own channels (twin shadow), under the shadow's id.
+    @property
+    def shadow_prediction(self) -> str:
+        return f"{self.prefix}/shadow/prediction"
+
+    @property
+    def shadow_residual(self) -> str:
+        return f"{self.prefix}/shadow/residual"
+
+    @property
+    def shadow_estimate(self) -> str:
+        return f"{self.prefix}/shadow/estimate"
+
     def diagnostics(self, controller: str) -> str:
         return f"{self.prefix}/diagnostics/{controller}"
 

@@ -51,7 +51,7 @@ def test_the_spread_statistic_has_the_mean_its_threshold_assumes():
     over many windows the statistic is 3 per innovation, and it passes a lenient threshold about as
     often as that threshold's probability says (a test that trips if the correlation were ignored)."""
     rng = np.random.default_rng(7)
-    r, valid = _innovations(rng, 20000, 1, velocity_m=0.0)
+    r, _ = _innovations(rng, 20000, 1, velocity_m=0.0)
     lenient = WireDriftTest(0, CAMERA, STEP, alpha=0.02)
     spreads, over = [], 0
     for step in range(len(r)):
@@ -75,7 +75,7 @@ def test_a_20_percent_faster_wire_is_found_within_50_steps_and_named():
 
 def test_a_noisier_camera_than_the_model_says_is_found_by_the_spread():
     rng = np.random.default_rng(5)
-    r, valid = _innovations(rng, 300, 1, velocity_m=0.0)
+    r, _ = _innovations(rng, 300, 1, velocity_m=0.0)
     r[150:] *= 2.0
     test = WireDriftTest(0, CAMERA, STEP)
     verdicts = [test.add(k, r[k, 0]) for k in range(len(r))]

@@ -20,7 +20,7 @@ window of W innovations, per wire, each with a false-alarm probability of ``alph
 
 An innovation whose wire was not detected at either end is left out (a held pose is no new
 measurement). A wire alarms when either statistic passes its threshold, once per excursion: it
-alarms again only after both have been back below their thresholds.
+alarms again only after both have been below their thresholds for a whole window.
 """
 
 from __future__ import annotations
@@ -67,33 +67,43 @@ class WireDriftTest:
         var = 2.0 * 3 * window + 4.0 * float(np.sum(rho**2)) * (window - 1)
         scale, dof = var / (2 * mean), 2 * mean**2 / var
         self.spread_threshold = float(scale * stats.chi2.isf(alpha / 2, dof))
-        self._r: deque[tuple[int, np.ndarray]] = deque(maxlen=window)  # (step, innovation (3,))
+        self._r: deque[tuple[int, np.ndarray, float]] = deque(maxlen=window)  # (step, innovation (3,), extra)
         self._alarmed = False
+        self._quiet = 0
 
     def reset(self) -> None:
         self._r.clear()
         self._alarmed = False
+        self._quiet = 0
 
-    def add(self, step: int, innovation) -> DriftVerdict | None:
+    def add(self, step: int, innovation, extra_var: float = 0.0) -> DriftVerdict | None:
         """The innovation from step to step + 1 (x, y, theta; heading wrapped); None until the
-        window is full."""
-        self._r.append((int(step), np.asarray(innovation, dtype=float)))
+        window is full. ``extra_var``: what this step adds to each position coordinate beyond the
+        noise model (a shadow's: the predicted displacement turned by the camera's heading error)."""
+        self._r.append((int(step), np.asarray(innovation, dtype=float), float(extra_var)))
         if len(self._r) < self.window:
             return None
         bias, spread = self._statistics()
         over = bias > self.bias_threshold or spread > self.spread_threshold
         alarm = over and not self._alarmed
-        self._alarmed = over
+        if over:
+            self._alarmed, self._quiet = True, 0
+        else:  # re-armed after a whole window below the thresholds: one alarm per excursion
+            self._quiet += 1
+            self._alarmed = self._alarmed and self._quiet < self.window
         return DriftVerdict(self.wire, bias, self.bias_threshold, spread, self.spread_threshold, alarm)
 
     def _statistics(self) -> tuple[float, float]:
-        steps = np.array([s for s, _ in self._r])
-        r = np.array([v for _, v in self._r])
-        spread = float(np.sum(r**2 / self.var))
+        steps = np.array([s for s, _, _ in self._r])
+        r = np.array([v for _, v, _ in self._r])
+        extra = np.array([e for _, _, e in self._r])
+        var = np.tile(self.var, (len(steps), 1))
+        var[:, :2] += extra[:, None]
+        spread = float(np.sum(r**2 / var))
         # the summed position innovation: a frame inside a run of consecutive innovations cancels,
         # each run's two end frames stay, each innovation adds its step's Brownian increment
         runs = 1 + int(np.count_nonzero(np.diff(steps) != 1))
-        v = 2 * runs * self.c[:2] + len(steps) * self.q[:2]
+        v = 2 * runs * self.c[:2] + len(steps) * self.q[:2] + extra.sum()
         s = r[:, :2].sum(axis=0)
         bias = float(np.sum(s**2 / v))
         return bias, spread
@@ -107,13 +117,15 @@ class DriftTest:
         step_var = np.atleast_2d(step_var)
         self.wires = [WireDriftTest(i, camera_var, step_var[i], window, alpha) for i in range(len(step_var))]
 
-    def add(self, step: int, innovations: np.ndarray, valid: np.ndarray) -> list[DriftVerdict]:
+    def add(self, step: int, innovations: np.ndarray, valid: np.ndarray,
+            extra_var: np.ndarray | None = None) -> list[DriftVerdict]:  # fmt: skip
         """innovations (n, 3) from step to step + 1; valid (n,): which wires were measured at both
-        ends. The verdicts of the wires whose window is full."""
+        ends; extra_var (n,): as WireDriftTest.add's. The verdicts of the wires whose window is full."""
         out = []
-        for test, r, ok in zip(self.wires, innovations, valid):
+        extra = np.zeros(len(self.wires)) if extra_var is None else np.asarray(extra_var, dtype=float)
+        for test, r, ok, e in zip(self.wires, innovations, valid, extra):
             if ok:
-                verdict = test.add(step, r)
+                verdict = test.add(step, r, e)
                 if verdict is not None:
                     out.append(verdict)
         return out
