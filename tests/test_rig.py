@@ -157,6 +157,7 @@ def test_a_drift_changes_the_motion_from_its_step_on(tmp_path):
 def test_a_bad_truth_file_is_refused_with_its_file_key_and_reason(tmp_path, text, message):
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    proc = subprocess.run(cli("rig", NOMINAL, "--truth", str(path)), capture_output=True, text=True, env=ENV, timeout=60)
+    proc = subprocess.run(cli("rig", NOMINAL, "--truth", str(path)), check=False, capture_output=True, text=True, env=ENV,
+                          timeout=60)
     assert proc.returncode == 2
     assert f"error: {path}: " in proc.stderr and message in proc.stderr

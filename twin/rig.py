@@ -261,7 +261,13 @@ def _zenoh_config(config: RigConfig) -> str | None:
 
 def serve_rig(config: RigConfig) -> RunSummary | None:
     """Run the stand-in device to its end; the summary, or None when the run could not start."""
-    from nanowire_core.bus import DEFAULT_PORT, Keys, loopback_endpoint, make_config, open_session
+    from nanowire_core.bus import (
+        DEFAULT_PORT,
+        Keys,
+        loopback_endpoint,
+        make_config,
+        open_session,
+    )
     from nanowire_core.scenario import load_scenario
     from plant_fmu.build import cached_fmu
     from twin.serve import check_names, check_record_path, open_listen, stop_on_signals
