@@ -179,6 +179,42 @@ def cmd_rig(args) -> int:
     return 0
 
 
+def cmd_shadow(args) -> int:
+    import logging
+
+    from nanowire_core.bus import DEFAULT_PORT, loopback_endpoint, open_session
+    from nanowire_core.messages import check_name
+    from twin.shadow_service import ShadowError, ShadowService
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="shadow: %(message)s")
+    for name in (args.follow, args.shadow_id):
+        if (why := check_name(name)) is not None:
+            raise UsageError(why.replace("controller name", "id"))
+    if args.horizon_steps < 1:
+        raise UsageError("--horizon-steps must be at least 1")
+    record = Path(args.record) if args.record else None
+    if record is not None and record.exists() and not args.force:
+        raise UsageError(f"{record} exists; pass --force to replace it")
+    if args.secure:
+        try:
+            _use_secure(args, "shadow", args.shadow_id)
+        except UsageError:
+            _use_secure(args, "reader")
+    connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
+    with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
+        service = ShadowService(session, args.follow, args.shadow_id, args.horizon_steps, record, args.fmu,
+                                once=args.once, device_timeout_s=args.device_timeout,
+                                estimator=None if args.no_estimator else "rls")  # fmt: skip
+        _install_stop_handlers(service.stop)
+        try:
+            summary = service.run()
+        except ShadowError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_ERROR
+    print(summary.to_json() if args.json else summary.table())
+    return 0
+
+
 def cmd_controller(args) -> int:
     import logging
 
@@ -454,7 +490,8 @@ def cmd_secure_init(args) -> int:
     try:
         files = init(args.directory, args.controller, args.operator or [], args.observer or ["observer"],
                      twin_id=args.twin_id, listen=args.listen, connect=args.connect, tls=args.tls,
-                     hosts=args.host or ["127.0.0.1", "localhost"], force=args.force)  # fmt: skip
+                     hosts=args.host or ["127.0.0.1", "localhost"], force=args.force, device=args.device,
+                     shadows=args.shadow or [])  # fmt: skip
     except SecureError as exc:
         raise UsageError(str(exc)) from None
     print(f"wrote {len(files)} files to {args.directory} (readable by you only):")
@@ -465,8 +502,11 @@ def cmd_secure_init(args) -> int:
         print(f"replaced the older credentials (restart every process that used them)"
               + (f"; removed {', '.join(str(p.relative_to(Path(args.directory).resolve())) for p in removed)}"
                  if removed else ""))  # fmt: skip
-    print(f"start the twin with 'twin serve SCENARIO --secure {args.directory}' and each controller with "
-          f"'twin controller --controller NAME --secure {args.directory}'")  # fmt: skip
+    serve, twin_id = ("twin serve SCENARIO", "")
+    if args.device:
+        serve, twin_id = "twin rig SCENARIO --truth TRUTH.toml", f" --twin-id {args.device}"
+    print(f"start the {'device' if args.device else 'twin'} with '{serve} --secure {args.directory}' and each controller "
+          f"with 'twin controller --controller NAME{twin_id} --secure {args.directory}'")  # fmt: skip
     return 0
 
 
@@ -602,6 +642,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-v", "--verbose", action="store_true", help="log events")
     s.set_defaults(func=cmd_rig)
 
+    s = sub.add_parser("shadow", help="follow a device (or a twin): predict it, learn it, say when it drifts",
+                       description="Take the device's scenario, its States and the commands it applied; keep a plant "
+                       "FMU on each measured pose and publish one-step and K-step predictions, their residuals, "
+                       "online estimates of the wires' parameters (rls) and a drift event naming a wire whose "
+                       "residuals the noise model does not explain, under nanowire/<shadow-id>/shadow/... and "
+                       "nanowire/<shadow-id>/events. Follow a twin with 'twin serve --mode realtime "
+                       "--publish-applied'.")  # fmt: skip
+    s.add_argument("--follow", required=True, metavar="DEVICE", help="the device's (or twin's) id in the key space")
+    s.add_argument("--shadow-id", default="shadow0", metavar="ID", help="the shadow's own id (default shadow0)")
+    s.add_argument("--horizon-steps", type=int, default=10, metavar="K",
+                   help="the longer prediction's steps (default 10: one second at 10 steps/s)")
+    s.add_argument("--record", metavar="PATH", help="record the device's States, commands and events and "
+                   "everything the shadow publishes")
+    s.add_argument("--force", action="store_true", help="replace an existing --record file")
+    s.add_argument("--no-estimator", action="store_true", help="predict with the scenario's parameters only")
+    s.add_argument("--once", action="store_true", help="stop when the device's run finishes")
+    s.add_argument("--device-timeout", type=float, default=30.0, metavar="S",
+                   help="how long to wait for the device's scenario (default 30)")
+    s.add_argument("--fmu", metavar="PATH", help="use this plant FMU instead of building one")
+    s.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="endpoint to connect to (default tcp/127.0.0.1:7447)")
+    s.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (router, TLS, auth)")
+    s.add_argument("--secure", metavar="DIR", help="secure mode: the shadow's credentials from DIR "
+                   "('twin secure init DIR --shadow NAME ...'; else an observer's)")
+    s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s.add_argument("-v", "--verbose", action="store_true", help="log what the shadow does")
+    s.set_defaults(func=cmd_shadow)
+
     s = sub.add_parser("controller", help="run a controller service on the bus")
     s.add_argument("--controller", required=True, metavar="NAME", help="registered controller name")
     add_bus_arguments(s)
@@ -649,6 +717,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", action="append", metavar="NAME",
                    help="with --tls: a host name or IP the certificates are valid for (repeat; default 127.0.0.1, localhost)")
     s.add_argument("--twin-id", default="twin0", help="twin id in the key space (default twin0)")
+    s.add_argument("--device", metavar="NAME", help="the listening process is this device ('twin rig', a lab's "
+                   "rig; its id in the key space) instead of the twin")
+    s.add_argument("--shadow", action="append", metavar="NAME",
+                   help="a shadow that reads the device's keys and says things only under nanowire/NAME")
     s.add_argument("--force", action="store_true",
                    help="replace the credentials DIR holds (new passwords; the older role files are removed)")
     s.set_defaults(func=cmd_secure_init)
