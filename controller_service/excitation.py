@@ -3,7 +3,8 @@
 A calibration (``twin calibrate``) can only learn what a run excites. A controller steering the
 wires keeps its field along each heading (zeta_perp never shows) and the AC scale at one value
 (how the rotation depends on it never shows). This controller does neither: every electrode gets
-a voltage drawn uniformly within ``amplitude`` times the bound, held for ``hold_steps`` steps, so
+plus or minus ``amplitude`` times the bound (a random sign: the strongest fields the bound allows,
+every way), held for ``hold_steps`` steps, so
 the field at each wire points every way, across the wire as often as along it, and at every angle
 to it (the DC alignment, kappa); the AC scale cycles through ``ac_scales``, ``ac_hold_steps``
 steps each. It does not try to reach the targets.
@@ -86,7 +87,7 @@ class ExcitationController(Controller):
         """The voltages and AC scale of a step: a function of the step alone."""
         s = self.settings
         rng = np.random.default_rng([s.seed, EXCITATION_STREAM, max(step, 0) // s.hold_steps])
-        u = rng.uniform(-1.0, 1.0, self._m) * s.amplitude * self._bound
+        u = rng.choice([-1.0, 1.0], self._m) * s.amplitude * self._bound
         ac = s.ac_scales[(max(step, 0) // s.ac_hold_steps) % len(s.ac_scales)]
         return np.clip(u, -self._bound, self._bound), ac
 
