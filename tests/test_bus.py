@@ -86,7 +86,9 @@ def test_switch_refused_for_a_controller_that_is_not_alive_and_status_lists_live
             watcher = StateWatcher(session)
             watcher.wait_step(5)
             watcher.close()
-        res = subprocess.run(cli("switch", "mpc", "--connect", ep), capture_output=True, text=True, env=ENV, timeout=30)
+        # --wait 0: refused at once (by default a switch waits for a controller that is starting)
+        res = subprocess.run(cli("switch", "mpc", "--connect", ep, "--wait", "0"), capture_output=True, text=True,
+                             env=ENV, timeout=30)  # fmt: skip
         assert res.returncode == 1 and "'mpc' is not alive" in res.stderr and "alive: zero" in res.stderr
         res = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True, env=ENV,
                              timeout=30)  # fmt: skip
