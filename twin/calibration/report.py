@@ -120,6 +120,9 @@ def _excitation(model: NominalModel, steps: Steps):
         if name == "zeta_perp" and rms(across, w) < 0.2 * strength:
             return (f"the field was along the wire throughout: its part across the wire was only "
                     f"{100 * rms(across, w) / strength:.0f} % of it (rms), so the motion across never showed")  # fmt: skip
+        if name == "kappa" and rms(across, w) < 0.2 * strength:
+            return (f"the field was along the wire throughout (its part across it {100 * rms(across, w) / strength:.0f} % "
+                    "of it), and the aligning torque goes with that part, so it hardly showed")  # fmt: skip
         if name == "kappa" and rms(along * across, w) < 0.05 * strength**2:
             return "the field was never at an angle to the wire (along it or across it), so no aligning torque showed"
         if name == "epsilon" and not np.any(steps.ac[steps.use[:, w]] > 0):
