@@ -13,7 +13,11 @@ with ``--force`` replacing all of an older init's files: new passwords lock out 
   with their user and password, accept no connections (no listen endpoint, no gossip), take
   states, events, tokens and replies only from the twin (by the twin's Zenoh id over TCP, by its
   certificate's common name with ``--tls``) and say only what their role may: a controller its
-  own keys, an operator selections, an observer nothing but queries of status and scenario.
+  own keys, an operator selections, an observer nothing but queries of status and scenario;
+- with ``--device NAME`` the listening process is that device (``device-<NAME>.json5``, key space
+  ``nanowire/<NAME>``) in place of the twin, with the twin's rules and the applied command among
+  what it puts; ``shadow-<name>.json5`` (``--shadow NAME``): a shadow that reads what the device
+  says and itself says things only under its own ``nanowire/<name>``.
 
 Zenoh's user/password check proves the connecting peer to the listening one, not the reverse:
 over plain TCP a controller trusts the twin's id, which a peer holding a controller's password
@@ -41,7 +45,8 @@ USERS_FILE = "users.txt"
 TWIN_USER = "twin"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 TLS_DIR = "tls"
-ROLE_PATTERNS = ("twin.json5", "controller-*.json5", "operator-*.json5", "observer-*.json5")
+ROLE_PATTERNS = ("twin.json5", "device-*.json5", "controller-*.json5", "operator-*.json5", "observer-*.json5",
+                 "shadow-*.json5")
 
 
 class SecureError(ValueError):
@@ -92,22 +97,30 @@ def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> d
     return {"id": rid, "flows": flows, "permission": "allow", "messages": messages, "key_exprs": keys}
 
 
-def twin_acl(k: Keys, controllers: list[str], operators: list[str], readers: list[str]) -> dict:
-    """The twin's rules: an allow-list by username, everything else denied."""
+def _published(k: Keys, followed: bool) -> list[str]:
+    """What the twin (or device) puts; the applied command too when a device or a shadow is in the init."""
+    return [k.state, k.events, k.summary, *([k.command] if followed else [])]
+
+
+def twin_acl(k: Keys, controllers: list[str], operators: list[str], readers: list[str],
+             shadows: list[str] = (), followed: bool = False) -> dict:  # fmt: skip
+    """The twin's (or a device's) rules: an allow-list by username, everything else denied. A
+    shadow reads what everyone reads and says things only under its own ``nanowire/<shadow>``."""
     p = k.prefix
+    said = _published(k, followed)
     rules = [
         # what the twin itself says: each kind of message on its own keys only
-        _rule("twin_puts", ["egress"], ["put"], [k.state, k.events, k.summary]),
+        _rule("twin_puts", ["egress"], ["put"], said),
         _rule("twin_answers", ["egress"], ["declare_queryable", "reply"], [k.scenario, k.control, k.select]),
         _rule("twin_listens", ["egress"], ["declare_subscriber"], [k.commands, k.all_diagnostics]),
         _rule("twin_token", ["egress"], ["liveliness_token"], [k.alive_twin]),
         _rule("twin_watches", ["egress"], ["declare_liveliness_subscriber"], [k.alive_controllers]),
-        _rule("read", ["ingress"], ["declare_subscriber"], [k.state, k.events, k.summary]),
+        _rule("read", ["ingress"], ["declare_subscriber"], said),
         _rule("presence", ["ingress"], ["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
         _rule("ask", ["ingress"], ["query"], [k.scenario, k.control]),
         _rule("select", ["ingress"], ["query"], [k.select]),
     ]
-    subjects = [{"id": "everyone", "usernames": sorted(set(controllers + operators + readers))}]
+    subjects = [{"id": "everyone", "usernames": sorted(set(controllers + operators + readers + list(shadows)))}]
     twin_out = ["twin_puts", "twin_answers", "twin_listens", "twin_token", "twin_watches"]
     policies = [{"id": "everyone", "rules": [*twin_out, "read", "presence", "ask"], "subjects": ["everyone"]}]
     if operators:
@@ -118,21 +131,29 @@ def twin_acl(k: Keys, controllers: list[str], operators: list[str], readers: lis
         rules.append(_rule(f"token{i}", ["ingress"], ["liveliness_token"], [k.alive_controller(name)]))
         subjects.append({"id": f"controller{i}", "usernames": [name]})
         policies.append({"id": f"controller{i}", "rules": [f"controller{i}", f"token{i}"], "subjects": [f"controller{i}"]})
+    for i, name in enumerate(shadows):
+        own = f"{Keys(name).prefix}/**"
+        rules.append(_rule(f"shadow{i}", ["ingress"], ["put", "liveliness_token"], [own]))
+        subjects.append({"id": f"shadow{i}", "usernames": [name]})
+        policies.append({"id": f"shadow{i}", "rules": [f"shadow{i}"], "subjects": [f"shadow{i}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def client_acl(k: Keys, twin_subject: dict, name: str | None = None, may_select: bool = False) -> dict:
+def client_acl(k: Keys, twin_subject: dict, name: str | None = None, may_select: bool = False,
+               followed: bool = False, shadow: str | None = None) -> dict:  # fmt: skip
     """The rules of a process that connects to the twin: it hears only the twin, and says only
-    what its role allows (a controller its own keys, an operator selections too)."""
+    what its role allows (a controller its own keys, an operator selections too, a shadow
+    anything under its own ``nanowire/<shadow>``)."""
     ask = [k.scenario, k.control, *([k.select] if may_select else [])]
+    heard = _published(k, followed)
     rules = [
-        _rule("from_twin", ["ingress"], ["put"], [k.state, k.events, k.summary]),
+        _rule("from_twin", ["ingress"], ["put"], heard),
         _rule("twin_token", ["ingress"], ["liveliness_token"], [k.alive_twin]),
         _rule("twin_replies", ["ingress"], ["reply"], ask),
         _rule("twin_subscribes", ["ingress"], ["declare_subscriber"], [k.commands, k.all_diagnostics]),
         _rule("twin_answers", ["ingress"], ["declare_queryable"], [k.scenario, k.control, k.select]),
         _rule("twin_watches", ["ingress"], ["declare_liveliness_subscriber"], [k.alive_controllers]),
-        _rule("listen", ["egress"], ["declare_subscriber"], [k.state, k.events, k.summary]),
+        _rule("listen", ["egress"], ["declare_subscriber"], heard),
         _rule("watch", ["egress"], ["declare_liveliness_subscriber", "liveliness_query"], [f"{k.prefix}/alive/**"]),
         _rule("ask", ["egress"], ["query"], ask),
     ]
@@ -141,6 +162,8 @@ def client_acl(k: Keys, twin_subject: dict, name: str | None = None, may_select:
             _rule("say", ["egress"], ["put"], [k.command_for(name), k.diagnostics(name)]),
             _rule("token", ["egress"], ["liveliness_token"], [k.alive_controller(name)]),
         ]
+    if shadow is not None:
+        rules.append(_rule("say_own", ["egress"], ["put", "liveliness_token"], [f"{Keys(shadow).prefix}/**"]))
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -190,18 +213,23 @@ def init(
     tls: bool = False,
     hosts: list[str] = ("127.0.0.1", "localhost"),
     force: bool = False,
+    device: str | None = None,
+    shadows: list[str] = (),
 ) -> list[Path]:
     """Write credentials and one Zenoh configuration per role into directory; returns the files.
-    A directory that holds credentials already is refused, or with force emptied of them first."""
+    A directory that holds credentials already is refused, or with force emptied of them first.
+    With ``device`` the process that listens is that device (``device-<name>.json5``, the key
+    space ``nanowire/<device>``) instead of the twin; ``shadows`` follow it (``shadow-<name>.json5``)."""
     directory = Path(directory)
-    names = [*controllers, *operators, *observers]
+    names = [*controllers, *operators, *observers, *shadows]
     if not controllers:
         raise SecureError("name at least one controller (--controller NAME)")
-    for name in names:
+    for name in names + ([device] if device is not None else []):
         reason = check_name(name)
         if reason:
             raise SecureError(reason)
-    if len(set(names)) != len(names) or TWIN_USER in names:
+    server = device or TWIN_USER  # the listening role's user, and its certificate's common name
+    if len(set(names)) != len(names) or TWIN_USER in names or server in names:
         raise SecureError(f"every role needs its own name, and {TWIN_USER!r} is the twin's")
     scheme = "tls" if tls else "tcp"
     listen = listen or DEFAULT_ENDPOINT.replace("tcp/", f"{scheme}/")
@@ -216,9 +244,10 @@ def init(
     if tls:
         from twin.tls import write_certificates
 
-        write_certificates(directory / TLS_DIR, [TWIN_USER, *names], hosts)
-    passwords = {n: secrets.token_urlsafe(24) for n in [TWIN_USER, *names]}
-    k = Keys(twin_id)
+        write_certificates(directory / TLS_DIR, [server, *names], hosts, server=server)
+    passwords = {n: secrets.token_urlsafe(24) for n in [server, *names]}
+    k = Keys(device or twin_id)
+    followed = device is not None or bool(shadows)  # the applied command is on the bus
     twin_zid = new_zid()
     written = []
 
@@ -236,24 +265,25 @@ def init(
         "listen": {"endpoints": [listen]},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": TWIN_USER, "password": passwords[TWIN_USER],
+        "transport": {"auth": {"usrpwd": {"user": server, "password": passwords[server],
                                           "dictionary_file": str(users)}}},  # fmt: skip
-        "access_control": twin_acl(k, list(controllers), list(operators), list(observers)),
+        "access_control": twin_acl(k, list(controllers), list(operators), list(observers), list(shadows), followed),
     }
     if tls:
-        twin_conf["transport"]["link"] = {"tls": _tls_files(directory, TWIN_USER)}
-    write("twin.json5", twin_conf)
-    twin_subject = {"cert_common_names": [TWIN_USER]} if tls else {"zids": [twin_zid]}
+        twin_conf["transport"]["link"] = {"tls": _tls_files(directory, server)}
+    write(f"device-{device}.json5" if device else "twin.json5", twin_conf)
+    twin_subject = {"cert_common_names": [server]} if tls else {"zids": [twin_zid]}
 
     def tls_of(role: str) -> dict | None:
         return _tls_files(directory, role) if tls else None
 
     for name in controllers:
-        acl = client_acl(k, twin_subject, name=name)
+        acl = client_acl(k, twin_subject, name=name, followed=followed)
         write(f"controller-{name}.json5", _client(name, passwords[name], connect, tls_of(name), acl))
-    for role, group in (("operator", operators), ("observer", observers)):
+    for role, group in (("operator", operators), ("observer", observers), ("shadow", shadows)):
         for name in group:
-            acl = client_acl(k, twin_subject, may_select=role == "operator")
+            acl = client_acl(k, twin_subject, may_select=role == "operator", followed=followed,
+                             shadow=name if role == "shadow" else None)  # fmt: skip
             write(f"{role}-{name}.json5", _client(name, passwords[name], connect, tls_of(name), acl))
     return written
 
