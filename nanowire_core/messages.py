@@ -242,6 +242,7 @@ class Status(msgspec.Struct):
     failover: bool
     rejected: Int53
     dropped: Int53
+    replayed: Int53 = 0  # commands and diagnostics put by `twin replay`, neither applied nor recorded
 
 
 class Switched(msgspec.Struct):

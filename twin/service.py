@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nanowire_core.bus import JSON, Keys
+from nanowire_core.bus import JSON, Keys, is_replayed
 from nanowire_core.messages import (
     DEFAULT_LIMITS, NAME_PATTERN, Limits, MessageRejected, Refused, Status, Switched, decode_command, decode_diagnostics, decode_select,
     encode_json,
@@ -129,6 +129,7 @@ class TwinService:
         self._latest: _Held | None = None
         self._safe_announced = False
         self._dropped_reported = 0
+        self.replayed = 0
 
     # ---- what the run core and the status see ----
 
@@ -162,6 +163,8 @@ class TwinService:
 
     def _on_command(self, sample) -> None:
         try:
+            if sample.attachment is not None and self._replayed_here(sample):
+                return
             name = str(sample.key_expr)[self._command_chunk:]
             if name == self.arb.active:
                 item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
@@ -205,8 +208,19 @@ class TwinService:
         finally:
             self._run_lock.release()
 
+    def _replayed_here(self, sample) -> bool:
+        """A message `twin replay` put on this twin's keys: counted, never applied nor recorded as
+        live (a replay onto a live twin used to put its diagnostics into the live recording). The
+        mark proves nothing of the sender: it only ever makes a message count for less."""
+        if not is_replayed(sample):
+            return False
+        self.replayed += 1
+        return True
+
     def _on_diagnostics(self, sample) -> None:
         try:
+            if sample.attachment is not None and self._replayed_here(sample):
+                return
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             # the active controller's diagnostics come once a step; any other's are kept to a budget
             if not self.inbox.diagnostics_full(name, len(sample.payload), name == self.arb.active):
@@ -241,7 +255,8 @@ class TwinService:
     def status(self) -> Status:
         alive, active = self.arb.snapshot()
         return Status(self.keys.twin, self.published_scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
-                      self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped)
+                      self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped,
+                      self.replayed)  # fmt: skip
 
     def _select_request(self, raw: bytes) -> Switched | Refused:
         try:
@@ -265,6 +280,8 @@ class TwinService:
     # ---- the run ----
 
     def run(self) -> RunSummary:
+        import zenoh
+
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
@@ -272,8 +289,10 @@ class TwinService:
                                 publish_applied=self.publish_applied)  # fmt: skip
             # Everything a controller may ask for exists before the token says the twin is here.
             declared = [
-                s.declare_subscriber(keys.commands, self._on_command),
-                s.declare_subscriber(keys.all_diagnostics, self._on_diagnostics),
+                # In Zenoh's own thread: no queue of up to 256 samples of 4 MiB behind a Python
+                # thread (zenoh-python's default), and no hand-over between threads per command.
+                s.declare_subscriber(keys.commands, zenoh.handlers.Callback(self._on_command, indirect=False)),
+                s.declare_subscriber(keys.all_diagnostics, zenoh.handlers.Callback(self._on_diagnostics, indirect=False)),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
                 s.declare_queryable(keys.select, self._on_select_query),
