@@ -145,6 +145,33 @@ def test_a_drift_changes_the_motion_from_its_step_on(tmp_path):
     np.testing.assert_allclose(np.diff(drifted[10:]), 1.5 * np.diff(matched[10:]), rtol=1e-9)
 
 
+def test_the_rig_measures_through_the_scenarios_camera(tmp_path):
+    """States are the camera's (one step late, noisy); the recording keeps the plant's poses beside them."""
+    nominal = load_scenario(NOMINAL).with_changes(sensing={"position_noise_um": 0.5, "heading_noise_deg": 3.0,
+                                                           "latency_steps": 1, "dropout": 0.0})  # fmt: skip
+    scenario = tmp_path / "camera.toml"
+    scenario.write_text(nominal.to_toml())
+    record = tmp_path / "camera.mcap"
+    truth = _truth(tmp_path, "truth")
+    port = free_port()
+    rig = subprocess.Popen(cli("rig", str(scenario), "--truth", str(truth), "--listen", loopback_endpoint(port),
+                               "--controller", "zero", "--max-steps", "15", "--record", str(record), "--json"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    wait_listening(port, rig)
+    controller = start_controller("zero", loopback_endpoint(port))
+    finish(rig)
+    controller.wait(timeout=30)
+    rec = read_recording(record)
+    states, truths = rec.states(), rec.truths()
+    assert len(states) == len(truths) == 16 and all(s["detected"] == [True] for s in states)
+    seen = np.array([[s["x_m"][0], s["y_m"][0], s["theta_rad"][0]] for s in states])
+    true = np.array([[t["x_m"][0], t["y_m"][0], t["theta_rad"][0]] for t in truths])
+    assert 0 < np.abs(seen[:, :2] - true[:, :2]).max() < 5e-6  # 0.5 um noise
+    # the heading turns 0.12 rad a step (the AC rotation): the pose of step k is the plant's at k - 1
+    late, now = np.abs(seen[2:, 2] - true[1:-1, 2]).mean(), np.abs(seen[2:, 2] - true[2:, 2]).mean()
+    assert late < 0.08 < now
+
+
 @pytest.mark.parametrize("text,message", [
     ("[[wires]]\nzeta_par_V = 3.0\n", "wires[0].zeta_par_V: must be <= 1"),
     ("[[wires]]\nzeta = 0.2\n", "wires[0].zeta: unknown key"),
