@@ -1,16 +1,36 @@
-"""A controller's diagnostics message for one step: what a controller service puts on its
-``diagnostics/<name>`` key, and what an in-process run records under the same key."""
+"""What a controller's step sends: its command checked by the twin's own rule, and its diagnostics
+message (what a controller service puts on ``diagnostics/<name>``, and what an in-process run
+records under the same key)."""
 
 from __future__ import annotations
 
 import math
 
 import msgspec
+import numpy as np
 
 from controller_service.base import Command
-from nanowire_core.messages import UNSET, Diagnostics, Estimate, encode_json
+from nanowire_core.messages import (
+    UNSET, CommandMessage, Diagnostics, Estimate, MessageRejected, check_command, check_voltages, encode_json,
+)  # fmt: skip
 
 STATUS_CHARS = 1000  # the schema allows 1024: a controller's long status is cut, not refused
+
+
+def checked_command(controller: str, step: int, command: Command, n_electrodes: int, u_bound: float
+                    ) -> CommandMessage:  # fmt: skip
+    """The command as the twin will read it, checked as the twin checks it (``check_command``);
+    raises MessageRejected with the reason it would be refused."""
+    try:
+        u = np.asarray(command.u_V, dtype=float)
+        ac_scale = float(command.ac_scale)
+    except (TypeError, ValueError) as exc:
+        raise MessageRejected(f"the command is not numbers: {exc}") from None
+    if u.ndim != 1:
+        raise MessageRejected(check_voltages(u, n_electrodes, u_bound))
+    message = CommandMessage(controller, int(step), u.tolist(), ac_scale)
+    check_command(message, n_electrodes, u_bound)
+    return message
 
 
 def diagnostics_payload(controller: str, step: int, command: Command, fallback: bool = False,

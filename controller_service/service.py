@@ -13,7 +13,6 @@ budget (``controller_service.worker``): the twin always hears an answer in time.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 
@@ -21,12 +20,13 @@ import numpy as np
 import zenoh
 
 from controller_service.base import Command, Diagnostics, Observation
+from controller_service.diagnostics import checked_command, diagnostics_payload
 from controller_service.worker import StepResult, SupervisedController, WorkerError
 from nanowire_core.bus import JSON, Keys
 from nanowire_core.ratelog import RateLimitedLog
 from nanowire_core.messages import (
-    AC_SCALE_MAX, DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, check_voltages, decode_event, decode_json,
-    decode_state, encode_command, encode_json, voltages_ok,
+    DEFAULT_LIMITS, Limits, MessageRejected, StateMessage, decode_event, decode_json,
+    decode_state, encode_command,
 )  # fmt: skip
 
 log = logging.getLogger("controller_service")
@@ -254,38 +254,17 @@ class ControllerService:
                           detected=state.detected)  # fmt: skip
         result = self.controller.step(obs, run.budget)
         cmd = result.command
-        # What goes on the bus is checked like anything the twin receives: a controller's NaN or
-        # wrong length would only be refused there, and lockstep would wait for its watchdog.
-        reason = None if voltages_ok(cmd.u_V, run.n_electrodes, run.u_bound) else check_voltages(
-            cmd.u_V, run.n_electrodes, run.u_bound)
-        if reason is None and not (math.isfinite(cmd.ac_scale) and 0.0 <= cmd.ac_scale <= AC_SCALE_MAX):
-            reason = f"ac_scale {cmd.ac_scale!r} outside 0..{AC_SCALE_MAX:g}"
-        if reason:
+        # What goes on the bus is checked like anything the twin receives, by the twin's own rule: a
+        # controller's NaN or wrong length would only be refused there, and lockstep would wait.
+        try:
+            checked_command(self.name, obs.step, cmd, run.n_electrodes, run.u_bound)
+        except MessageRejected as exc:
             cmd = Command(np.zeros(run.n_electrodes), 1.0, Diagnostics(cmd.diagnostics.solve_time_s, None,
-                          f"fallback: the controller's command is not valid ({reason}); zero volts"))  # fmt: skip
+                          f"fallback: the controller's command is not valid ({exc}); zero volts"))  # fmt: skip
             result = StepResult(cmd, fallback=True)
         run.pub_cmd.put(encode_command(self.name, obs.step, cmd.u_V, cmd.ac_scale))
         self.commands_sent += 1
-        d = cmd.diagnostics
-        cost = d.cost if d.cost is not None and np.isfinite(d.cost) else None
-        message = {
-            "controller": self.name,
-            "step": obs.step,
-            "solve_time_s": float(d.solve_time_s) if np.isfinite(d.solve_time_s) else 0.0,
-            "cost": None if cost is None else float(cost),
-            "status": str(d.status)[:1000],
-            "fallback": result.fallback,
-            "worker_restarts": self.controller.restarts,
-        }
-        estimate = d.extra.get("estimate")
-        if estimate is not None and not result.fallback:
-            message["estimate"] = estimate
-        try:
-            payload = encode_json(message)
-        except ValueError:  # a non-finite estimate: the diagnostics go without it
-            message.pop("estimate", None)
-            payload = encode_json(message)
-        run.pub_diag.put(payload)
+        run.pub_diag.put(diagnostics_payload(self.name, obs.step, cmd, result.fallback, self.controller.restarts))
 
 
 class _Run:

@@ -10,9 +10,9 @@ import numpy as np
 
 from controller_service import registry
 from controller_service.base import Controller, Observation
-from controller_service.diagnostics import diagnostics_payload
+from controller_service.diagnostics import checked_command, diagnostics_payload
 from nanowire_core.bus import Keys
-from nanowire_core.messages import CommandMessage, MessageRejected, check_voltages, encode_command
+from nanowire_core.messages import MessageRejected, encode_command
 from twin.plant import open_plant
 from twin.progress import RunProgress
 from twin.run import Run, Sink, reject_key
@@ -109,18 +109,12 @@ def _checked(run: Run, keys: Keys, name: str, k: int, cmd, rejected: list) -> np
     """The command's voltages if the twin would apply them, else None (rejected and recorded,
     with the payload a controller service would have sent)."""
     try:
-        u = np.asarray(cmd.u_V, dtype=float)
-        ac_scale = float(cmd.ac_scale)
-        if u.ndim != 1:
-            raise MessageRejected(check_voltages(u, run.n_electrodes, run.scenario.device.u_bound_V))
-        run.check(CommandMessage(name, k, u.tolist(), ac_scale))
-        return u
-    except (MessageRejected, TypeError, ValueError) as exc:
-        reason = str(exc) if isinstance(exc, MessageRejected) else f"the command is not numbers: {exc}"
-        rejected.append((k, reason))
+        return np.asarray(checked_command(name, k, cmd, run.n_electrodes, run.scenario.device.u_bound_V).u_V)
+    except MessageRejected as exc:
+        rejected.append((k, str(exc)))
         try:
             raw = encode_command(name, k, np.ravel(cmd.u_V), cmd.ac_scale)
         except Exception:  # not even encodable: nothing of it to keep
             raw = b""
-        run.reject(reason, reject_key(keys, "command", name), name, k, raw)
+        run.reject(str(exc), reject_key(keys, "command", name), name, k, raw)
         return None
