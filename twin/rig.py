@@ -209,7 +209,9 @@ class Drifts:
 
 class RigService(TwinService):
     """The twin service as a device: the truth's plant, the nominal told, the applied command
-    published, commands through the amplifier, drifts at their steps."""
+    published, commands through the amplifier, drifts at their steps. In realtime mode every
+    voltage the service applies, a controller's or its own zero volts, goes through ``_apply``:
+    the one method overridden here."""
 
     def __init__(self, nominal: Scenario, truth: Truth, session, keys, **kwargs) -> None:
         stepped = truth_scenario(nominal, truth)
