@@ -2,7 +2,7 @@
 scenario (the truth 30 % off the nominal; camera 0.5 um / 3 degrees, one step late, 2 % lost) is
 run in process and recorded, then calibrated from the recording; prints each wire's relative error
 of zeta_par and epsilon and whether the standard errors cover the truth (within 2 of them).
-Usage: python bench/calibrate.py [--cases 10] [--steps 300] [--seed 0]
+Usage: python bench/calibrate.py [--cases 10] [--steps 300] [--seed 0] [--hold 3] [--amplitude 1]
 """
 
 from __future__ import annotations
@@ -30,10 +30,11 @@ KEYS = {"zeta_par": "zeta_par_V", "zeta_perp": "zeta_perp_V", "epsilon": "epsilo
 COVER_SIGMA = 2.0  # a standard error covers the truth when the error is within this many of it
 
 
-def calibrate_case(index: int, steps: int, seed: int, folder: Path) -> list[dict]:
-    """One case: a row per wire with the relative error, std error and cover of each parameter."""
+def calibrate_case(index: int, steps: int, seed: int, folder: Path, **plan) -> list[dict]:
+    """One case: a row per wire with the relative error, std error and cover of each parameter
+    (``plan``: excitation_plan's settings)."""
     truth = family_scenario(FAMILY, index, seed)
-    plan = Scenario.from_dict(excitation_plan(Scenario.from_dict(truth), steps))
+    plan = Scenario.from_dict(excitation_plan(Scenario.from_dict(truth), steps, **plan))
     path = folder / f"case-{index}.mcap"
     with Recorder(path, plan.to_dict(), metadata={"command": "bench"}) as rec:
         run_in_process(plan, record=rec, stop_on_success=False)
@@ -55,9 +56,12 @@ def main() -> None:
     ap.add_argument("--cases", type=int, default=10)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hold", type=int, default=3, help="the excitation's hold_steps")
+    ap.add_argument("--amplitude", type=float, default=1.0, help="the excitation's amplitude")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [r for i in range(a.cases) for r in calibrate_case(i, a.steps, a.seed, Path(tmp))]
+        rows = [r for i in range(a.cases) for r in calibrate_case(
+            i, a.steps, a.seed, Path(tmp), hold_steps=a.hold, amplitude=a.amplitude)]  # fmt: skip
     print(f"{platform.node()} {platform.machine()}: {a.cases} cases, {len(rows)} wires, {a.steps} steps each")
     print(f"{'case':>4} {'wire':>4} " + " ".join(f"{k + ' %':>12}" for k in KEYS))
     for r in rows:
