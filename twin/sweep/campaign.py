@@ -46,6 +46,7 @@ def run_sweep(spec_path: Path | str, out_dir: Path | str, *, scheduler: str | No
                     futures.append(client.submit(run_case, c, blobs[k], fmus[k].name, limit,
                                                  str(record_dir) if record_dir else None, key=f"case-{c.id}",
                                                  pure=False))  # fmt: skip
+                _upgrade_header(results)
                 new = not results.exists()
                 with results.open("a", newline="") as f, tqdm(total=len(todo), disable=not progress, unit="case",
                                                                desc=spec.path.stem) as bar:  # fmt: skip
@@ -64,3 +65,21 @@ def run_sweep(spec_path: Path | str, out_dir: Path | str, *, scheduler: str | No
             if cluster is not None:
                 cluster.close()
     return read_results(results)
+
+
+def _upgrade_header(results: Path) -> None:
+    """A results.csv of an earlier version (other columns) rewritten under today's, its rows kept
+    (a column it lacked left blank), so that appended rows line up with the header."""
+    if not results.exists():
+        return
+    with results.open(newline="") as f:
+        header = next(csv.reader(f), None)
+    if header is None or header == RESULT_COLUMNS:
+        return
+    rows = read_results(results)
+    tmp = results.with_name(results.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=RESULT_COLUMNS, extrasaction="ignore", restval="")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, results)

@@ -19,8 +19,8 @@ from twin.sweep.spec import ControllerSpec, Spec, SpecError
 RESULT_COLUMNS = [
     "case", "family", "scenario", "controller", "rows", "cols", "wires", "mismatch", "noise", "seed",
     "success", "steps", "floor_steps", "steps_per_floor", "max_final_error_um", "final_error_um",
-    "collisions", "solve_median_ms", "solve_p95_ms", "estimate_error_300_pct", "estimate_error_pct", "wall_s",
-    "error",
+    "collisions", "solve_median_ms", "solve_p95_ms", "path_ratio_median", "path_ratio_max",
+    "estimate_error_300_pct", "estimate_error_pct", "wall_s", "error",
 ]  # fmt: skip
 ESTIMATE_CHECK_STEP = 300  # the estimates' error is reported after this many steps, and at the end
 
@@ -148,7 +148,7 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
                    steps_per_floor=round(s.steps / floor, 3) if s.success and floor > 0 else "",
                    max_final_error_um=s.max_final_error_um, final_error_um=" ".join(f"{e:.3f}" for e in s.final_error_um),
                    collisions=result.collisions, solve_median_ms=s.solve_ms["median"],
-                   solve_p95_ms=s.solve_ms["p95"])  # fmt: skip
+                   solve_p95_ms=s.solve_ms["p95"], **_path_ratios(result.states, scenario.targets_m()))  # fmt: skip
         if s.error is not None:
             row["error"] = s.error[:500]
         elif result.timed_out:
@@ -157,6 +157,20 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
         row["error"] = f"{type(exc).__name__}: {exc}"[:500]
     row["wall_s"] = round(time.perf_counter() - t0, 3)
     return row
+
+
+def _path_ratios(states: np.ndarray, targets_m: np.ndarray) -> dict:
+    """Each wire's path length over its start-to-target distance (1: straight there; how much the
+    one shared field made it zig-zag), median and largest over the wires."""
+    n = len(targets_m)
+    xy = np.stack([states[:, :n], states[:, n:2 * n]], axis=-1)  # (steps + 1, n, 2)
+    path = np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=-1), axis=0)
+    distance = np.linalg.norm(targets_m - xy[0], axis=-1)
+    away = distance > 1e-9  # a wire that starts on its target has no ratio
+    if not np.any(away):
+        return {"path_ratio_median": "", "path_ratio_max": ""}
+    ratio = path[away] / distance[away]
+    return {"path_ratio_median": round(float(np.median(ratio)), 3), "path_ratio_max": round(float(np.max(ratio)), 3)}
 
 
 class _EstimateErrors:
