@@ -7,20 +7,26 @@ one-step innovation r_j = z_{j+1} - F(z_j, u_j) is, for a model that matches the
 
 with e the camera's noise of one measured pose (variance c, per coordinate) and w the plant's
 Brownian increment over the step (variance q, per coordinate): a stream of variance 2c + q whose
-neighbours are correlated (-c between r_j and r_{j+1}). Two chi-square statistics over a sliding
-window of W innovations, per wire, each with a false-alarm probability of ``alpha / 2`` per step:
+neighbours are correlated (-c between r_j and r_{j+1}); the position coordinates also get what the
+camera's heading error makes of the predicted displacement d_j (``extra_var``). Over a sliding
+window of W innovations, with that covariance C (tridiagonal: consecutive innovations share a
+frame), three chi-square statistics per wire, each with a false-alarm probability of
+``alpha / 3`` per step:
 
-- **bias** (positions): the window's summed position innovation. The camera's noise telescopes in
-  the sum, so its covariance is exact and small (the noise of the frames at the ends of runs of
-  consecutive innovations, plus q per innovation), while a model error (a zeta changed by 20 %)
-  adds up over the window: s' V^-1 s is chi-square with 2 degrees of freedom.
+- **gain** (positions, 1 degree of freedom): a wire whose zeta changed moves by (1 + g) times its
+  predicted displacement, so r_j = g d_j + noise. The generalised least-squares statistic
+  (d' C^-1 r)^2 / (d' C^-1 d), summed over x and y, is chi-square with one degree of freedom
+  for a matching model and grows with the distance the wire was predicted to move.
+- **bias** (positions, 2): the window's summed position innovation, s' V^-1 s, for an error that
+  does not scale with the motion. The camera's noise telescopes in the sum: V holds the noise of
+  the frames at the ends of each run of consecutive innovations, plus q per innovation.
 - **spread** (x, y, heading): the sum of the squared normalised innovations. Its neighbours are
   correlated, so it is matched by a scaled chi-square (Satterthwaite: the mean and variance the
   correlation gives) rather than chi-square with 3W degrees of freedom.
 
 An innovation whose wire was not detected at either end is left out (a held pose is no new
-measurement). A wire alarms when either statistic passes its threshold, once per excursion: it
-alarms again only after both have been below their thresholds for a whole window.
+measurement). A wire alarms when a statistic passes its threshold, once per excursion: it alarms
+again only after all have been below their thresholds for a whole window.
 """
 
 from __future__ import annotations
@@ -33,19 +39,32 @@ from scipy import stats
 
 ALPHA = 1e-7  # false alarms per wire and step: none expected in 5,000 steps of 12 wires on each of 10 runs
 WINDOW = 50  # innovations per window: 5 s at 10 steps/s, the time a drift has to be found in
+STATISTICS = ("gain", "bias", "spread")
 
 
 @dataclass(frozen=True)
 class DriftVerdict:
-    """One wire's test after an innovation: its statistics, their thresholds, and whether this
-    innovation starts an alarm."""
+    """One wire's test after an innovation: its statistics and their thresholds (by name, as in
+    STATISTICS), the estimated gain (how much more than predicted the wire moved), and whether
+    this innovation starts an alarm."""
 
     wire: int
-    bias: float
-    bias_threshold: float
-    spread: float
-    spread_threshold: float
+    values: dict[str, float]
+    thresholds: dict[str, float]
+    gain: float
     alarm: bool
+
+    @property
+    def over(self) -> list[str]:
+        return [k for k in STATISTICS if self.values[k] > self.thresholds[k]]
+
+
+@dataclass(frozen=True)
+class _Sample:
+    step: int
+    r: np.ndarray  # (3,) x, y, theta
+    d: np.ndarray  # (2,) the predicted displacement
+    extra: float  # variance added to each position coordinate
 
 
 class WireDriftTest:
@@ -60,53 +79,67 @@ class WireDriftTest:
         if np.any(self.var <= 0):
             raise ValueError("the noise model must give every coordinate a positive variance")
         self.window = window
-        self.bias_threshold = float(stats.chi2.isf(alpha / 2, 2))
+        a = alpha / len(STATISTICS)
         # lag-one correlation of each normalised coordinate, and the spread's scaled chi-square
         rho = -self.c / self.var
         mean = 3.0 * window
         var = 2.0 * 3 * window + 4.0 * float(np.sum(rho**2)) * (window - 1)
         scale, dof = var / (2 * mean), 2 * mean**2 / var
-        self.spread_threshold = float(scale * stats.chi2.isf(alpha / 2, dof))
-        self._r: deque[tuple[int, np.ndarray, float]] = deque(maxlen=window)  # (step, innovation (3,), extra)
+        self.thresholds = {"gain": float(stats.chi2.isf(a, 1)), "bias": float(stats.chi2.isf(a, 2)),
+                           "spread": float(scale * stats.chi2.isf(a, dof))}  # fmt: skip
+        self._samples: deque[_Sample] = deque(maxlen=window)
         self._alarmed = False
         self._quiet = 0
 
     def reset(self) -> None:
-        self._r.clear()
+        self._samples.clear()
         self._alarmed = False
         self._quiet = 0
 
-    def add(self, step: int, innovation, extra_var: float = 0.0) -> DriftVerdict | None:
-        """The innovation from step to step + 1 (x, y, theta; heading wrapped); None until the
-        window is full. ``extra_var``: what this step adds to each position coordinate beyond the
-        noise model (a shadow's: the predicted displacement turned by the camera's heading error)."""
-        self._r.append((int(step), np.asarray(innovation, dtype=float), float(extra_var)))
-        if len(self._r) < self.window:
+    def add(self, step: int, innovation, motion=None, extra_var: float = 0.0) -> DriftVerdict | None:
+        """The innovation from step to step + 1 (x, y, theta; heading wrapped), the displacement
+        (x, y) the model predicted for that step, and what this step adds to each position
+        coordinate beyond the noise model; None until the window is full."""
+        d = np.zeros(2) if motion is None else np.asarray(motion, dtype=float)[:2]
+        self._samples.append(_Sample(int(step), np.asarray(innovation, dtype=float), d, float(extra_var)))
+        if len(self._samples) < self.window:
             return None
-        bias, spread = self._statistics()
-        over = bias > self.bias_threshold or spread > self.spread_threshold
+        values, gain = self._statistics()
+        over = any(values[k] > self.thresholds[k] for k in STATISTICS)
         alarm = over and not self._alarmed
         if over:
             self._alarmed, self._quiet = True, 0
         else:  # re-armed after a whole window below the thresholds: one alarm per excursion
             self._quiet += 1
             self._alarmed = self._alarmed and self._quiet < self.window
-        return DriftVerdict(self.wire, bias, self.bias_threshold, spread, self.spread_threshold, alarm)
+        return DriftVerdict(self.wire, values, self.thresholds, gain, alarm)
 
-    def _statistics(self) -> tuple[float, float]:
-        steps = np.array([s for s, _, _ in self._r])
-        r = np.array([v for _, v, _ in self._r])
-        extra = np.array([e for _, _, e in self._r])
+    def _statistics(self) -> tuple[dict[str, float], float]:
+        s = self._samples
+        steps = np.array([x.step for x in s])
+        r = np.array([x.r for x in s])
+        d = np.array([x.d for x in s])
+        extra = np.array([x.extra for x in s])
         var = np.tile(self.var, (len(steps), 1))
         var[:, :2] += extra[:, None]
         spread = float(np.sum(r**2 / var))
         # the summed position innovation: a frame inside a run of consecutive innovations cancels,
         # each run's two end frames stay, each innovation adds its step's Brownian increment
-        runs = 1 + int(np.count_nonzero(np.diff(steps) != 1))
+        consecutive = np.diff(steps) == 1
+        runs = 1 + int(np.count_nonzero(~consecutive))
         v = 2 * runs * self.c[:2] + len(steps) * self.q[:2] + extra.sum()
-        s = r[:, :2].sum(axis=0)
-        bias = float(np.sum(s**2 / v))
-        return bias, spread
+        total = r[:, :2].sum(axis=0)
+        bias = float(np.sum(total**2 / v))
+        # the gain: generalised least squares of the innovations on the predicted displacement
+        num = den = 0.0
+        for k in range(2):
+            cov = np.diag(var[:, k]) - np.diag(np.where(consecutive, self.c[k], 0.0), 1) \
+                - np.diag(np.where(consecutive, self.c[k], 0.0), -1)  # fmt: skip
+            w = np.linalg.solve(cov, d[:, k])
+            num += float(w @ r[:, k])
+            den += float(w @ d[:, k])
+        gain_stat, gain = (num**2 / den, num / den) if den > 0 else (0.0, 0.0)
+        return {"gain": gain_stat, "bias": bias, "spread": spread}, gain
 
 
 class DriftTest:
@@ -117,15 +150,18 @@ class DriftTest:
         step_var = np.atleast_2d(step_var)
         self.wires = [WireDriftTest(i, camera_var, step_var[i], window, alpha) for i in range(len(step_var))]
 
-    def add(self, step: int, innovations: np.ndarray, valid: np.ndarray,
+    def add(self, step: int, innovations: np.ndarray, valid: np.ndarray, motion: np.ndarray | None = None,
             extra_var: np.ndarray | None = None) -> list[DriftVerdict]:  # fmt: skip
         """innovations (n, 3) from step to step + 1; valid (n,): which wires were measured at both
-        ends; extra_var (n,): as WireDriftTest.add's. The verdicts of the wires whose window is full."""
+        ends; motion (n, 2) and extra_var (n,): as WireDriftTest.add's. The verdicts of the wires
+        whose window is full."""
+        n = len(self.wires)
+        motion = np.zeros((n, 2)) if motion is None else np.asarray(motion, dtype=float)
+        extra = np.zeros(n) if extra_var is None else np.asarray(extra_var, dtype=float)
         out = []
-        extra = np.zeros(len(self.wires)) if extra_var is None else np.asarray(extra_var, dtype=float)
-        for test, r, ok, e in zip(self.wires, innovations, valid, extra):
+        for test, r, ok, d, e in zip(self.wires, innovations, valid, motion, extra):
             if ok:
-                verdict = test.add(step, r, e)
+                verdict = test.add(step, r, d, e)
                 if verdict is not None:
                     out.append(verdict)
         return out

@@ -224,21 +224,22 @@ class Shadow:
                     self.shadow_id, j + 1, h, model, r[:, 0].tolist(), r[:, 1].tolist(), r[:, 2].tolist(),
                     valid.tolist())))  # fmt: skip
                 if model == "nominal" and h == 1:
-                    out += self._test(j, r, valid, np.linalg.norm(pred[:, :2] - start.poses[:, :2], axis=1), after)
+                    out += self._test(j, r, valid, pred[:, :2] - start.poses[:, :2], after)
         out += self._learn(j, after)
         return out
 
-    def _test(self, j: int, r: np.ndarray, valid: np.ndarray, moved: np.ndarray, after: Measured):
-        """The drift test of the one-step residuals: a ``drift`` event for each wire that alarms."""
+    def _test(self, j: int, r: np.ndarray, valid: np.ndarray, motion: np.ndarray, after: Measured):
+        """The drift test of the one-step residuals, given the displacements (n, 2) predicted: a
+        ``drift`` event for each wire that alarms."""
         out = []
-        for v in self.drift.add(j, r, valid, (moved * self.heading_sd) ** 2):
+        extra = (np.linalg.norm(motion, axis=1) * self.heading_sd) ** 2
+        for v in self.drift.add(j, r, valid, motion, extra):
             if v.alarm:
                 self.stats.alarms += 1
-                statistic = "bias" if v.bias > v.bias_threshold else "spread"
-                detail = {"wire": v.wire, "device": self.device_id, "statistic": statistic,
-                          "bias": round(v.bias, 3), "bias_threshold": round(v.bias_threshold, 3),
-                          "spread": round(v.spread, 3), "spread_threshold": round(v.spread_threshold, 3),
-                          "window": self.drift.wires[v.wire].window}  # fmt: skip
+                detail = {"wire": v.wire, "device": self.device_id, "statistics": v.over,
+                          "gain": round(v.gain, 4), "window": self.drift.wires[v.wire].window,
+                          **{k: round(x, 3) for k, x in v.values.items()},
+                          **{f"{k}_threshold": round(x, 3) for k, x in v.thresholds.items()}}  # fmt: skip
                 out.append(self._put(self.keys.events, Event("drift", after.step, after.t_s, detail)))
         return out
 

@@ -14,13 +14,20 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from nanowire_core.bus import JSON, Keys
-from nanowire_core.messages import DEFAULT_LIMITS, MessageRejected, decode_command, decode_event, decode_state
+from nanowire_core.messages import (
+    DEFAULT_LIMITS,
+    MessageRejected,
+    decode_command,
+    decode_event,
+    decode_state,
+)
 
 log = logging.getLogger("twin.shadow")
 
@@ -128,8 +135,9 @@ class ShadowService:
                 self.session.declare_subscriber(self.device.command, self._on("command")),
                 self.session.declare_subscriber(self.device.events, self._on("event"))]  # fmt: skip
         publishers: dict[str, object] = {}
-        log.info("shadow %s follows %s (%s, %d wires)", self.shadow_id, self.device.twin, scenario.name,
-                 scenario.n_wires)  # fmt: skip
+        # said once subscribed: a State from now on is followed
+        print(f"shadow {self.shadow_id} follows {self.device.twin} ({scenario.name}, {scenario.n_wires} wires)",
+              file=sys.stderr, flush=True)  # fmt: skip
         try:
             while not self._stop.is_set():
                 try:

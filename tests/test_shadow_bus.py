@@ -1,0 +1,138 @@
+"""`twin shadow` with real processes on loopback: a device (a realtime twin that publishes the
+commands it applied, or `twin rig` with a hidden drift), a controller and a shadow. A matched
+device raises no drift alarm; a wire whose zeta_par changes by 20 % mid-run is named within 50
+steps; twelve wires at 10 steps/s leave no backlog (the shadow's cost per State is printed)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+from busutil import ENV, cli, start_twin, stop_all, wait_listening
+
+from nanowire_core.bus import free_port, loopback_endpoint
+from nanowire_core.scenario import load_scenario
+from twin.recording.reader import read_recording
+
+SENSING = {"position_noise_um": 0.5, "heading_noise_deg": 3.0, "latency_steps": 1, "dropout": 0.02}
+
+
+def _scenario(tmp_path: Path, steps: int) -> Path:
+    sc = load_scenario("paper-two-stage-3-k800").with_changes(
+        name="shadowed", run={"noise": True, "seed": 3, "max_steps": steps, "mode": "realtime"}, sensing=SENSING)  # fmt: skip
+    path = tmp_path / "scenario.toml"
+    path.write_text(sc.to_toml())
+    return path
+
+
+def _twelve_wires(tmp_path: Path, steps: int) -> Path:
+    """paper-mpc-6's wires and six more beside them, 20 um away."""
+    sc = load_scenario("paper-mpc-6")
+    wires = [dict(w) for w in sc.to_dict()["wires"]]
+    more = []
+    for w in wires:
+        m = dict(w)
+        for key in ("y_um", "target_y_um"):
+            m[key] = w[key] + 20.0 if w[key] < 250.0 else w[key] - 20.0
+        more.append(m)
+    sc = sc.with_changes(name="twelve", wires=wires + more, sensing=SENSING,
+                         run={"noise": True, "seed": 5, "max_steps": steps, "mode": "realtime"})  # fmt: skip
+    path = tmp_path / "twelve.toml"
+    path.write_text(sc.to_toml())
+    return path
+
+
+def start_shadow(endpoint: str, device: str, record: Path) -> subprocess.Popen:
+    """A shadow that follows device once it has said so (subscribed), before any controller starts."""
+    proc = subprocess.Popen(cli("shadow", "--follow", device, "--connect", endpoint, "--once", "--json",
+                                "--record", str(record), "--device-timeout", "60"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    line = proc.stderr.readline()
+    assert f"follows {device}" in line, line + proc.stderr.read()
+    return proc
+
+
+def start_controller(name: str, endpoint: str, device: str) -> subprocess.Popen:
+    return subprocess.Popen(cli("controller", "--controller", name, "--connect", endpoint, "--twin-id", device,
+                                "--once"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+
+
+def _summary(proc: subprocess.Popen, timeout_s: float = 240.0) -> dict:
+    out, err = proc.communicate(timeout=timeout_s)
+    assert proc.returncode == 0, err
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _drift_events(record: Path) -> list[dict]:
+    return [e for e in read_recording(record).events("shadow0") if e["kind"] == "drift"]
+
+
+def test_a_matched_twin_followed_over_the_bus_raises_no_alarm(tmp_path):
+    record = tmp_path / "shadow.mcap"
+    twin, endpoint = start_twin(str(_scenario(tmp_path, 150)), "--publish-applied", "--controller", "two-stage")
+    shadow = start_shadow(endpoint, "twin0", record)
+    controller = start_controller("two-stage", endpoint, "twin0")
+    try:
+        summary = _summary(shadow)
+        twin.communicate(timeout=60)
+    finally:
+        stop_all(twin, shadow, controller)
+    assert summary["states"] == 151 and summary["predicted"] >= 146, summary
+    assert summary["drift_alarms"] == 0 and summary["dropped"] == 0, summary
+    topics = read_recording(record).topics()
+    for key in ("nanowire/twin0/state", "nanowire/twin0/command", "nanowire/shadow0/shadow/prediction",
+                "nanowire/shadow0/shadow/residual", "nanowire/shadow0/shadow/estimate"):  # fmt: skip
+        assert topics.get(key, 0) >= 140, (key, topics)
+    assert not _drift_events(record)
+
+
+def start_rig(scenario: Path, truth: Path, *args: str) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    endpoint = loopback_endpoint(port)
+    proc = subprocess.Popen(cli("rig", str(scenario), "--truth", str(truth), "--listen", endpoint, "--json", *args),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    wait_listening(port, proc)
+    return proc, endpoint
+
+
+@pytest.mark.parametrize("drift", [False, True], ids=["matched", "drifted"])
+def test_a_rig_whose_wire_drifts_mid_run_is_named_within_50_steps(tmp_path, drift):
+    truth = tmp_path / "truth.toml"
+    truth.write_text("[[wires]]\n[[wires]]\n[[wires]]\n"
+                     + ("[[drift]]\nstep = 100\nwire = 0\nzeta_par_factor = 1.2\n" if drift else ""))  # fmt: skip
+    record = tmp_path / "shadow.mcap"
+    rig, endpoint = start_rig(_scenario(tmp_path, 200), truth, "--controller", "two-stage")
+    shadow = start_shadow(endpoint, "rig0", record)
+    controller = start_controller("two-stage", endpoint, "rig0")
+    try:
+        summary = _summary(shadow)
+        rig.communicate(timeout=60)
+    finally:
+        stop_all(rig, shadow, controller)
+    events = _drift_events(record)
+    if not drift:
+        assert summary["drift_alarms"] == 0 and not events, events
+        return
+    assert events, summary
+    assert events[0]["detail"]["wire"] == 0 and 100 < events[0]["step"] <= 150, events
+    assert {e["detail"]["wire"] for e in events} == {0}, events
+
+
+def test_twelve_wires_at_10_steps_per_second_leave_no_backlog(tmp_path):
+    record = tmp_path / "shadow.mcap"
+    twin, endpoint = start_twin(str(_twelve_wires(tmp_path, 150)), "--publish-applied", "--controller", "zero")
+    shadow = start_shadow(endpoint, "twin0", record)
+    controller = start_controller("zero", endpoint, "twin0")
+    try:
+        summary = _summary(shadow)
+        twin.communicate(timeout=60)
+    finally:
+        stop_all(twin, shadow, controller)
+    print(f"shadow of 12 wires: cost per State {summary['cost_ms']}, largest backlog {summary['backlog_max']}")
+    assert summary["states"] == 151 and summary["predicted"] >= 146, summary
+    # a State and its command at a time, never a step behind, and far within the 100 ms of a step
+    assert summary["backlog_max"] <= 3, summary
+    assert summary["cost_ms"]["p95"] < 50.0, summary
+    assert summary["drift_alarms"] == 0, summary
