@@ -100,7 +100,7 @@ def test_every_disk_sits_at_its_own_voltage():
     iso[np.arange(M), 3 * np.arange(M)] = 1 / math.pi**2  # plain superposition of isolated disks
     old = np.abs(_potential_on_disks(rows, cols, iso.T) - np.eye(M)[:, :, None])
     assert old.max() > 0.15  # a neighbour at 0.16 V per volt and more
-    assert residual.max() < 0.02, residual.max()
+    assert residual.max() < 0.011, residual.max()  # docs/physics.md: within 1.1 % (1.04 % at worst)
     assert residual.mean() < 0.003
 
 
