@@ -14,13 +14,18 @@ def test_solve_times_are_exact_until_the_capacity_then_bounded():
         st.add(float(v))
     exact = solve_stats_ms(list(values))
     assert solve_stats_ms(st) == exact
-    for v in np.random.default_rng(4).exponential(0.01, 200_000):
+    # then 100,000 slow solves and 100,000 fast ones: a uniform sample of everything holds about
+    # half slow ones; a sample that froze at its capacity, or kept only the latest, holds none
+    rng = np.random.default_rng(4)
+    for v in np.concatenate([rng.exponential(0.1, 100_000), rng.exponential(0.001, 100_000)]):
         st.add(float(v))
     st.add(5.0)  # the maximum is always exact, sampled or not
     assert st.count == 201_001 and st.values().size == 1000, "memory does not grow with the steps"
+    slow = np.mean(st.values() > 0.02)  # P(> 20 ms): 0.82 for the slow ones, 0 for the fast
+    assert 0.41 - 0.06 < slow < 0.41 + 0.06, slow
     stats = solve_stats_ms(st)
     assert stats["max"] == 5000.0
-    assert abs(stats["median"] - np.log(2) * 10.0) < 1.0, stats  # the median of the exponential, sampled
+    assert stats["p95"] > 100.0, stats  # from the slow half
 
 
 def test_equal_runs_report_equally():
