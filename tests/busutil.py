@@ -101,6 +101,25 @@ class StateWatcher:
             s.undeclare()
 
 
+def wait_on_disk(part: Path, step: int, timeout_s: float = 10.0) -> int:
+    """Until the recording being written to part holds the State of step (or a later one): what a
+    crash would leave. Returns the last step on disk."""
+    from twin.recording import read_recording
+
+    deadline = time.monotonic() + timeout_s
+    last = -1
+    while time.monotonic() < deadline:
+        try:
+            states = read_recording(part).states()
+        except Exception:  # the file may be empty or in the middle of its first chunk
+            states = []
+        last = states[-1]["step"] if states else -1
+        if last >= step:
+            return last
+        time.sleep(0.1)
+    raise AssertionError(f"{part} did not hold step {step} within {timeout_s} s (last on disk: {last})")
+
+
 def finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[str, str]:
     try:
         return proc.communicate(timeout=timeout_s)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 import signal
 import subprocess
 import time
@@ -11,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from busutil import (
-    StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all, summary_of, ENV,
+    StateWatcher, cli, client_session, finish, start_controller, start_twin, stop_all, summary_of, wait_listening,
+    wait_on_disk, ENV,
 )  # fmt: skip
 from twin.recording import read_recording
 from nanowire_core.scenario import load_scenario
@@ -32,6 +35,7 @@ def test_run_across_processes_records_one_state_per_step(tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = summary_of(proc.stdout)
     assert summary["success"] is True and summary["max_final_error_um"] <= 5.0
+    assert summary["recording"] == str(rec), "over the bus the summary names its recording"
     r = read_recording(rec)
     assert r.complete
     steps = [s["step"] for s in r.states()]
@@ -149,22 +153,22 @@ def test_plain_zenoh_client_reads_states_and_drives_the_twin(tmp_path):
 
 def test_sigkill_of_twin_then_recover_keeps_every_flushed_step(tmp_path):
     rec = tmp_path / "crash.mcap"
+    part = rec.with_name(rec.name + ".part")
     twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "10000000", record=rec)
     ctrl = start_controller("zero", ep)
     try:
         with client_session(ep) as session:
             watcher = StateWatcher(session)
             watcher.wait_step(100)
-            time.sleep(2.5)
-            t_kill = time.monotonic()
+            seen = watcher.last_step
+            # flushed while the run goes on (at least once a second; 10 s before this fails)
+            on_disk = wait_on_disk(part, seen)
             twin.send_signal(signal.SIGKILL)
             twin.wait()
             watcher.close()
     finally:
         stop_all(twin, ctrl)
-    part = rec.with_name(rec.name + ".part")
     assert part.exists() and not rec.exists()
-    flushed_before = max(step for step, t in watcher.seen if t <= t_kill - 1.1)
     info = subprocess.run(cli("info", str(part), "--json"), capture_output=True, text=True, env=ENV, timeout=60)
     assert info.returncode == 0, info.stderr
     assert json.loads(info.stdout)["complete"] is False
@@ -174,7 +178,7 @@ def test_sigkill_of_twin_then_recover_keeps_every_flushed_step(tmp_path):
     assert r.complete
     steps = [s["step"] for s in r.states()]
     assert steps == list(range(len(steps))), "recovered states are consecutive from step 0"
-    assert steps[-1] >= flushed_before, f"lost more than the last second: {steps[-1]} < {flushed_before}"
+    assert steps[-1] >= on_disk >= seen, f"lost what was on disk: {steps[-1]} < {on_disk}"
 
 
 def test_resimulate_noise_on_run_reports_zero_deviation(tmp_path):
@@ -192,16 +196,31 @@ def test_resimulate_noise_on_run_reports_zero_deviation(tmp_path):
     assert read_recording(rec).scenario["run"]["noise"] is True
 
 
-def test_replay_publishes_recorded_states_with_their_timing(tmp_path):
-    rec = tmp_path / "short.mcap"
-    proc = subprocess.run(cli("run", "one-wire", "--controller", "zero", "--max-steps", "40", "--record", str(rec),
+@pytest.fixture(scope="module")
+def paced_recording(tmp_path_factory) -> Path:
+    """40 steps of 20 ms on the clock: a recording whose timing a replay can be held to."""
+    tmp = tmp_path_factory.mktemp("paced")
+    scenario = write_scenario(tmp, "one-wire", name="one-wire-paced", run={"mode": "realtime", "dt_s": 0.02})
+    rec = tmp / "paced.mcap"
+    proc = subprocess.run(cli("run", str(scenario), "--controller", "zero", "--max-steps", "40", "--record", str(rec),
                               "--json"), capture_output=True, text=True, timeout=120, env=ENV)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
+    return rec
+
+
+def _player(rec: Path, *args: str) -> tuple[subprocess.Popen, str]:
     from nanowire_core.bus import free_port, loopback_endpoint
 
-    ep = loopback_endpoint(free_port())
-    player = subprocess.Popen(cli("replay", str(rec), "--listen", ep, "--topics", "state", "--rate", "0.5",
-                                  "--wait", "1.5"), stdout=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    port = free_port()
+    player = subprocess.Popen(cli("replay", str(rec), "--listen", loopback_endpoint(port), "--topics", "state",
+                                  "--wait", "3", *args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=ENV)  # fmt: skip
+    wait_listening(port, player)
+    return player, loopback_endpoint(port)
+
+
+def test_replay_publishes_recorded_states_with_their_timing(paced_recording):
+    player, ep = _player(paced_recording, "--rate", "0.5")
     try:
         with client_session(ep) as session:
             watcher = StateWatcher(session)
@@ -211,27 +230,65 @@ def test_replay_publishes_recorded_states_with_their_timing(tmp_path):
         stop_all(player)
     assert "replayed 41 messages" in out
     assert [s for s, _ in watcher.seen] == list(range(41))
-    recorded = read_recording(rec).messages["nanowire/twin0/state"]
+    recorded = read_recording(paced_recording).messages["nanowire/twin0/state"]
     span_rec = (recorded[-1][0] - recorded[0][0]) / 1e9
+    assert span_rec >= 0.7, "the recording itself took 40 ticks of 20 ms"
     span_replay = watcher.seen[-1][1] - watcher.seen[0][1]
-    assert span_replay == pytest.approx(span_rec / 0.5, abs=0.05 + 0.2 * span_rec / 0.5)
+    # at rate 0.5 twice the recorded span; rate 1 or 0.25 would be off by a whole span
+    assert span_replay == pytest.approx(span_rec / 0.5, abs=0.3), (span_replay, span_rec)
+
+
+def test_replay_from_a_start_time_in_a_loop_until_interrupted(paced_recording):
+    recorded = read_recording(paced_recording).messages["nanowire/twin0/state"]
+    start_s = 0.4
+    skipped = sum(1 for t, _ in recorded if t < recorded[0][0] + int(start_s * 1e9))
+    assert 10 <= skipped <= 30
+    player, ep = _player(paced_recording, "--rate", "4", "--loop", "--start", str(start_s))
+    try:
+        with client_session(ep) as session:
+            watcher = StateWatcher(session)
+            deadline = time.monotonic() + 60
+            while sum(1 for s, _ in watcher.seen if s == 40) < 3:  # the end reached three times
+                assert time.monotonic() < deadline and player.poll() is None, watcher.seen[-5:]
+                time.sleep(0.01)
+            player.send_signal(signal.SIGINT)
+            out, err = finish(player, timeout_s=30)
+            watcher.close()
+    finally:
+        stop_all(player)
+    assert player.returncode == 0, err
+    steps = [s for s, _ in watcher.seen]
+    assert min(steps) == skipped, "the first start_s seconds are left out"
+    one_pass = list(range(skipped, 41))
+    first = steps.index(skipped)
+    assert steps[first:first + 2 * len(one_pass)] == one_pass * 2, "then from the start time again"
+    assert out.startswith("replayed ") and int(out.split()[1]) >= 3 * len(one_pass), out
 
 
 def test_realtime_holds_the_last_command_then_goes_safe_when_it_is_stale(tmp_path):
     rec = tmp_path / "realtime.mcap"
+    dt_s, timeout_s = 0.1, 0.6
     twin, ep = start_twin("one-wire", "--mode", "realtime", "--controller", "independent", "--max-steps", "40",
-                          "--command-timeout", "0.35", record=rec)  # fmt: skip
+                          "--command-timeout", str(timeout_s), record=rec)  # fmt: skip
     ctrl = start_controller("independent", ep)
     try:
         with client_session(ep) as session:
             watcher = StateWatcher(session)
+            sent: list[int] = []  # the steps the controller itself answered
+            sub = session.declare_subscriber("nanowire/twin0/command/independent",
+                                             lambda sample: sent.append(json.loads(sample.payload.to_bytes())["step"]))
             watcher.wait_step(12)
             ctrl.send_signal(signal.SIGSTOP)  # alive for Zenoh, but silent: its last command goes stale
             frozen_at = watcher.last_step
-            watcher.wait_step(frozen_at + 10)
+            deadline = time.monotonic() + 60
+            while not any(e["kind"] == "timeout" for e in watcher.events):
+                assert time.monotonic() < deadline, "the stale command was never noticed"
+                time.sleep(0.01)
+            watcher.wait_step(watcher.last_step + 2)
             ctrl.send_signal(signal.SIGKILL)  # then gone: liveliness lost
             out, err = finish(twin, timeout_s=60)
             watcher.close()
+            sub.undeclare()
         assert twin.returncode == 0, err
     finally:
         ctrl.send_signal(signal.SIGCONT)
@@ -240,12 +297,15 @@ def test_realtime_holds_the_last_command_then_goes_safe_when_it_is_stale(tmp_pat
     cmds = sorted(r.commands(), key=lambda c: c["step"])
     assert [c["step"] for c in cmds] == list(range(40)), "realtime steps on the clock, one command per step"
     t = [t for t, _ in r.messages["nanowire/twin0/state"]]
-    assert 3.5 < (t[-1] - t[0]) / 1e9 < 6.0, "40 steps of 0.1 s take about 4 s of wall time"
-    after = cmds[frozen_at:]
-    first_safe = next(i for i, c in enumerate(after) if c["controller"] == "safe")
-    assert first_safe >= 1, "the last valid command is held while it is fresh"
-    assert all(c["controller"] == "independent" for c in after[:first_safe])
-    assert all(c["controller"] == "safe" and c["u_V"] == [0.0] * 6 for c in after[first_safe:])
+    assert (t[-1] - t[0]) / 1e9 >= 39 * dt_s * 0.95, "never faster than the clock"
+    first_safe = next(i for i, c in enumerate(cmds) if c["controller"] == "safe")
+    assert first_safe > frozen_at, "nothing safe while the controller answered"
+    assert all(c["controller"] == "independent" for c in cmds[:first_safe])
+    assert all(c["controller"] == "safe" and c["u_V"] == [0.0] * 6 for c in cmds[first_safe:])
+    # its last command answered State max(sent) and was first applied at that step or the next;
+    # every later step of "independent" is that command held while it was fresh
+    held = first_safe - (max(sent) + 2)
+    assert 1 <= held <= timeout_s / dt_s + 1, f"the last command held for {held} steps ({max(sent)}, {first_safe})"
     kinds = [e["kind"] for e in r.events()]
     assert "timeout" in kinds and "controller_lost" in kinds
 
@@ -318,3 +378,113 @@ def test_swap_from_two_stage_to_mpc_mid_run(tmp_path):
     assert {c["controller"] for c in cmds if c["step"] >= k} == {"mpc"}, "mpc from the next step on"
     assert ack["step"] == k == min(c["step"] for c in cmds if c["controller"] == "mpc"), "the reply names mpc's first step"
     assert [s["step"] for s in r.states()] == list(range(summary["steps"] + 1)), "one state per step after a swap"
+
+
+def close_pair(tmp_path: Path) -> Path:
+    """Two wires 10 um apart with noise and no field: they come closer within a few steps."""
+    base = load_scenario("paper-mpc-4")
+    wires = base.to_dict()["wires"][:2]
+    wires[1] = {**wires[1], "x_um": wires[0]["x_um"] + 10.0, "y_um": wires[0]["y_um"]}
+    return write_scenario(tmp_path, "paper-mpc-4", name="close-pair", wires=wires,
+                          run={"noise": True, "seed": 1, "max_steps": 400})  # fmt: skip
+
+
+def test_a_real_run_announces_a_collision_once_per_approach(tmp_path):
+    rec = tmp_path / "close.mcap"
+    twin, ep = start_twin(str(close_pair(tmp_path)), "--controller", "zero", "--max-steps", "30", record=rec)
+    ctrl = start_controller("zero", ep)
+    try:
+        out, err = finish(twin, timeout_s=120)
+    finally:
+        stop_all(twin, ctrl)
+    assert twin.returncode == 0, err
+    r = read_recording(rec)
+    collisions = [e for e in r.events() if e["kind"] == "collision"]
+    assert collisions and collisions[0]["detail"]["wires"] == [0, 1], collisions
+    first = collisions[0]
+    state = next(s for s in r.states() if s["step"] == first["step"])
+    d_um = math.hypot(state["x_m"][0] - state["x_m"][1], state["y_m"][0] - state["y_m"][1]) * 1e6
+    assert d_um < 10.0 and first["detail"]["distance_um"] == pytest.approx(d_um, abs=1e-3)
+    steps_below = [s["step"] for s in r.states()
+                   if math.hypot(s["x_m"][0] - s["x_m"][1], s["y_m"][0] - s["y_m"][1]) < 10e-6]
+    approaches = sum(1 for a, b in zip([-2] + steps_below, steps_below) if b != a + 1)
+    assert len(collisions) == approaches, "one event each time the pair comes closer than 10 um"
+    logs = [m for _, m in r.messages["nanowire/twin0/log"] if "collision" in m["message"]]
+    assert len(logs) == len(collisions), "and a warning in the Foxglove log"
+
+
+def test_plain_twin_run_records_where_it_says(tmp_path):
+    """The README's first command as typed: the default scenario, over the bus, to its end."""
+    proc = subprocess.run(cli("run"), capture_output=True, text=True, timeout=600, env=ENV, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    rows = dict(line.split(None, 1) for line in proc.stdout.strip().splitlines() if len(line.split(None, 1)) == 2)
+    recorded = list((tmp_path / "recordings").glob("paper-mpc-4-*.mcap"))
+    assert len(recorded) == 1 and not list((tmp_path / "recordings").glob("*.part"))
+    assert (tmp_path / rows["recording"].strip()).resolve() == recorded[0].resolve(), proc.stdout
+    r = read_recording(recorded[0])
+    assert r.complete and r.scenario["name"] == "paper-mpc-4" and r.summary["success"] is True
+    assert {c["controller"] for c in r.commands()} == {"mpc"}
+    assert [s["step"] for s in r.states()] == list(range(r.summary["steps"] + 1))
+
+
+def test_a_third_party_controller_drives_the_twin_over_the_bus(tmp_path):
+    from test_registry_cli import PLUGIN
+
+    plugin = tmp_path / "plugin"
+    plugin.mkdir()
+    (plugin / "nanowire_plugin_demo.py").write_text(PLUGIN)
+    info = plugin / "nanowire_plugin_demo-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: nanowire-plugin-demo\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[nanowire_twin.controllers]\ndemo = nanowire_plugin_demo:DemoController\n")
+    env = dict(ENV, PYTHONPATH=os.pathsep.join(p for p in (str(plugin), ENV.get("PYTHONPATH")) if p))
+    rec = tmp_path / "demo.mcap"
+    proc = subprocess.run(cli("run", "one-wire", "--controller", "demo", "--max-steps", "20", "--record", str(rec),
+                              "--json"), capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    summary = summary_of(proc.stdout)
+    assert summary["controller"] == "demo" and summary["steps"] == 20 and summary["recording"] == str(rec)
+    cmds = read_recording(rec).commands()
+    assert [c["step"] for c in cmds] == list(range(20))
+    assert all(c["controller"] == "demo" and c["u_V"] == [42.0] + [0.0] * 5 for c in cmds)
+
+
+def test_ctrl_c_on_twin_run_finishes_its_recording(tmp_path):
+    rec = tmp_path / "interrupted.mcap"
+    endless = write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True,
+                                                                      "max_steps": 10**7})
+    # its own process group, as a terminal's Ctrl-C reaches every process of the job
+    proc = subprocess.Popen(cli("run", str(endless), "--controller", "independent", "--record", str(rec), "--json"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            start_new_session=True)  # fmt: skip
+    try:
+        wait_on_disk(rec.with_name(rec.name + ".part"), 50, timeout_s=120)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = finish(proc, timeout_s=60)
+    finally:
+        stop_all(proc)
+    assert proc.returncode == 0, err
+    summary = summary_of(out)
+    assert summary["success"] is False and summary["steps"] >= 50 and summary["recording"] == str(rec)
+    r = read_recording(rec)
+    assert r.complete and not rec.with_name(rec.name + ".part").exists()
+    assert r.summary["steps"] == summary["steps"] == len(r.states()) - 1
+    finish_event = [e for e in r.events() if e["kind"] == "finish"]
+    assert len(finish_event) == 1 and finish_event[0]["detail"]["stopped"] is True
+
+
+def test_no_scene_leaves_the_scene_channels_out(tmp_path):
+    channels = {}
+    for flag in ((), ("--no-scene",)):
+        rec = tmp_path / f"scene{len(flag)}.mcap"
+        twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "5", *flag, record=rec)
+        ctrl = start_controller("zero", ep)
+        try:
+            out, err = finish(twin, timeout_s=60)
+        finally:
+            stop_all(twin, ctrl)
+        assert twin.returncode == 0, err
+        channels[flag] = set(read_recording(rec).messages)
+    scene = {f"nanowire/twin0/{c}" for c in ("scene", "log", "errors")}
+    assert scene <= channels[()]
+    assert channels[("--no-scene",)] == channels[()] - scene
