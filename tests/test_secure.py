@@ -49,6 +49,33 @@ def _status(session):
     return None
 
 
+def _answer(session, key: str, payload: str | None = None, within_s: float = 5.0) -> dict | None:
+    """The first answer to a query asked again until one comes or within_s has passed."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        for reply in session.get(key, payload=payload, timeout=1.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+        time.sleep(0.1)
+    return None
+
+
+def _attacker(tmp_path, d, kind, name=None, *, credentials=True, scheme=None):
+    """A role's configuration as someone who holds it may change it: without its own access rules
+    (they only bind an honest process), without its credentials, or on another scheme. With
+    everything kept but the rules, the same session is the control that could connect."""
+    conf = json.loads(config_file(d, kind, name).read_text())
+    conf.pop("access_control")
+    if not credentials:
+        conf["transport"].pop("auth")
+    if scheme is not None:
+        conf["connect"]["endpoints"] = [f"{scheme}/{ep.split('/', 1)[1]}" for ep in conf["connect"]["endpoints"]]
+        conf["transport"].pop("link", None)
+    path = tmp_path / f"attacker-{kind}-{name}-{credentials}-{scheme}.json5"
+    path.write_text(json.dumps(conf))
+    return open_session(config_file=path)
+
+
 def test_init_writes_owner_only_files_for_every_role(tmp_path):
     d, _ = _secure_dir(tmp_path)
     names = sorted(p.name for p in d.iterdir())
@@ -76,7 +103,7 @@ def test_init_refuses_bad_names_with_a_reason(tmp_path):
 def test_intruders_and_impostors_have_no_effect(tmp_path):
     d, port = _secure_dir(tmp_path)
     rec = tmp_path / "secure.mcap"
-    twin = _serve(d, port, "--controller", "zero", "--controller", "independent", "--max-steps", "100000000",
+    twin = _serve(d, port, "--controller", "zero", "--controller", "independent", "--max-steps", "10000000",
                   record=rec)  # fmt: skip
     ctrl = _controller(d, "zero")
     ep = loopback_endpoint(port)
@@ -85,17 +112,19 @@ def test_intruders_and_impostors_have_no_effect(tmp_path):
             watcher = StateWatcher(obs, n_wires=1)
             watcher.wait_step(20, timeout_s=120)
             good = json.dumps({"controller": "zero", "step": watcher.last_step + 1, "u_V": [200.0] * 6})
-            # 1. no credentials at all
-            with open_session(listen=[], connect=[ep]) as intruder:
-                time.sleep(0.5)
-                assert _status(intruder) is None, "an intruder gets no answer"
+            # 1. no credentials at all; the same session with an observer's credentials is answered
+            with _attacker(tmp_path, d, "observer") as control:
+                assert _answer(control, "nanowire/twin0/control") is not None, "the control connects"
+            with _attacker(tmp_path, d, "observer", credentials=False) as intruder:
+                assert _answer(intruder, "nanowire/twin0/control") is None, "an intruder gets no answer"
                 for k in range(50):
                     intruder.put("nanowire/twin0/command/zero", good)
                     intruder.put("nanowire/twin0/events", json.dumps({"kind": "finish", "step": 0, "t_s": 0,
                                                                        "detail": {}}))  # fmt: skip
             # 2. a controller with its own credentials, on another's key; forging States and events
-            with _session(d, "controller", "independent") as impostor:
-                time.sleep(0.5)
+            with _attacker(tmp_path, d, "controller", "independent") as impostor:
+                scenario = _answer(impostor, "nanowire/twin0/scenario")
+                assert scenario is not None and scenario["name"] == "one-wire", "the impostor is connected"
                 token = impostor.liveliness().declare_token("nanowire/twin0/alive/controller/zero")
                 for k in range(50):
                     step = watcher.last_step
@@ -106,8 +135,7 @@ def test_intruders_and_impostors_have_no_effect(tmp_path):
                     impostor.put("nanowire/twin0/events", json.dumps(
                         {"kind": "controller_lost", "step": 0, "t_s": 0, "detail": {"controller": "zero"}}))  # fmt: skip
                     time.sleep(0.002)
-                assert [r for r in impostor.get("nanowire/twin0/control/select", payload='{"select": "independent"}',
-                                               timeout=2.0) if r.ok is not None] == []  # fmt: skip
+                assert _answer(impostor, "nanowire/twin0/control/select", '{"select": "independent"}', 3.0) is None
                 token.undeclare()
             # 3. an observer selecting, and declaring itself a controller
             with _session(d, "observer") as nosy:
@@ -142,7 +170,7 @@ def test_intruders_and_impostors_have_no_effect(tmp_path):
 
 def test_secure_switch_by_an_operator(tmp_path):
     d, port = _secure_dir(tmp_path)
-    twin = _serve(d, port, "--controller", "zero", "--controller", "independent", "--max-steps", "100000000")
+    twin = _serve(d, port, "--controller", "zero", "--controller", "independent", "--max-steps", "10000000")
     procs = [_controller(d, "zero"), _controller(d, "independent")]
     try:
         with _session(d, "observer") as obs:
@@ -171,15 +199,17 @@ def test_secure_switch_by_an_operator(tmp_path):
 def test_mutual_tls_run_and_a_plain_tcp_peer_is_refused(tmp_path):
     d, port = _secure_dir(tmp_path, tls=True)
     twin = _serve(d, port, "--controller", "independent")
-    ctrl = _controller(d, "independent", "--once")
+    ctrl = None
     try:
-        with open_session(listen=[], connect=[f"tcp/127.0.0.1:{port}"]) as plain:
-            time.sleep(0.5)
-            assert _status(plain) is None
+        with _attacker(tmp_path, d, "observer") as control:
+            assert _answer(control, "nanowire/twin0/control") is not None, "the control connects"
+        with _attacker(tmp_path, d, "observer", scheme="tcp") as plain:
+            assert _answer(plain, "nanowire/twin0/control") is None, "the same peer over plain TCP is refused"
+        ctrl = _controller(d, "independent", "--once")  # the run starts when it comes alive
         out, err = finish(twin, timeout_s=120)
         finish(ctrl, timeout_s=30)
     finally:
-        stop_all(twin, ctrl)
+        stop_all(*(p for p in (twin, ctrl) if p is not None))
     assert twin.returncode == 0, err
     assert summary_of(out)["success"] is True
     assert ctrl.returncode == 0
