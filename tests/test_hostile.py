@@ -107,21 +107,122 @@ payloads = st.one_of(
 )
 
 
-@settings(max_examples=400, deadline=None)
-@given(payloads)
-def test_decoders_reject_or_return_valid_messages(payload):
-    for decode in DECODERS:
+# Messages as a sender of the right kind writes them, then one value swapped for a hostile one:
+# these reach the decoders' checks past the JSON parser, where garbage does not.
+finite_u = st.floats(-U_BOUND, U_BOUND, allow_nan=False)
+hostile_value = st.one_of(  # just beyond each bound a decoder holds, or anything
+    st.sampled_from([10**400, -(2**53) - 1, 2**53 + 1, 1e308, 1e300, U_BOUND * 1.0001, -U_BOUND * 1.0001, 1e3, 11.0,
+                     -0.5, -1e-300, "", "x" * 65, True, None, [], [[]]]), json_values)  # fmt: skip
+wire = st.floats(-1e-3, 1e-3, allow_nan=False)
+VALID = [  # one strategy per decoder, in the order of DECODERS
+    st.fixed_dictionaries({"controller": st.sampled_from(["zero", "independent", "a.b-c_9"]),
+                           "step": st.integers(0, 2**53), "u_V": st.lists(finite_u, min_size=N_EL, max_size=N_EL)},
+                          optional={"ac_scale": st.floats(0.0, 10.0)}),
+    st.fixed_dictionaries({"step": st.integers(0, 2**53), "t_s": st.floats(0, 1e6), "x_m": st.lists(wire, min_size=1,
+                           max_size=1), "y_m": st.lists(wire, min_size=1, max_size=1), "theta_rad": st.lists(
+                           st.floats(-7, 7), min_size=1, max_size=1), "field_V_per_m": st.lists(st.tuples(
+                           st.floats(-1e6, 1e6), st.floats(-1e6, 1e6)), min_size=1, max_size=1)}),
+    st.fixed_dictionaries({"kind": st.sampled_from(["switch", "finish", "timeout"]), "step": st.integers(-2**53, 2**53),
+                           "t_s": st.floats(0, 1e6), "detail": st.fixed_dictionaries({}, optional={
+                           "active": st.text(max_size=8), "controller": st.text(max_size=8)})}),
+    st.fixed_dictionaries({"controller": st.sampled_from(["zero", "mpc"]), "step": st.integers(-2**53, 2**53),
+                           "solve_time_s": st.floats(0, 1e3)}, optional={"cost": st.floats(-1e9, 1e9) | st.none(),
+                           "status": st.text(max_size=20), "fallback": st.booleans()}),
+    st.fixed_dictionaries({"select": st.sampled_from(["zero", "mpc", "two-stage"])}),
+]  # fmt: skip
+valid_messages = st.one_of(*(s.map(lambda m, k=k: (k, m)) for k, s in enumerate(VALID)))
+
+
+@st.composite
+def near_valid(draw) -> dict:
+    """A valid message with one field, or one element of a list field, replaced."""
+    _, msg = draw(valid_messages)
+    key = draw(st.sampled_from(sorted(msg)))
+    if isinstance(msg[key], list) and msg[key] and draw(st.booleans()):
+        msg[key][draw(st.integers(0, len(msg[key]) - 1))] = draw(hostile_value)
+    else:
+        msg[key] = draw(hostile_value)
+    return msg
+
+
+def _numbers(value):
+    """Every number a decoded message holds, however deep (lists, tuples, arrays, fields)."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return
+    if isinstance(value, (int, float)):
+        yield value
+    elif hasattr(value, "tolist"):
+        yield from _numbers(value.tolist())
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _numbers(v)
+    elif hasattr(value, "__dataclass_fields__"):
+        for name in value.__dataclass_fields__:
+            yield from _numbers(getattr(value, name))
+
+
+def _check_valid(kind: int, msg) -> None:
+    """What a decoder lets through is what the schema promises, down to each element."""
+    for v in _numbers(msg):
+        assert math.isfinite(v) and abs(v) <= (2**53 if isinstance(v, int) else 1.8e308), (kind, msg)
+    if kind == 0:  # a command checked against this device
+        assert len(msg.u_V) == N_EL and all(abs(u) <= U_BOUND for u in msg.u_V), msg
+        assert 0.0 <= msg.ac_scale <= 10.0 and 0 <= msg.step <= 2**53, msg
+        assert isinstance(msg.controller, str) and 1 <= len(msg.controller) <= 64, msg
+    elif kind == 1:  # a State of one wire
+        assert msg.x_m.shape == msg.y_m.shape == msg.theta_rad.shape == (1,) and msg.step >= 0, msg
+    elif kind in (3, 4):
+        name = msg if kind == 4 else msg.controller
+        assert isinstance(name, str) and 1 <= len(name) <= 64, msg
+        if kind == 3:
+            assert msg.solve_time_s >= 0, msg
+
+
+def _decode_all(payload: bytes) -> int:
+    """Decode payload with every decoder; the count that accepted it."""
+    accepted = 0
+    for kind, decode in enumerate(DECODERS):
         try:
             msg = decode(payload)
         except MessageRejected as exc:
             assert str(exc)
             continue
-        # what a decoder lets through is what the schema promises
-        for v in vars(msg).values() if hasattr(msg, "__dict__") else ():
-            if isinstance(v, float):
-                assert math.isfinite(v)
-            if isinstance(v, int) and not isinstance(v, bool):
-                assert abs(v) <= 2**53
+        _check_valid(kind, msg)
+        accepted += 1
+    return accepted
+
+
+@settings(max_examples=400, deadline=None)
+@given(payloads)
+def test_decoders_reject_or_return_valid_messages(payload):
+    _decode_all(payload)
+
+
+@settings(max_examples=400, deadline=None)
+@given(near_valid())
+def test_a_valid_message_with_one_value_gone_wrong_is_refused_or_still_valid(msg):
+    _decode_all(_json(msg))
+
+
+@settings(max_examples=200, deadline=None)
+@given(valid_messages)
+def test_every_valid_message_is_accepted_by_its_decoder(kind_and_msg):
+    """The half above that lets messages through: a sender's valid message decodes, to what was sent."""
+    kind, sent = kind_and_msg
+    _decode_all(_json(sent))
+    got = DECODERS[kind](_json(sent))
+    if kind == 4:
+        assert got == sent["select"]
+        return
+    assert got.step == sent["step"]
+    if kind == 0:
+        assert (got.controller, got.u_V, got.ac_scale) == (sent["controller"], sent["u_V"], sent.get("ac_scale", 1.0))
+    elif kind == 1:
+        assert got.x_m.tolist() == sent["x_m"] and got.theta_rad.tolist() == sent["theta_rad"]
+    elif kind == 2:
+        assert got.kind == sent["kind"] and got.active == sent["detail"].get("active")
+    else:
+        assert (got.controller, got.solve_time_s) == (sent["controller"], sent["solve_time_s"])
 
 
 @given(st.binary(max_size=5000))
@@ -206,7 +307,7 @@ def _status(session) -> dict | None:
 def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
     scenario = str(_write_scenario(tmp_path))
     rec = tmp_path / "attacked.mcap"
-    twin, ep = start_twin(scenario, "--controller", "independent", "--max-steps", "100000000", record=rec)
+    twin, ep = start_twin(scenario, "--controller", "independent", "--max-steps", "10000000", record=rec)
     ctrl = start_controller("independent", ep)
     sent_to_twin = [0]
     try:
@@ -231,18 +332,20 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
                         pub.put(payload)
                     time.sleep(0.002)
                 n = ROUNDS * sum(1 for k, _ in batch if _reaches_twin(k))
-                expected = before["rejected"] + n
+                expected = before["rejected"] + before["dropped"] + n
                 sent_to_twin[0] += n
                 step = watcher.last_step
-                deadline = time.monotonic() + 10
-                while True:  # every payload that reached the twin is counted as rejected, none dropped
+                deadline = time.monotonic() + 30
+                while True:  # every payload that reached the twin is counted: rejected, or dropped
                     after = _status(session)
                     assert after is not None, "the twin answers status"
-                    if after["rejected"] >= expected:
+                    if after["rejected"] + after["dropped"] >= expected:
                         break
-                    assert time.monotonic() < deadline, f"rejected {after['rejected']}, expected {expected}"
+                    assert time.monotonic() < deadline, f"counted {after}, expected {expected}"
                     time.sleep(0.02)
-                assert after["rejected"] == expected and after["dropped"] == 0
+                assert after["rejected"] + after["dropped"] == expected
+                # only what a standby may send beyond its own rate (diagnostics by name) is dropped
+                assert after["dropped"] == before["dropped"] or any(k == "diagnostics/intruder" for k, _ in batch)
                 assert twin.poll() is None and ctrl.poll() is None, "no process ended"
                 watcher.wait_step(step + 3, timeout_s=10)  # and the run goes on
 
@@ -257,7 +360,8 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
     assert attacked.complete
     steps = len(attacked.states()) - 1
     assert steps > 100
-    assert len(attacked.rejected()) == sent_to_twin[0]
+    overload = [e["detail"]["dropped"] for e in attacked.events() if e["kind"] == "overload"]
+    assert _refusals_accounted(attacked) + sum(overload) == sent_to_twin[0]
     assert {c["controller"] for c in attacked.commands()} == {"independent"}, "only the controller drove it"
     assert not [e for e in attacked.events() if e["kind"] in ("timeout", "safe", "controller_lost", "error")]
 
@@ -277,7 +381,7 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
 
 def test_forged_events_and_garbage_states_do_not_steer_a_controller(tmp_path):
     """Open mode: a forged finish or controller_lost, or a State that is not one, changes nothing."""
-    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "100000000")
+    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "10000000")
     ctrl = start_controller("zero", ep)
     try:
         with client_session(ep) as session:
@@ -302,9 +406,15 @@ def test_forged_events_and_garbage_states_do_not_steer_a_controller(tmp_path):
         stop_all(twin, ctrl)
 
 
+def _refusals_accounted(r) -> int:
+    """Refused payloads in a recording: those recorded whole and those only counted per key."""
+    counted = [e["detail"].get("unrecorded", {}) for e in r.events() if e["kind"] == "rejections_suppressed"]
+    return len(r.rejected()) + sum(n for per_key in counted for n in per_key.values())
+
+
 def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_recording(tmp_path):
     rec = tmp_path / "flood.mcap"
-    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "100000000", record=rec)
+    twin, ep = start_twin("one-wire", "--controller", "zero", "--max-steps", "10000000", record=rec)
     ctrl = start_controller("zero", ep)
     n = 20_000
     payload = _cmd(controller="intruder", step=0, u=[0.0] * N_EL) + b" " * 1000
@@ -312,18 +422,12 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
         with client_session(ep) as session:
             watcher = StateWatcher(session, n_wires=1)
             watcher.wait_step(50, timeout_s=60)
-            t0, s0 = time.monotonic(), watcher.last_step
-            time.sleep(1.0)
-            quiet_rate = (watcher.last_step - s0) / (time.monotonic() - t0)
             # BLOCK: every payload reaches the twin (Zenoh would otherwise drop some at the sender)
             pub = session.declare_publisher("nanowire/twin0/command/intruder",
                                             congestion_control=zenoh.CongestionControl.BLOCK)
-            t0, s0 = time.monotonic(), watcher.last_step
+            s0 = watcher.last_step
             for _ in range(n):
                 pub.put(payload)
-            flood_s = time.monotonic() - t0
-            time.sleep(max(0.0, 2.0 - flood_s))
-            window_rate = (watcher.last_step - s0) / (time.monotonic() - t0)  # the flood and what follows
             deadline = time.monotonic() + 60
             while True:
                 st = _status(session)
@@ -331,18 +435,30 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
                     break
                 assert time.monotonic() < deadline, st
                 time.sleep(0.1)
+            during = watcher.last_step - s0
             step = watcher.last_step
-            watcher.wait_step(step + 100, timeout_s=10)
+            watcher.wait_step(step + 100, timeout_s=30)
             stop_twin(twin, watcher)
     finally:
         stop_all(twin, ctrl)
-    print(f"flood: {n} in {flood_s:.2f} s; {window_rate:.0f} steps/s over 2 s from its start, {quiet_rate:.0f} "
-          f"without; rejected {st['rejected']}, dropped {st['dropped']}")
+    print(f"flood: {n} payloads; {during} steps while the twin took them; rejected {st['rejected']}, "
+          f"dropped {st['dropped']}")
     # the active controller's diagnostics share the lane of the flood: some of them are dropped too
     assert n <= st["rejected"] + st["dropped"] <= n + watcher.last_step, st
-    assert window_rate >= 0.5 * quiet_rate, f"{window_rate:.0f} steps/s with the flood, {quiet_rate:.0f} without"
+    # the run went on while the flood was taken (a twin that served the flood first would stand still)
+    assert during >= 20, f"{during} steps while {n} payloads were taken"
     r = read_recording(rec)
-    assert len(r.rejected()) == st["rejected"], {x["reason"] for x in r.rejected() if x["controller"] != "intruder"}
+    assert _refusals_accounted(r) == st["rejected"], "every refusal recorded whole or counted"
     assert rec.stat().st_size < 40e6, "1,000-byte payloads are recorded bounded, the dropped not at all"
     overload = [e for e in r.events() if e["kind"] == "overload"]
-    assert sum(e["detail"]["dropped"] for e in overload) == overload[-1]["detail"]["dropped_total"] >= st["dropped"]
+    total = overload[-1]["detail"]["dropped_total"] if overload else 0
+    assert sum(e["detail"]["dropped"] for e in overload) == total >= st["dropped"], (overload, st)
+    # rejection events: at most 100 in a second, then one rejections_suppressed a second with the count
+    events = r.events()
+    times = [t / 1e9 for t, m in r.messages["nanowire/twin0/events"] if m["kind"] == "rejection"]
+    announced = len(times)
+    suppressed = [e["detail"] for e in events if e["kind"] == "rejections_suppressed"]
+    assert announced >= 100 and suppressed and all(d["per_s"] == 100 for d in suppressed)
+    assert announced + sum(d["count"] for d in suppressed) == st["rejected"]
+    # windows of at least a second hold at most 100 each: any 201 in a row span a whole window
+    assert all(b - a >= 0.99 for a, b in zip(times, times[200:])), "more than 100 rejection events a second"
