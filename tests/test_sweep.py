@@ -234,3 +234,42 @@ def test_a_sweep_refuses_an_unknown_controller_or_bad_settings_before_any_case(t
     res = subprocess.run([sys.executable, "-m", "twin.cli", "sweep", str(spec), "-o", str(tmp_path / "cli")],
                          capture_output=True, text=True, env=ENV, timeout=120)
     assert res.returncode == 2 and "max_solve_time_s" in res.stderr, res.stderr
+
+
+def test_a_case_over_its_time_limit_is_its_error_and_the_report_plots_every_column(tmp_path):
+    """A case that runs out of time is a row with an error, not the sweep's end; the collisions and
+    estimate columns are filled from real runs; `twin sweep report` plots the directory."""
+    from test_bus import close_pair, write_scenario
+
+    close_pair(tmp_path)  # two wires that meet within a few steps
+    write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True, "max_steps": 10**7})
+    spec = _spec(tmp_path, """
+seed = 1
+time_limit_s = 8
+scenarios = ["close-pair.toml", "endless.toml"]
+controllers = ["zero", { name = "two-stage", k = 300, estimator = "rls" }]
+""")
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "twin.cli", "sweep", str(spec), "-o", str(out), "--workers", "2"],
+                         capture_output=True, text=True, env=ENV, timeout=600)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    rows = {(r["scenario"], r["controller"].split("[")[0]): r for r in _rows(out / "results.csv")}
+    assert len(rows) == 4, list(rows)
+    for controller in ("zero", "two-stage"):
+        endless = rows[("endless", controller)]
+        assert endless["error"].startswith("timeout: over the case's time limit of 8 s"), endless
+        assert endless["success"] == "False" and int(endless["steps"]) > 0
+    met = rows[("close-pair", "zero")]
+    assert not met["error"] and int(met["collisions"]) >= 1, met
+    learnt = rows[("close-pair", "two-stage")]
+    assert not learnt["error"], learnt
+    assert float(learnt["estimate_error_pct"]) >= 0 and float(learnt["estimate_error_300_pct"]) >= 0, learnt
+    assert met["estimate_error_pct"] == "" and met["estimate_error_300_pct"] == "", "no estimator, no estimate"
+    png = tmp_path / "report.png"
+    rep = subprocess.run([sys.executable, "-m", "twin.cli", "sweep", "report", str(out), "-o", str(png)],
+                         capture_output=True, text=True, env=ENV, timeout=120)  # fmt: skip
+    assert rep.returncode == 0, rep.stderr
+    from PIL import Image
+
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size[0] > 400
