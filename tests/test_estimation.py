@@ -310,6 +310,20 @@ def test_bus_run_with_camera_records_truth_and_estimates(tmp_path):
                                                                                        key=lambda t: t["step"])])
     assert run.estimates.shape == (len(diags), 4, 1) and np.all(run.estimate_std >= 0)
     assert plot_recording(rec, tmp_path / "cam.png").stat().st_size > 10_000
+    # the estimates panel draws the diagnostics' own estimates, over the scenario's true values
+    from twin.plot import figure
+
+    fig = figure(run)
+    assert len(fig.axes) >= 6, "a third row for the estimates"
+    truth = sc.plant_parameters()
+    ordered = sorted(diags, key=lambda d: d["step"])
+    for ax, names in zip(fig.axes[4:6], (ESTIMATED[:2], ESTIMATED[2:])):
+        lines = [line for line in ax.get_lines() if len(line.get_xdata()) == len(ordered)]
+        assert len(lines) == 2, "one curve per estimated parameter of the one wire"
+        for line, name in zip(lines, names):
+            assert np.array_equal(line.get_xdata(), [d["step"] for d in ordered])
+            want = [d["estimate"][name][0] / truth[name][0] for d in ordered]
+            assert np.allclose(line.get_ydata(), want), name
 
 
 def test_the_scene_of_a_camera_run_shows_the_plants_poses():

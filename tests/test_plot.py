@@ -53,3 +53,35 @@ def test_a_broken_recording_is_described_as_a_recording(recording, tmp_path):
     assert "add name" not in res.stderr, "no scenario-file advice for a recording"
     res = _twin("plot", str(recording), "--animate", str(tmp_path / "film.avi"))
     assert res.returncode == 2 and ".gif or .mp4" in res.stderr
+
+
+def test_the_figure_holds_the_recorded_run(recording):
+    """Each panel draws the recording's own numbers: trajectories, errors, voltages and the result."""
+    import numpy as np
+
+    from nanowire_core.scenario import Scenario
+    from twin.plot import figure
+    from twin.recording import read_recording
+
+    rec = read_recording(recording)
+    states = sorted(rec.states(), key=lambda s: s["step"])
+    commands = sorted(rec.commands(), key=lambda c: c["step"])
+    x = np.array([s["x_m"] for s in states]) * 1e6
+    y = np.array([s["y_m"] for s in states]) * 1e6
+    targets = Scenario.from_dict(rec.scenario).targets_m() * 1e6
+    fig = figure(load_run(recording))
+    trajectories, errors, voltages = fig.axes[0], fig.axes[1], fig.axes[2]
+    drawn = [line for line in trajectories.get_lines() if line.get_label().startswith("wire ")]
+    assert len(drawn) == x.shape[1] == 4
+    for i, line in enumerate(drawn):
+        assert np.array_equal(line.get_xdata(), x[:, i]) and np.array_equal(line.get_ydata(), y[:, i]), i
+    curves = [line for line in errors.get_lines() if line.get_label().startswith("wire ")]
+    for i, line in enumerate(curves):
+        assert np.array_equal(line.get_xdata(), [s["step"] for s in states])
+        assert np.allclose(line.get_ydata(), np.hypot(x[:, i] - targets[i, 0], y[:, i] - targets[i, 1]))
+    (image,) = voltages.get_images()
+    assert np.array_equal(np.asarray(image.get_array()), np.array([c["u_V"] for c in commands]).T)
+    s = rec.summary
+    title = fig._suptitle.get_text()
+    assert f"controller {s['controller']}" in title and f"after {s['steps']} steps" in title
+    assert f"{s['max_final_error_um']:.2f} um" in title and rec.scenario["name"] in title
