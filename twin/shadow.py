@@ -237,7 +237,7 @@ class Shadow:
             if v.alarm:
                 self.stats.alarms += 1
                 detail = {"wire": v.wire, "device": self.device_id, "statistics": v.over,
-                          "gain": round(v.gain, 4), "window": self.drift.wires[v.wire].window,
+                          "gain_estimate": round(v.gain, 4), "window": self.drift.wires[v.wire].window,
                           **{k: round(x, 3) for k, x in v.values.items()},
                           **{f"{k}_threshold": round(x, 3) for k, x in v.thresholds.items()}}  # fmt: skip
                 out.append(self._put(self.keys.events, Event("drift", after.step, after.t_s, detail)))
