@@ -791,6 +791,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario to write (default: <recording>-calibrated.toml, or <scenario>-excitation.toml)")
     s.add_argument("--steps", type=int, default=300, help="with --plan: the run's steps (default 300)")
     s.add_argument("--twin-id", help="the twin or device whose States to use, when the recording holds several")
+    s.add_argument("--horizon", type=int, default=1, metavar="K", help="fit the model's predictions K steps ahead (default 1)")
     s.add_argument("--force", action="store_true", help="replace an existing FILE")
     s.set_defaults(func=cmd_calibrate)
     return p

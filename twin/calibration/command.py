@@ -10,7 +10,7 @@ from twin.config import UsageError
 
 
 def calibrate_command(args, load_scenario) -> int:
-    """``args``: recording (or None), plan (a scenario or None), output, steps, twin_id, force;
+    """``args``: recording (or None), plan (a scenario or None), output, steps, twin_id, horizon, force;
     ``load_scenario``: the command line's scenario loader (a name or a path)."""
     if (args.recording is None) == (args.plan is None):
         raise UsageError("twin calibrate: give a recording to calibrate from, or --plan SCENARIO (not both)")
@@ -21,7 +21,7 @@ def calibrate_command(args, load_scenario) -> int:
     if not Path(args.recording).exists():
         raise UsageError(f"{args.recording}: no such recording")
     try:
-        cal = calibrate(args.recording, args.twin_id)
+        cal = calibrate(args.recording, args.twin_id, args.horizon)
     except CalibrationError as exc:
         raise UsageError(f"cannot calibrate: {exc}") from None
     print(format_table(cal))

@@ -42,6 +42,8 @@ AC_POWER_BOUNDS = (0.5, 4.0)
 KAPPA_MAX = 4.0  # kappa at most this times nominal: the model's RK4 substeps are chosen for it
 HEADING_FLOOR = 1e-5  # rad: noise floor of a heading (exact data)
 POSITION_FLOOR = 1e-9  # m: ... of a position
+HORIZON = 1  # steps ahead of each prediction: one step did best on the bench (docs/calibration.md)
+MAX_HORIZON = 50
 SMOOTH_HALF = 4  # frames either side averaged for the position the field is evaluated at
 
 
@@ -65,32 +67,38 @@ class Fit:
 
 
 @lru_cache(maxsize=8)
-def pair_step_function(model: NominalModel, substeps: int) -> ca.Function:
-    """(pose (3,), field (2,), parameters (4,), AC scale) -> (pose one step on, d/d parameters
-    (12, column-major 3 x 4), d/d AC scale (3,), d pose_k / d pose_k (3,)), from
-    ``NominalModel.pose_step``."""
-    x, e, th, s_ac = ca.SX.sym("x", 3), ca.SX.sym("e", 2), ca.SX.sym("p", 4), ca.SX.sym("ac")
-    wires = (th[0], th[1], th[2], th[3], model.eps_fluid, model.viscosity, model.omega_ac, s_ac)
-    nxt = model.pose_step(x, e[0], e[1], substeps, wires=wires)
-    return ca.Function("pair_step", [x, e, th, s_ac], [nxt, ca.vec(ca.jacobian(nxt, th)), ca.jacobian(nxt, s_ac),
-                                                       ca.diag(ca.jacobian(nxt, x))])  # fmt: skip
+def window_function(model: NominalModel, substeps: int, horizon: int) -> ca.Function:
+    """(pose (3,), fields (2, K), parameters (4,), AC scales (1, K)) -> (the pose K steps on,
+    d/d parameters (12, column-major 3 x 4), d/d each step's AC scale (3, K), d pose / d start
+    pose (3,)): ``NominalModel.pose_step`` K times, each step in its own held field."""
+    x0, e, th = ca.SX.sym("x", 3), ca.SX.sym("e", 2, horizon), ca.SX.sym("p", 4)
+    s_ac = ca.SX.sym("ac", 1, horizon)
+    x = x0
+    for k in range(horizon):
+        wires = (th[0], th[1], th[2], th[3], model.eps_fluid, model.viscosity, model.omega_ac, s_ac[k])
+        x = model.pose_step(x, e[0, k], e[1, k], substeps, wires=wires)
+    return ca.Function("window", [x0, e, th, s_ac],
+                       [x, ca.vec(ca.jacobian(x, th)), ca.jacobian(x, s_ac), ca.diag(ca.jacobian(x, x0))])  # fmt: skip
 
 
 class _Problem:
-    """The residuals and their Jacobian over every used (step, wire) of a run, whitened."""
+    """The residuals and their Jacobian over every used window of K consecutive steps of each
+    wire (K = 1: every step), whitened."""
 
-    def __init__(self, model: NominalModel, steps: Steps, nominal: np.ndarray, ac_free: bool) -> None:
-        self.n = model.n_wires
-        j, i = np.nonzero(steps.use)  # one column per used (step, wire), by step, then wire
-        self.wire, self.step = i, steps.step[j]
-        self.x0 = steps.before[j, i].T  # (3, M)
-        self.x1 = steps.after[j, i].T
-        fields = np.einsum("jnkm,jm->jnk", model.gains(smoothed_positions(steps)), steps.u)
-        self.e = fields[j, i].T  # (2, M)
-        self.ac = steps.ac[j]
+    def __init__(self, model: NominalModel, steps: Steps, nominal: np.ndarray, ac_free: bool, horizon: int) -> None:
+        self.n, self.horizon = model.n_wires, horizon
+        starts, wires = _windows(steps, horizon)
+        rows = starts[:, None] + np.arange(horizon)[None, :]  # (M, K): the steps of each window
+        self.wire, self.step = wires, steps.step[starts]
+        self.x0 = steps.before[starts, wires].T  # (3, M)
+        self.x1 = steps.after[rows[:, -1], wires].T
+        fields = np.einsum("jnkm,jm->jnk", model.gains(smoothed_positions(steps)), steps.u)  # (N, n, 2)
+        self.e = fields[rows, wires[:, None]].reshape(-1, 2).T  # (2, M K): window m's steps are columns m K + k
+        self.ac = steps.ac[rows]  # (M, K)
         self.scale = np.where(nominal != 0, np.abs(nominal), 1.0)  # (4, n)
         self.ac_free = ac_free
-        self.fn = pair_step_function(model, model.stable_substeps(KAPPA_MAX)).map(len(i))
+        fn = window_function(model, model.stable_substeps(KAPPA_MAX), horizon)
+        self.fn = fn.map(len(wires))
         self.blocks: list[tuple[np.ndarray, np.ndarray]] = []
 
     def unpack(self, q: np.ndarray) -> tuple[np.ndarray, float]:
@@ -101,14 +109,15 @@ class _Problem:
         """Raw residuals (3, M); d prediction / d q as (3, M, 4) per wire and (3, M) for ac_power;
         d prediction / d start pose (3, M)."""
         theta, power = self.unpack(q)
-        s_eff = np.where(self.ac > 0, np.abs(self.ac) ** (power / 2), 0.0)
-        nxt, jac, jac_s, dpose = self.fn(self.x0, self.e, theta[:, self.wire], s_eff)
+        s_eff = np.where(self.ac > 0, np.abs(self.ac) ** (power / 2), 0.0)  # (M, K)
+        nxt, jac, jac_s, dpose = self.fn(self.x0, self.e, theta[:, self.wire], s_eff.reshape(1, -1))
         r = self.x1 - np.asarray(nxt)
         r[2] = (r[2] + np.pi / 2) % np.pi - np.pi / 2  # a rod turned by pi is the same rod (a camera may say either)
         H = np.asarray(jac).reshape(4, 3, -1).transpose(1, 2, 0) * self.scale[:, self.wire].T[None]  # (3, M, 4)
         log_ac = np.log(np.where(self.ac > 0, self.ac, 1.0))
-        ds = np.where(self.ac > 0, s_eff * log_ac / 2, 0.0)
-        return r, H, np.asarray(jac_s) * ds[None], np.asarray(dpose)
+        ds = np.where(self.ac > 0, s_eff * log_ac / 2, 0.0)  # (M, K)
+        Hs = np.einsum("cmk,mk->cm", np.asarray(jac_s).reshape(3, -1, self.horizon), ds)
+        return r, H, Hs, np.asarray(dpose)
 
     def whiten(self, v: np.ndarray) -> np.ndarray:
         """L^-1 v for rows (3 M, ...) ordered as the raveled (3, M) residuals."""
@@ -134,22 +143,37 @@ class _Problem:
         """Whitening blocks from each wire's noise: camera (n, 3) at each measured pose and
         process (n, 3) over each step. A run of consecutive steps shares its measured poses:
         r_k = w_k + n_(k+1) - g_k n_k, so var r_k = q + c (1 + g_k^2) and cov(r_k, r_(k+1)) =
-        -c g_(k+1), g the step's derivative by its start pose (1 for a position)."""
+        -c g_(k+1), g the step's derivative by its start pose (1 for a position); over a
+        window of K steps, q is K times a step's."""
         M = len(self.wire)
         self.blocks = []
         for w in range(self.n):
             cols = np.flatnonzero(self.wire == w)
             if not cols.size:
                 continue
-            breaks = np.flatnonzero(np.diff(self.step[cols]) != 1) + 1
+            breaks = np.flatnonzero(np.diff(self.step[cols]) != self.horizon) + 1
             for seg in np.split(cols, breaks):
                 for c in range(3):
                     g = dpose[c, seg]
-                    cov = np.diag(process[w, c] + camera[w, c] * (1 + g**2))
+                    cov = np.diag(self.horizon * process[w, c] + camera[w, c] * (1 + g**2))
                     off = -camera[w, c] * g[1:]
                     cov[np.arange(1, seg.size), np.arange(seg.size - 1)] = off
                     cov[np.arange(seg.size - 1), np.arange(1, seg.size)] = off
                     self.blocks.append((c * M + seg, np.linalg.inv(np.linalg.cholesky(cov))))
+
+
+def _windows(steps: Steps, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first row and the wire (M,) of each window of ``horizon`` consecutive measured steps
+    of a wire, the windows of a run of such steps end to end (by start, then wire)."""
+    out = []
+    for w in range(steps.use.shape[1]):
+        rows = np.flatnonzero(steps.use[:, w])
+        for run in np.split(rows, np.flatnonzero(np.diff(steps.step[rows]) != 1) + 1):
+            out += [(j, w) for j in run[: len(run) - len(run) % horizon: horizon]]
+    if not out:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    starts, wires = np.array(sorted(out)).T
+    return starts, wires
 
 
 def smoothed_positions(steps: Steps, half: int = SMOOTH_HALF) -> np.ndarray:
@@ -165,15 +189,18 @@ def smoothed_positions(steps: Steps, half: int = SMOOTH_HALF) -> np.ndarray:
     return np.where(den > 0, num / np.maximum(den, 1e-300), np.nan_to_num(pos))
 
 
-def fit(model: NominalModel, scenario, steps: Steps) -> Fit:
-    """Estimates and standard errors of every wire's parameters from the measured steps."""
+def fit(model: NominalModel, scenario, steps: Steps, horizon: int = HORIZON) -> Fit:
+    """Estimates and standard errors of every wire's parameters from the measured steps, on the
+    model's predictions ``horizon`` steps ahead (over windows of as many consecutive steps)."""
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= MAX_HORIZON:
+        raise CalibrationError(f"horizon: must be a whole number of steps in 1..{MAX_HORIZON}, got {horizon!r}")
     n = model.n_wires
     nominal = np.vstack([np.broadcast_to(getattr(model, k), (n,)) for k in ESTIMATED]).astype(float)
     used = steps.use.sum(axis=0)
     if used.sum() < 4 * n + 1:
         raise CalibrationError(f"only {int(used.sum())} measured wire steps: too few for {4 * n} parameters")
     ac_free = len(np.unique(steps.ac[steps.ac > 0])) > 1
-    prob = _Problem(model, steps, nominal, ac_free)
+    prob = _Problem(model, steps, nominal, ac_free, horizon)
     floor = np.array([POSITION_FLOOR, POSITION_FLOOR, HEADING_FLOOR]) ** 2
     camera = np.broadcast_to(camera_noise(sensing_of(scenario)), (n, 3)).copy()
     process = np.maximum(step_noise(model, scenario), floor)
@@ -191,7 +218,7 @@ def fit(model: NominalModel, scenario, steps: Steps) -> Fit:
     std, sv = _standard_errors(J, float(resid @ resid) / max(resid.size - J.shape[1], 1))
     theta, power = prob.unpack(q)
     r = prob.evaluate(q)[0]
-    diffusion, diffusion_std = _diffusion(model, scenario, r, prob.wire)
+    diffusion, diffusion_std = _diffusion(model, scenario, r, prob.wire, horizon)
     rms = np.array([[np.sqrt(np.mean(r[:2, prob.wire == w] ** 2)) if used[w] else np.nan,
                      np.sqrt(np.mean(r[2, prob.wire == w] ** 2)) if used[w] else np.nan] for w in range(n)])  # fmt: skip
     return Fit(theta, std[: 4 * n].reshape(4, n) * prob.scale, power, float(std[4 * n]) if ac_free else np.inf,
@@ -229,14 +256,14 @@ def _standard_errors(J: np.ndarray, s2: float) -> tuple[np.ndarray, np.ndarray]:
     return np.where(blind, np.inf, np.sqrt(s2 * var)), sv
 
 
-def _diffusion(model: NominalModel, scenario, r: np.ndarray, wire: np.ndarray) -> tuple[float, float]:
+def _diffusion(model: NominalModel, scenario, r: np.ndarray, wire: np.ndarray, horizon: int) -> tuple[float, float]:
     """The factor on the physics' Brownian motion that the position residuals hold beyond the
     camera's noise, with its standard error."""
     p = scenario.plant_parameters(nominal=True)
     d_t, _ = physics.brownian_coefficients(p["length"], p["diameter"], model.viscosity, p["temperature"])
     d_t = np.broadcast_to(physics.as_array(d_t), (model.n_wires,))
     camera = camera_noise(sensing_of(scenario))[0]
-    per_step = 2 * d_t[wire] * model.dt  # (M,) the variance one step adds per coordinate
+    per_step = 2 * d_t[wire] * model.dt * horizon  # (M,) the variance a window adds per coordinate
     terms = ((r[:2] ** 2 - 2 * camera) / per_step[None]).ravel()
     if terms.size < 2:
         return np.nan, np.inf

@@ -14,7 +14,7 @@ from controller_service.estimation import ESTIMATED, camera_noise, sensing_of
 from controller_service.nominal import NominalModel
 from nanowire_core.scenario import Scenario
 from twin.calibration.data import Steps, measured_steps, recorded_scenario
-from twin.calibration.fit import AC_POWER, Fit, fit
+from twin.calibration.fit import AC_POWER, HORIZON, Fit, fit
 
 REL_LIMIT = 0.1  # a parameter whose standard error is above this fraction of its value is not identified
 DIFFUSION_REL_LIMIT = 0.25
@@ -47,8 +47,9 @@ class Calibration:
         return [r for r in self.rows if not r.identifiable]
 
 
-def calibrate(path: Path | str, twin: str | None = None) -> Calibration:
-    """Calibrate from a recording (raises CalibrationError saying what is wrong with it)."""
+def calibrate(path: Path | str, twin: str | None = None, horizon: int = HORIZON) -> Calibration:
+    """Calibrate from a recording (raises CalibrationError saying what is wrong with it), on the
+    model's predictions ``horizon`` steps ahead."""
     from twin.recording import read_recording
 
     path = Path(path)
@@ -61,7 +62,7 @@ def calibrate(path: Path | str, twin: str | None = None) -> Calibration:
     scenario = recorded_scenario(rec)
     steps = measured_steps(rec, scenario, twin)
     model = NominalModel(scenario)
-    result = fit(model, scenario, steps)
+    result = fit(model, scenario, steps, horizon)
     return Calibration(path, scenario, result, _rows(model, scenario, steps, result))
 
 
