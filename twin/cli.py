@@ -392,7 +392,12 @@ def cmd_plot(args) -> int:
     try:
         if args.animate:
             check_film_path(args.animate)  # before the figure is drawn
-        out = plot_recording(path, args.output, snapshot_step=args.step)
+        from twin.plot_shadow import is_shadow_recording, plot_shadow_recording
+
+        if is_shadow_recording(path):
+            out = plot_shadow_recording(path, args.output)
+        else:
+            out = plot_recording(path, args.output, snapshot_step=args.step)
         print(f"wrote {out}" + ("" if args.output else " (the figure, beside the recording; -o FILE.png to choose)"))
         if args.animate:
             film = animate_recording(path, args.animate, fps=args.fps, progress=sys.stderr.isatty())

@@ -29,13 +29,16 @@ def info(path: Path | str) -> dict:
         for _, m in rec.messages[t]:
             if isinstance(m, dict) and isinstance(m.get("controller"), str):
                 controllers.add(m["controller"])
-    events = []
+    events, drift = [], []
     for t in rec.topics_of("events"):
         for _, m in rec.messages[t]:
             if not isinstance(m, dict):
                 continue
             events.append({"kind": m.get("kind"), "step": m.get("step")})
             detail = m.get("detail")
+            if m.get("kind") == "drift" and isinstance(detail, dict):
+                drift.append({"step": m.get("step"), "shadow": t.split("/")[1], "wire": detail.get("wire"),
+                              "statistics": detail.get("statistics"), "gain_estimate": detail.get("gain_estimate")})
             if isinstance(detail, dict):
                 for k in _CONTROLLER_DETAIL_KEYS:
                     if isinstance(detail.get(k), str) and detail[k]:
@@ -59,6 +62,7 @@ def info(path: Path | str) -> dict:
         "scenario": rec.scenario.get("name"),
         "controllers": sorted(controllers),
         "events": events,
+        "drift": drift,  # a shadow's drift events (twin shadow), in order
         "summary": rec.summary,
         "attachments": {name: len(data) for name, data in rec.attachments.items()},
         "versions": dict(rec.versions),
@@ -93,6 +97,10 @@ def format_info(d: Mapping[str, Any]) -> str:
     att = d.get("attachments") or {}
     lines += _rows("Attachments", ", ".join(f"{n} ({_size(s)})" for n, s in att.items()) or "-")
     lines += _rows("Events", *_event_lines(d.get("events") or []))
+    if (d.get("run") or {}).get("kind") == "shadow":
+        run = d["run"]
+        lines += _rows("Shadow", f"{run.get('shadow')} of {run.get('device')}, horizon {run.get('horizon')} steps")
+        lines += _rows("Drift", *_drift_lines(d.get("drift") or []))
     lines += _rows("Summary", *_summary_lines(d.get("summary")))
     versions = d.get("versions") or {}
     if versions:
@@ -124,6 +132,19 @@ def _event_lines(events: list[dict]) -> list[str]:
     shown = events if len(events) <= 20 else events[:10] + [None] + events[-9:]
     return [", ".join(f"{k} x{n}" for k, n in counts.items())] + [
         "..." if e is None else f"step {e.get('step')}: {e.get('kind')}" for e in shown]
+
+
+def _drift_lines(drift: list[dict]) -> list[str]:
+    """One line per drift event: the step, the wire named and how its motion differed."""
+    if not drift:
+        return ["none"]
+    out = []
+    for e in drift:
+        stats = ", ".join(e.get("statistics") or []) or "-"
+        gain = e.get("gain_estimate")
+        moved = f"; moved {1 + gain:.2f} x the predicted displacement" if isinstance(gain, (int, float)) else ""
+        out.append(f"step {e.get('step')}: wire {e.get('wire')} ({stats}{moved})")
+    return out
 
 
 def _summary_lines(s: Mapping[str, Any] | None) -> list[str]:

@@ -15,7 +15,18 @@ from typing import Any
 
 import msgspec
 
-from nanowire_core.messages import Command, Diagnostics, Event, FreeDetail, Rejected, State, Summary
+from nanowire_core.messages import (
+    Command,
+    Diagnostics,
+    Event,
+    FreeDetail,
+    Prediction,
+    Rejected,
+    Residual,
+    ShadowEstimate,  # fmt: skip
+    State,
+    Summary,
+)
 from twin.recording.foxglove import Log, PositionErrors, SceneUpdate
 
 MESSAGE_ENCODING = "json"
@@ -75,7 +86,14 @@ def _open(node: Any, components: dict[str, Any]) -> Any:
     return out
 
 
-SCHEMAS: dict[str, dict] = {key: recorded_schema(*spec) for key, spec in CHANNELS.items()}
+# A shadow's own channels (twin shadow), under the shadow's id; not in a twin's recording.
+SHADOW_CHANNELS: dict[str, tuple[Any, str, str | None]] = {
+    "shadow/prediction": (Prediction, "nanowire.Prediction", None),
+    "shadow/residual": (Residual, "nanowire.Residual", None),
+    "shadow/estimate": (ShadowEstimate, "nanowire.ShadowEstimate", None),
+}
+
+SCHEMAS: dict[str, dict] = {key: recorded_schema(*spec) for key, spec in (CHANNELS | SHADOW_CHANNELS).items()}
 
 # MCAP schema record names (what Foxglove shows as the type of a topic).
 SCHEMA_NAMES: dict[str, str] = {k: v["title"] for k, v in SCHEMAS.items()}
