@@ -121,3 +121,26 @@ def test_a_wire_20_percent_faster_is_named_and_learnt():
     assert isinstance(last.estimate, Estimate)
     assert last.estimate.zeta_par[1] == pytest.approx(wires[1]["zeta_par_V"], rel=0.05)
     assert last.estimate.zeta_par[0] == pytest.approx(wires[0]["zeta_par_V"], rel=0.05)
+
+
+def test_the_shadows_predicted_wires_are_ghost_rods_in_the_scene(matched):
+    """Foxglove: the K-step predictions drawn beside the measured wires, as scene entities that fit
+    the recorded scene schema."""
+    import jsonschema
+
+    from nanowire_core.bus import Keys
+    from twin.recording.schemas import SCHEMAS
+    from twin.scene import SceneChannels
+
+    _, out = matched
+    sc = _scenario()
+    channels = SceneChannels(sc, Keys(DEVICE), max_rate_hz=0, shadow=Keys("shadow0"), ghost_horizon=10)
+    prediction = next(msgspec.json.decode(p) for k, p in out
+                      if k == "nanowire/shadow0/shadow/prediction" and b'"horizon":10' in p)  # fmt: skip
+    (topic, scene), = channels.derive("nanowire/shadow0/shadow/prediction", prediction, 1)
+    assert topic == f"nanowire/{DEVICE}/scene"
+    (ghosts,) = scene["entities"]
+    assert ghosts["id"] == "predicted_wires" and len(ghosts["cubes"]) == sc.n_wires
+    assert all(c["color"]["a"] < 0.5 for c in ghosts["cubes"])
+    assert ghosts["cubes"][0]["pose"]["position"]["x"] == pytest.approx(prediction["x_m"][0] * 1e3)
+    jsonschema.Draft202012Validator(SCHEMAS["scene"]).validate(scene)

@@ -6,7 +6,8 @@ for the bus (``Keys.scene``, ``Keys.log``, ``Keys.errors``):
 - ``scene``: Foxglove's well-known ``foxglove.SceneUpdate`` in JSON. The DC electrodes as disks
   coloured by their voltage (blue negative, red positive, white 0 V), the four AC electrodes, each
   wire as a rod coloured per wire with a fading trail and its number, each target with its
-  tolerance ring, and an arrow along the field at each wire.
+  tolerance ring, and an arrow along the field at each wire; from a shadow's recording, its
+  predicted wires as faint rods beside the measured ones (``SceneBuilder.ghosts``).
 - ``log``: every event as a ``foxglove.Log`` line (warnings for timeouts, rejections, collisions).
 - ``errors``: each wire's distance to its target per step, for a plot.
 
@@ -38,6 +39,7 @@ WIRE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
 POSITIVE_COLOUR, NEGATIVE_COLOUR = (0.84, 0.19, 0.15), (0.15, 0.32, 0.84)  # electrodes at +bound, -bound
 DEFAULT_SCENE_RATE_HZ = 50.0  # scene frames per second at most
 TRAIL_PARTS = 4  # strips per trail, each fainter than the next
+GHOST_ALPHA = 0.35  # a shadow's predicted wires: the measured ones' colours, faint
 AC_COLOUR = (0.36, 0.48, 0.69, 0.85)
 FIELD_COLOUR = (0.15, 0.15, 0.15, 0.8)
 
@@ -209,6 +211,19 @@ class SceneBuilder:
             entities.append(entity("trails", t_ns, lines=self._trail_lines()))
         return {"deletions": [], "entities": entities}
 
+    def ghosts(self, x_m, y_m, theta_rad, step: int, horizon: int, t_ns: int) -> dict:
+        """A shadow's predicted wires (twin shadow) as faint rods beside the measured ones: where
+        the model says the device's wires are at step, from the poses horizon steps before."""
+        x, y = np.asarray(x_m, dtype=float) * MM_PER_M, np.asarray(y_m, dtype=float) * MM_PER_M
+        th = np.asarray(theta_rad, dtype=float)
+        rods = [{"pose": _pose(float(x[i]), float(y[i]), self.z_wires, float(th[i])),
+                 "size": {"x": float(self.lengths[i]), "y": 0.06 * float(self.lengths[i]),
+                          "z": 0.06 * float(self.lengths[i])},
+                 "color": {**self.colours[i], "a": GHOST_ALPHA}} for i in range(min(x.size, len(self.lengths)))]  # fmt: skip
+        ghosts = entity("predicted_wires", t_ns, cubes=rods)
+        ghosts["metadata"] = [{"key": "step", "value": str(int(step))}, {"key": "horizon", "value": str(int(horizon))}]
+        return {"deletions": [], "entities": [ghosts]}
+
     def note_trail(self, x_m, y_m, step: int) -> bool:
         """Add the positions to the trails on every trail_stride-th step; True if they were."""
         if step % self.trail_stride and self.trails[0]:
@@ -273,8 +288,12 @@ class SceneChannels:
     drawn. The trails still gain their points from every State, and the errors are every State's.
     """
 
-    def __init__(self, scenario, keys, max_rate_hz: float = DEFAULT_SCENE_RATE_HZ, **scene_options: Any):
+    def __init__(self, scenario, keys, max_rate_hz: float = DEFAULT_SCENE_RATE_HZ, shadow=None,
+                 ghost_horizon: int = 1, **scene_options: Any):  # fmt: skip
+        """shadow: a shadow's Keys, whose predictions of ghost_horizon steps (the scenario's
+        parameters) are drawn as ghost rods in this scene."""
         self.keys = keys
+        self.shadow, self.ghost_horizon = shadow, ghost_horizon
         self.builder = SceneBuilder(scenario, **scene_options)
         self.min_gap_ns = int(1e9 / max_rate_hz) if max_rate_hz > 0 else 0
         self._last_frame_ns: int | None = None
@@ -311,6 +330,10 @@ class SceneChannels:
                     yield self.keys.scene, scene
             elif topic == self.keys.events:
                 yield self.keys.log, log_message(message, t_ns)
+            elif self.shadow is not None and topic == self.shadow.shadow_prediction:
+                if message["horizon"] == self.ghost_horizon and message["model"] == "nominal":
+                    x, y, th = (_finite(message[k], n) for k in ("x_m", "y_m", "theta_rad"))
+                    yield self.keys.scene, b.ghosts(x, y, th, int(message["step"]), self.ghost_horizon, t_ns)
         except (KeyError, TypeError, ValueError):
             return
 

@@ -97,10 +97,11 @@ class ShadowStats:
     skipped: int = 0
     alarms: int = 0
     restarts: int = 0
-    cost_s: list[float] = field(default_factory=list)
+    cost_s: list[float] = field(default_factory=list)  # wall time: what a loaded machine leaves of it
+    cpu_s: list[float] = field(default_factory=list)  # the handling thread's own CPU time
 
-    def cost_ms(self) -> dict:
-        c = np.asarray(self.cost_s) * 1e3
+    def cost_ms(self, cpu: bool = False) -> dict:
+        c = np.asarray(self.cpu_s if cpu else self.cost_s) * 1e3
         if not c.size:
             return {"median": None, "p95": None, "max": None}
         return {"median": float(np.median(c)), "p95": float(np.percentile(c, 95)), "max": float(c.max())}
@@ -150,7 +151,7 @@ class Shadow:
     # ---- what comes in ----
 
     def state(self, st: StateMessage) -> list[tuple[str, bytes]]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if self.poses and st.step < max(self.poses):  # the device started a new run
             self.stats.restarts += 1
             self._start()
@@ -161,6 +162,7 @@ class Shadow:
             self.next = max(st.step, self.latency)
         out = self._advance()
         self.stats.cost_s.append(time.perf_counter() - t0)
+        self.stats.cpu_s.append(time.thread_time() - c0)
         return out
 
     def command(self, step: int, u_V, ac_scale: float) -> list[tuple[str, bytes]]:

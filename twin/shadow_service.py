@@ -7,7 +7,8 @@ callbacks only queue what arrives; one thread decodes and handles it in order, s
 depth is the shadow's backlog, measured with the wall time each State costs. A new run of the
 device (its steps start again) starts the shadow afresh; with ``once`` it stops at the run's
 ``finish`` event. The recording holds the device's States, applied commands and events beside
-everything the shadow published.
+everything the shadow published, and the Foxglove scene of the device's wires with the shadow's
+predicted ones beside them as ghost rods.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+import msgspec
 
 from nanowire_core.bus import JSON, Keys
 from nanowire_core.messages import (
@@ -49,7 +52,8 @@ class ShadowSummary:
     skipped: int
     drift_alarms: int
     restarts: int
-    cost_ms: dict
+    cost_ms: dict  # wall time of each State's handling
+    cpu_ms: dict  # its CPU time
     backlog_max: int
     dropped: int
     recording: str | None = None
@@ -62,6 +66,8 @@ class ShadowSummary:
     def table(self) -> str:
         c = self.cost_ms
         cost = "-" if c["median"] is None else f"median {c['median']:.2f} ms, p95 {c['p95']:.2f} ms, max {c['max']:.2f} ms"
+        if self.cpu_ms["median"] is not None:
+            cost += f" (CPU median {self.cpu_ms['median']:.2f} ms)"
         lines = [f"shadow {self.shadow} of {self.device} ({self.scenario}): {self.states} States, "
                  f"{self.predicted} steps predicted, {self.skipped} skipped, {self.drift_alarms} drift alarms",
                  f"cost per State: {cost}; largest backlog {self.backlog_max}"]  # fmt: skip
@@ -155,18 +161,21 @@ class ShadowService:
             shadow.close()
             if recorder is not None:
                 recorder.add_metadata("shadow", {"cost_ms": str(shadow.stats.cost_ms()),
+                                                 "cpu_ms": str(shadow.stats.cost_ms(cpu=True)),
                                                  "backlog_max": str(self.backlog_max)})  # fmt: skip
                 recorder.close()
         st = shadow.stats
         return ShadowSummary(self.shadow_id, self.device.twin, scenario.name, self.states, st.predicted, st.skipped,
-                             st.alarms, st.restarts, st.cost_ms(), self.backlog_max, self.dropped,
+                             st.alarms, st.restarts, st.cost_ms(), st.cost_ms(cpu=True), self.backlog_max, self.dropped,
                              str(self.record_path) if recorder is not None else None)  # fmt: skip
 
     def _recorder(self, scenario, shadow):
         if self.record_path is None:
             return None
         from twin.recording import Recorder
+        from twin.scene import SceneChannels
 
+        self._scene = SceneChannels(scenario, self.device, shadow=shadow.keys, ghost_horizon=self.horizon)
         meta = {"kind": "shadow", "shadow": self.shadow_id, "device": self.device.twin, "horizon": self.horizon,
                 "window": shadow.drift.wires[0].window if shadow.drift.wires else 0}  # fmt: skip
         return Recorder(self.record_path, scenario, metadata=meta, fmu_path=shadow.plant.runner.fmu_path)
@@ -184,20 +193,27 @@ class ShadowService:
             else:
                 e = decode_event(payload)
                 if recorder is not None:
-                    recorder.write_raw(key, payload, t_ns)
+                    self._record(recorder, key, payload, t_ns)
                 return self.once and e.kind == "finish"
         except MessageRejected as exc:
             log.warning("ignored a %s from the device: %s", kind, exc)
             return False
         if recorder is not None:
-            recorder.write_raw(key, payload, t_ns)
+            self._record(recorder, key, payload, t_ns)
         for out_key, out_payload in out:
             pub = publishers.get(out_key)
             if pub is None:
                 pub = publishers[out_key] = self.session.declare_publisher(out_key, encoding=JSON)
             pub.put(out_payload)
             if recorder is not None:
-                recorder.write_raw(out_key, out_payload)
+                self._record(recorder, out_key, out_payload, time.time_ns())
             if out_key.endswith("/events"):
                 log.warning("drift: %s", out_payload.decode())
         return False
+
+    def _record(self, recorder, key: str, payload: bytes, t_ns: int) -> None:
+        """The message, and the Foxglove channels drawn from it (the device's wires and the
+        shadow's predicted ones as ghost rods)."""
+        recorder.write_raw(key, payload, t_ns)
+        for topic, message in self._scene.derive(key, msgspec.json.decode(payload), t_ns):
+            recorder.write(topic, message, t_ns)
