@@ -118,6 +118,11 @@ def test_a_rig_whose_wire_drifts_mid_run_is_named_within_50_steps(tmp_path, drif
     assert events, summary
     assert events[0]["detail"]["wire"] == 0 and 100 < events[0]["step"] <= 150, events
     assert {e["detail"]["wire"] for e in events} == {0}, events
+    # twin info names the drift; twin plot draws the shadow's recording
+    info = subprocess.run(cli("info", str(record)), capture_output=True, text=True, env=ENV, check=True).stdout
+    assert f"step {events[0]['step']}: wire 0" in info, info
+    plot = subprocess.run(cli("plot", str(record)), capture_output=True, text=True, env=ENV, check=True).stdout
+    assert record.with_suffix(".png").stat().st_size > 10_000, plot
 
 
 def test_twelve_wires_at_10_steps_per_second_leave_no_backlog(tmp_path):
