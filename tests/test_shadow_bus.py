@@ -142,3 +142,30 @@ def test_twelve_wires_at_10_steps_per_second_leave_no_backlog(tmp_path):
     # and backlog are what a loaded machine leaves of it: printed, not asserted)
     assert summary["cpu_ms"]["median"] < 50.0, summary
     assert summary["drift_alarms"] == 0 and summary["dropped"] == 0, summary
+
+
+def test_a_shadow_follows_a_rig_in_secure_mode_with_its_own_credentials(tmp_path):
+    secure = tmp_path / "secure"
+    port = free_port()
+    subprocess.run(cli("secure", "init", str(secure), "--device", "rig0", "--controller", "two-stage",
+                       "--shadow", "shadow0", "--listen", loopback_endpoint(port)),
+                   check=True, capture_output=True, env=ENV)  # fmt: skip
+    truth = tmp_path / "truth.toml"
+    truth.write_text("[[wires]]\n[[wires]]\n[[wires]]\n")
+    rig = subprocess.Popen(cli("rig", str(_scenario(tmp_path, 40)), "--truth", str(truth), "--secure", str(secure),
+                               "--controller", "two-stage", "--json"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    wait_listening(port, rig)
+    shadow = subprocess.Popen(cli("shadow", "--follow", "rig0", "--secure", str(secure), "--once", "--json"),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    line = shadow.stderr.readline()
+    assert "follows rig0" in line, line + shadow.stderr.read()
+    controller = subprocess.Popen(cli("controller", "--controller", "two-stage", "--twin-id", "rig0", "--secure",
+                                      str(secure), "--once"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                  text=True, env=ENV)  # fmt: skip
+    try:
+        summary = _summary(shadow)
+        rig.communicate(timeout=60)
+    finally:
+        stop_all(rig, shadow, controller)
+    assert summary["states"] == 41 and summary["predicted"] >= 36 and summary["drift_alarms"] == 0, summary
