@@ -112,7 +112,9 @@ class _Problem:
         s_eff = np.where(self.ac > 0, np.abs(self.ac) ** (power / 2), 0.0)  # (M, K)
         nxt, jac, jac_s, dpose = self.fn(self.x0, self.e, theta[:, self.wire], s_eff.reshape(1, -1))
         r = self.x1 - np.asarray(nxt)
-        r[2] = (r[2] + np.pi / 2) % np.pi - np.pi / 2  # a rod turned by pi is the same rod (a camera may say either)
+        # the heading's residual modulo 2 pi, not pi: next to an electrode a wire may turn by more
+        # than a right angle in a step, and folding such a step's residual hides how far off it is
+        r[2] = (r[2] + np.pi) % (2 * np.pi) - np.pi
         H = np.asarray(jac).reshape(4, 3, -1).transpose(1, 2, 0) * self.scale[:, self.wire].T[None]  # (3, M, 4)
         log_ac = np.log(np.where(self.ac > 0, self.ac, 1.0))
         ds = np.where(self.ac > 0, s_eff * log_ac / 2, 0.0)  # (M, K)
