@@ -28,8 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from controller_service.base import Observation
 from nanowire_core.bus import Keys
 from nanowire_core.messages import (
+    Estimate,
     Event,
     Prediction,
     Residual,
@@ -250,17 +252,12 @@ class Shadow:
         controller's observer sees them), and its estimate goes out."""
         if self.observer is None or not self.observer.learning:
             return []
-        from controller_service.base import Observation
-
         u, ac = self.commands[j - self.latency]
         self.observer.commanded(j - self.latency, u, ac)
         p = after.poses
         self.observer.see(Observation(after.step, after.t_s, p[:, 0].copy(), p[:, 1].copy(), p[:, 2].copy(),
                                       after.detected))  # fmt: skip
-        est = self.observer.estimate()
-        from nanowire_core.messages import Estimate
-
-        message = Estimate(**est.to_message())
+        message = Estimate(**self.observer.estimate().to_message())
         return [self._put(self.keys.shadow_estimate, ShadowEstimate(self.shadow_id, after.step, message))]
 
     @staticmethod
