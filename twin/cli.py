@@ -200,11 +200,12 @@ def cmd_shadow(args) -> int:
             _use_secure(args, "shadow", args.shadow_id)
         except UsageError:
             _use_secure(args, "reader")
+    model = _scenario(args.scenario) if args.scenario else None
     connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
     with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
         service = ShadowService(session, args.follow, args.shadow_id, args.horizon_steps, record, args.fmu,
                                 once=args.once, device_timeout_s=args.device_timeout,
-                                estimator=None if args.no_estimator else "rls")  # fmt: skip
+                                estimator=None if args.no_estimator else "rls", model=model)  # fmt: skip
         _install_stop_handlers(service.stop)
         try:
             summary = service.run()
@@ -662,6 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "everything the shadow publishes")
     s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--no-estimator", action="store_true", help="predict with the scenario's parameters only")
+    s.add_argument("--scenario", metavar="FILE", help="predict with this scenario (a calibrated one, from "
+                   "'twin calibrate') instead of the one the device tells; the same device and wires")
     s.add_argument("--once", action="store_true", help="stop when the device's run finishes")
     s.add_argument("--device-timeout", type=float, default=30.0, metavar="S",
                    help="how long to wait for the device's scenario (default 30)")

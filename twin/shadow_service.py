@@ -101,7 +101,9 @@ class ShadowService:
 
     def __init__(self, session, device: str, shadow_id: str, horizon: int = 10, record: Path | None = None,
                  fmu_path: str | None = None, once: bool = False, device_timeout_s: float = 30.0,
-                 estimator: str | None = "rls") -> None:  # fmt: skip
+                 estimator: str | None = "rls", model=None) -> None:  # fmt: skip
+        """model: the scenario to predict with (a calibrated one, from twin calibrate) instead of
+        the one the device tells; it must describe the same device and wires."""
         self.session = session
         self.device = Keys(device)
         self.shadow_id = shadow_id
@@ -111,6 +113,7 @@ class ShadowService:
         self.once = once
         self.device_timeout_s = device_timeout_s
         self.estimator = estimator
+        self.model = model
         self._inbox: queue.Queue = queue.Queue(maxsize=QUEUE_BOUND)
         self._stop = threading.Event()
         self.backlog_max = 0
@@ -135,6 +138,11 @@ class ShadowService:
         scenario = fetch_scenario(self.session, self.device, self.device_timeout_s, self._stop)
         if scenario is None:
             raise ShadowError("stopped before the device answered")
+        if self.model is not None:
+            if (self.model.structure, self.model.n_wires) != (scenario.structure, scenario.n_wires):
+                raise ShadowError(f"the model {self.model.name!r} is not the device's: {self.model.n_wires} wires "
+                                  f"on {self.model.structure}, the device {scenario.n_wires} on {scenario.structure}")  # fmt: skip
+            scenario = self.model
         shadow = Shadow(scenario, self.shadow_id, self.device.twin, self.horizon, self.fmu_path, self.estimator)
         recorder = self._recorder(scenario, shadow)
         subs = [self.session.declare_subscriber(self.device.state, self._on("state")),
