@@ -9,6 +9,7 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from busutil import ENV, cli, start_twin, stop_all, wait_listening
 
@@ -44,10 +45,10 @@ def _twelve_wires(tmp_path: Path, steps: int) -> Path:
     return path
 
 
-def start_shadow(endpoint: str, device: str, record: Path) -> subprocess.Popen:
+def start_shadow(endpoint: str, device: str, record: Path, *args: str) -> subprocess.Popen:
     """A shadow that follows device once it has said so (subscribed), before any controller starts."""
     proc = subprocess.Popen(cli("shadow", "--follow", device, "--connect", endpoint, "--once", "--json",
-                                "--record", str(record), "--device-timeout", "60"),
+                                "--record", str(record), "--device-timeout", "60", *args),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
     line = proc.stderr.readline()
     assert f"follows {device}" in line, line + proc.stderr.read()
@@ -169,3 +170,39 @@ def test_a_shadow_follows_a_rig_in_secure_mode_with_its_own_credentials(tmp_path
     finally:
         stop_all(rig, shadow, controller)
     assert summary["states"] == 41 and summary["predicted"] >= 36 and summary["drift_alarms"] == 0, summary
+
+
+def test_a_rig_30_percent_off_its_nominal_alarms_until_the_shadow_predicts_with_its_calibration(tmp_path):
+    """Two shadows follow one rig whose wires are 30 % off the scenario it tells: the one that
+    predicts with that nominal scenario names every wire, the one given the calibrated scenario
+    (--scenario) none, and its one-second-ahead predictions are the better ones."""
+    scenario = _scenario(tmp_path, 150)
+    nominal = load_scenario(str(scenario))
+    wires = [dict(w) for w in nominal.to_dict()["wires"]]
+    factors = ((1.3, 0.7, 1.3), (0.7, 1.3, 0.7), (1.3, 1.3, 0.7))
+    truth = tmp_path / "truth.toml"
+    truth.write_text("".join(f"[[wires]]\nzeta_par_V = {w['zeta_par_V'] * a}\nzeta_perp_V = {w['zeta_perp_V'] * b}\n"
+                             f"epsilon = {w['epsilon'] * c}\n" for w, (a, b, c) in zip(wires, factors)))  # fmt: skip
+    for w, (a, b, c) in zip(wires, factors):
+        w.update(zeta_par_V=w["zeta_par_V"] * a, zeta_perp_V=w["zeta_perp_V"] * b, epsilon=w["epsilon"] * c)
+    calibrated = tmp_path / "calibrated.toml"
+    calibrated.write_text(nominal.with_changes(name="calibrated", wires=wires).to_toml())
+    rig, endpoint = start_rig(scenario, truth, "--controller", "two-stage")
+    records = {"nominal": tmp_path / "nominal.mcap", "calibrated": tmp_path / "calibrated.mcap"}
+    shadows = {"nominal": start_shadow(endpoint, "rig0", records["nominal"]),
+               "calibrated": start_shadow(endpoint, "rig0", records["calibrated"], "--shadow-id", "shadow1",
+                                          "--scenario", str(calibrated))}  # fmt: skip
+    controller = start_controller("two-stage", endpoint, "rig0")
+    try:
+        summaries = {k: _summary(p) for k, p in shadows.items()}
+        rig.communicate(timeout=60)
+    finally:
+        stop_all(rig, controller, *shadows.values())
+    assert {e["detail"]["wire"] for e in _drift_events(records["nominal"])} == {0, 1, 2}, summaries["nominal"]
+    assert summaries["calibrated"]["drift_alarms"] == 0, summaries["calibrated"]
+    error = {}
+    for name, shadow_id in (("nominal", "shadow0"), ("calibrated", "shadow1")):
+        res = [m for _, m in read_recording(records[name]).messages[f"nanowire/{shadow_id}/shadow/residual"]
+               if m["horizon"] == 10 and m["model"] == "nominal"]  # fmt: skip
+        error[name] = np.median(np.hypot([m["dx_m"] for m in res], [m["dy_m"] for m in res]), axis=0)
+    assert np.all(error["calibrated"] < error["nominal"]), error
