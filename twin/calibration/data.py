@@ -75,7 +75,8 @@ def measured_steps(rec, scenario: Scenario, twin: str | None = None) -> Steps:
     (before, seen_a), (after, seen_b) = zip(*[r[0] for r in rows]), zip(*[r[1] for r in rows])
     before, after = np.array(before), np.array(after)
     use = np.array(seen_a) & np.array(seen_b) & np.all(np.isfinite(before), axis=2) & np.all(np.isfinite(after), axis=2)
-    return Steps(np.array([r[4] for r in rows]), before, after, np.array([r[2] for r in rows]), np.array([r[3] for r in rows]), use)
+    step, u, ac = (np.array([r[i] for r in rows]) for i in (4, 2, 3))
+    return Steps(step, before, after, u, ac, use)
 
 
 def _pose(state: dict, n: int, path) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ import numpy as np
 from controller_service.estimation import ESTIMATED, camera_noise, sensing_of
 from controller_service.nominal import NominalModel
 from nanowire_core.scenario import Scenario
-from twin.calibration.data import Steps, measured_steps, recorded_scenario
+from twin.calibration.data import CalibrationError, Steps, measured_steps, recorded_scenario
 from twin.calibration.fit import AC_POWER, HORIZON, Fit, fit
 
 REL_LIMIT = 0.1  # a parameter whose standard error is above this fraction of its value is not identified
@@ -56,8 +56,6 @@ def calibrate(path: Path | str, twin: str | None = None, horizon: int = HORIZON)
     try:
         rec = read_recording(path)
     except (OSError, ValueError) as exc:
-        from twin.calibration.data import CalibrationError
-
         raise CalibrationError(f"{path}: cannot read the recording: {exc}") from None
     scenario = recorded_scenario(rec)
     steps = measured_steps(rec, scenario, twin)
