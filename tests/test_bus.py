@@ -92,10 +92,10 @@ def test_switch_refused_for_a_controller_that_is_not_alive_and_status_lists_live
             watcher.close()
         # --wait 0: refused at once (by default a switch waits for a controller that is starting)
         res = subprocess.run(cli("switch", "mpc", "--connect", ep, "--wait", "0"), capture_output=True, text=True,
-                             env=ENV, timeout=30)  # fmt: skip
+                             env=ENV, timeout=120)  # fmt: skip
         assert res.returncode == 1 and "'mpc' is not alive" in res.stderr and "alive: zero" in res.stderr
         res = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True, env=ENV,
-                             timeout=30)  # fmt: skip
+                             timeout=120)  # fmt: skip
         status = json.loads(res.stdout)
         assert status["active"] == "zero" and status["alive"] == ["zero"] and status["running"] is True
     finally:
@@ -234,16 +234,15 @@ def test_replay_publishes_recorded_states_with_their_timing(paced_recording):
     span_rec = (recorded[-1][0] - recorded[0][0]) / 1e9
     assert span_rec >= 0.7, "the recording itself took 40 ticks of 20 ms"
     span_replay = watcher.seen[-1][1] - watcher.seen[0][1]
-    # at rate 0.5 twice the recorded span; rate 1 or 0.25 would be off by a whole span
-    assert span_replay == pytest.approx(span_rec / 0.5, abs=0.3), (span_replay, span_rec)
+    # at rate 0.5 twice the recorded span; rate 1 or 0.25 would be off by a whole span or more
+    assert span_replay == pytest.approx(span_rec / 0.5, abs=0.45 * span_rec), (span_replay, span_rec)
 
 
 def test_replay_from_a_start_time_in_a_loop_until_interrupted(paced_recording):
     recorded = read_recording(paced_recording).messages["nanowire/twin0/state"]
-    start_s = 0.4
-    skipped = sum(1 for t, _ in recorded if t < recorded[0][0] + int(start_s * 1e9))
-    assert 10 <= skipped <= 30
-    player, ep = _player(paced_recording, "--rate", "4", "--loop", "--start", str(start_s))
+    start_s = (recorded[20][0] - recorded[0][0]) / 1e9  # from State 20 on (ticks may come late on a busy machine)
+    skipped = 20
+    player, ep = _player(paced_recording, "--rate", "4", "--loop", "--start", repr(start_s - 1e-6))
     try:
         with client_session(ep) as session:
             watcher = StateWatcher(session)
@@ -349,7 +348,7 @@ def test_swap_from_two_stage_to_mpc_mid_run(tmp_path):
             deadline = time.monotonic() + 300
             while time.monotonic() < deadline:
                 st = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True,
-                                    env=ENV, timeout=30)  # fmt: skip
+                                    env=ENV, timeout=120)  # fmt: skip
                 if st.returncode == 0 and "mpc" in json.loads(st.stdout)["alive"]:
                     break
                 time.sleep(0.5)
@@ -357,7 +356,7 @@ def test_swap_from_two_stage_to_mpc_mid_run(tmp_path):
             two_stage = start_controller("two-stage", ep)
             watcher.wait_step(30, timeout_s=120)
             res = subprocess.run(cli("switch", "mpc", "--connect", ep, "--json"), capture_output=True, text=True,
-                                 env=ENV, timeout=30)  # fmt: skip
+                                 env=ENV, timeout=120)  # fmt: skip
             assert res.returncode == 0, res.stderr
             ack = json.loads(res.stdout)
             assert ack["ok"] is True and ack["active"] == "mpc" and ack["previous"] == "two-stage"

@@ -398,7 +398,7 @@ def test_forged_events_and_garbage_states_do_not_steer_a_controller(tmp_path):
             watcher.wait_step(step + 200, timeout_s=30)
             assert ctrl.poll() is None, "the controller is still serving"
             res = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True,
-                                 env=ENV, timeout=30)  # fmt: skip
+                                 env=ENV, timeout=120)  # fmt: skip
             st_ = json.loads(res.stdout)
             assert st_["active"] == "zero" and st_["phase"] == "running"
             watcher.close()

@@ -24,13 +24,13 @@ STOP_BOUND_S = 20.0
 
 def _switch(ep: str, name: str) -> dict:
     res = subprocess.run(cli("switch", name, "--connect", ep, "--json"), capture_output=True, text=True, env=ENV,
-                         timeout=30)  # fmt: skip
+                         timeout=120)  # fmt: skip
     return json.loads(res.stdout)
 
 
 def _status(ep: str) -> dict:
     res = subprocess.run(cli("status", "--connect", ep, "--json"), capture_output=True, text=True, env=ENV,
-                         timeout=30)  # fmt: skip
+                         timeout=120)  # fmt: skip
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout)
 

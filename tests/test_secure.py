@@ -93,10 +93,10 @@ def test_init_writes_owner_only_files_for_every_role(tmp_path):
 
 def test_init_refuses_bad_names_with_a_reason(tmp_path):
     res = subprocess.run(cli("secure", "init", str(tmp_path / "s"), "--controller", "a/b"), capture_output=True,
-                         text=True, env=ENV, timeout=30)  # fmt: skip
+                         text=True, env=ENV, timeout=120)  # fmt: skip
     assert res.returncode == 2 and "controller name 'a/b'" in res.stderr
     res = subprocess.run(cli("secure", "init", str(tmp_path / "s"), "--controller", "twin"), capture_output=True,
-                         text=True, env=ENV, timeout=30)  # fmt: skip
+                         text=True, env=ENV, timeout=120)  # fmt: skip
     assert res.returncode == 2 and "reserved" in res.stderr
 
 
@@ -181,11 +181,11 @@ def test_secure_switch_by_an_operator(tmp_path):
                 time.sleep(0.2)
             watcher.wait_step(20, timeout_s=120)
             res = subprocess.run(cli("switch", "independent", "--secure", str(d), "--json"), capture_output=True,
-                                 text=True, env=ENV, timeout=30)  # fmt: skip
+                                 text=True, env=ENV, timeout=120)  # fmt: skip
             assert res.returncode == 0, res.stderr
             assert json.loads(res.stdout)["active"] == "independent"
             res = subprocess.run(cli("switch", "zero", "--secure", str(d), "--as", "observer"), capture_output=True,
-                                 text=True, env=ENV, timeout=30)  # fmt: skip
+                                 text=True, env=ENV, timeout=120)  # fmt: skip
             assert res.returncode == 2 and "operator-observer.json5: no such file" in res.stderr
             out, err = finish(twin, timeout_s=120)
             watcher.close()

@@ -236,32 +236,60 @@ def test_a_sweep_refuses_an_unknown_controller_or_bad_settings_before_any_case(t
     assert res.returncode == 2 and "max_solve_time_s" in res.stderr, res.stderr
 
 
+SLOW_PLUGIN = '''
+import time
+import numpy as np
+from controller_service.base import Command, Controller, Diagnostics
+
+class SlowController(Controller):
+    """Half a second a step, asleep: a case that outlasts its time limit without using the CPU."""
+    name = "slow"
+    def reset(self, scenario):
+        self.m = scenario.device.rows * scenario.device.cols
+    def step(self, observation):
+        time.sleep(0.5)
+        return Command(np.zeros(self.m), 1.0, Diagnostics(0.5, 0.0, "ok"))
+'''
+
+
+def _plugin_env(tmp_path: Path) -> dict:
+    """ENV with an entry-point package declaring the slow controller on the path (Dask's worker
+    processes inherit it)."""
+    import os
+
+    plugin = tmp_path / "plugin"
+    (plugin / "nanowire_plugin_slow-0.1.dist-info").mkdir(parents=True)
+    (plugin / "nanowire_plugin_slow.py").write_text(SLOW_PLUGIN)
+    info = plugin / "nanowire_plugin_slow-0.1.dist-info"
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: nanowire-plugin-slow\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[nanowire_twin.controllers]\nslow = nanowire_plugin_slow:SlowController\n")
+    return dict(ENV, PYTHONPATH=os.pathsep.join(p for p in (str(plugin), ENV.get("PYTHONPATH")) if p))
+
+
 def test_a_case_over_its_time_limit_is_its_error_and_the_report_plots_every_column(tmp_path):
     """A case that runs out of time is a row with an error, not the sweep's end; the collisions and
     estimate columns are filled from real runs; `twin sweep report` plots the directory."""
-    from test_bus import close_pair, write_scenario
+    from test_bus import close_pair
 
-    close_pair(tmp_path)  # two wires that meet within a few steps
-    write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True, "max_steps": 10**7})
+    close_pair(tmp_path)  # two wires that meet within a few steps, 400 steps
     spec = _spec(tmp_path, """
 seed = 1
-time_limit_s = 8
-scenarios = ["close-pair.toml", "endless.toml"]
-controllers = ["zero", { name = "two-stage", k = 300, estimator = "rls" }]
+time_limit_s = 30
+scenarios = ["close-pair.toml"]
+controllers = ["zero", { name = "two-stage", k = 300, estimator = "rls" }, "slow"]
 """)
     out = tmp_path / "out"
     res = subprocess.run([sys.executable, "-m", "twin.cli", "sweep", str(spec), "-o", str(out), "--workers", "2"],
-                         capture_output=True, text=True, env=ENV, timeout=600)  # fmt: skip
+                         capture_output=True, text=True, env=_plugin_env(tmp_path), timeout=600)  # fmt: skip
     assert res.returncode == 0, res.stderr
-    rows = {(r["scenario"], r["controller"].split("[")[0]): r for r in _rows(out / "results.csv")}
-    assert len(rows) == 4, list(rows)
-    for controller in ("zero", "two-stage"):
-        endless = rows[("endless", controller)]
-        assert endless["error"].startswith("timeout: over the case's time limit of 8 s"), endless
-        assert endless["success"] == "False" and int(endless["steps"]) > 0
-    met = rows[("close-pair", "zero")]
-    assert not met["error"] and int(met["collisions"]) >= 1, met
-    learnt = rows[("close-pair", "two-stage")]
+    rows = {r["controller"].split("[")[0]: r for r in _rows(out / "results.csv")}
+    assert sorted(rows) == ["slow", "two-stage", "zero"], list(rows)
+    slow = rows["slow"]
+    assert slow["error"].startswith("timeout: over the case's time limit of 30 s"), slow
+    assert slow["success"] == "False" and 0 < int(slow["steps"]) < 400
+    met = rows["zero"]
+    assert not met["error"] and int(met["steps"]) == 400 and int(met["collisions"]) >= 1, met
+    learnt = rows["two-stage"]
     assert not learnt["error"], learnt
     assert float(learnt["estimate_error_pct"]) >= 0 and float(learnt["estimate_error_300_pct"]) >= 0, learnt
     assert met["estimate_error_pct"] == "" and met["estimate_error_300_pct"] == "", "no estimator, no estimate"
