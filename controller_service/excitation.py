@@ -7,14 +7,16 @@ plus or minus ``amplitude`` times the bound (a random sign: the strongest fields
 every way), held for ``hold_steps`` steps, so
 the field at each wire points every way, across the wire as often as along it, and at every angle
 to it (the DC alignment, kappa); the AC scale cycles through ``ac_scales``, ``ac_hold_steps``
-steps each. It does not try to reach the targets.
+steps each (up to twice the usual amplitude: four times the rotation, which turns the wires
+across their field more often and tells epsilon from the DC alignment). It does not try to
+reach the targets.
 
 The voltages are a function of the step alone (the seed and the step's block), so a run is the
 same wherever it is replayed, restarted or swapped in.
 
 Settings ([controller], name = "excitation"): ``seed`` (integer, default 0), ``hold_steps``
 (1..1000, default 3), ``amplitude`` (fraction of u_bound, 0..1, default 1), ``ac_scales`` (a
-non-empty list of numbers in 0..AC_SCALE_MAX, default [1.0, 0.5, 1.5]), ``ac_hold_steps``
+non-empty list of numbers in 0..AC_SCALE_MAX, default [1.0, 2.0, 0.5]), ``ac_hold_steps``
 (1..100000, default 20).
 """
 
@@ -36,7 +38,7 @@ class Settings:
     seed: int = 0
     hold_steps: int = 3
     amplitude: float = 1.0
-    ac_scales: tuple[float, ...] = (1.0, 0.5, 1.5)
+    ac_scales: tuple[float, ...] = (1.0, 2.0, 0.5)
     ac_hold_steps: int = 20
 
     @classmethod
