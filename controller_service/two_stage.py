@@ -108,10 +108,11 @@ from controller_service.estimation import Observer
 from controller_service.nominal import NominalModel
 from controller_service.quiet import native_stdout_silenced
 from controller_service.registry import check_estimator, create_estimator
+from controller_service.two_stage_horizon import CHECKED_STEPS, deliverable, receding_plan
 from plant_fmu import physics
 
 __all__ = [
-    "Plan", "Settings", "TwoStageController", "plan_stage1", "stage2_rows",
+    "Plan", "Settings", "TwoStageController", "plan_stage1", "plan_unit_voltages", "stage2_rows",
     "unit_field_voltages",
 ]  # fmt: skip
 
@@ -120,6 +121,7 @@ POSE_TOLERANCE_M = 1e-9  # a first observation this close to the start is the st
 ANGLE_TOLERANCE_RAD = 1e-9
 SATURATION_MARGIN = 1e-9  # relative: a voltage this close to the bound counts as saturated
 POSITION_MODES = ("predicted", "observed")
+HORIZON_MODES = ("k", "receding")
 REPLAN_EVERY = 50  # steps between closed-loop re-plans when an estimator is set
 
 def _qp_solver(n: int, m: int, plugin: str) -> ca.Function:
@@ -153,6 +155,7 @@ class Settings:
     qp_solver: str = "qpoases"
     estimator: str = "none"
     replan_every: int = 0
+    horizon: str = "k"
 
     @classmethod
     def from_scenario(cls, scenario) -> "Settings":
@@ -165,7 +168,8 @@ class Settings:
         if c.get("name") != TwoStageController.name:
             c = {}
         known = ("k", "positions", "tracking_gain", "heading_phase", "voltage_weighting",
-                 "plan_iterations", "regularization", "qp_solver", "estimator", "replan_every")  # fmt: skip
+                 "plan_iterations", "regularization", "qp_solver", "estimator", "replan_every",
+                 "horizon")  # fmt: skip
         for key in c:
             if key != "name" and key not in known:
                 raise ValueError(
@@ -199,6 +203,11 @@ class Settings:
         estimator = c.get("estimator", "none")
         check_estimator(estimator)
         default_replan = 0 if estimator == "none" else REPLAN_EVERY
+        horizon = c.get("horizon", "k" if estimator == "none" else "receding")
+        if horizon not in HORIZON_MODES:
+            raise ValueError(
+                f"controller.horizon: must be one of {', '.join(HORIZON_MODES)}, got {horizon!r}"
+            )
         return cls(
             k=integer("k", scenario.run.max_steps, 1, float("inf")),
             positions=positions,
@@ -210,6 +219,7 @@ class Settings:
             qp_solver=solver,
             estimator=estimator,
             replan_every=integer("replan_every", default_replan, 0, float("inf")),
+            horizon=horizon,
         )
 
 
@@ -292,6 +302,16 @@ def unit_field_voltages(a_par: np.ndarray, a_perp: np.ndarray, weights: np.ndarr
     return np.einsum("kmi,ki->km", null, y)
 
 
+def plan_unit_voltages(model: NominalModel, plan: Plan, reg_rel: float, every: int = 1) -> np.ndarray:
+    """Largest scaled voltage (K,) per FIELD_SCALE of common field at each step of the plan (with
+    ``every``, at every every-th step): what stage 2, bounds left out, would apply on the plan's
+    trajectory and headings."""
+    gain = model.gains(plan.trajectory[:-1:every])  # (K, n, 2, m)
+    a_par, a_perp = stage2_rows(gain, plan.headings[::every], model.u_bound)
+    z = unit_field_voltages(a_par, a_perp, _tracking_weights(model), reg_rel)
+    return np.max(np.abs(z), axis=1)
+
+
 # --------------------------------------------------------------------------------------------
 # The controller
 # --------------------------------------------------------------------------------------------
@@ -318,6 +338,8 @@ class TwoStageController(Controller):
         self.observer = Observer(self.model, scenario, create_estimator(self.settings.estimator))
         self.predict = self.model  # the model the plan is made with: the estimates', once re-planned
         self._zeros = np.zeros(m)
+        self._longest = max(self.settings.k, scenario.run.max_steps)
+        self.plan = None
         self.plan = self._plan(self._start_pos, self._start_theta, start=0)
         self._new_plan = True
         self._model_pos = self._start_pos.copy()
@@ -327,6 +349,8 @@ class TwoStageController(Controller):
     # ---- stage 1 ----
 
     def _plan(self, p0: np.ndarray, theta0: np.ndarray, start: int) -> Plan:
+        if self.settings.horizon == "receding":
+            return self._receding(p0, theta0, start)
         t0 = time.perf_counter()
         st, model = self.settings, self.predict
         steps = st.k - start
@@ -337,17 +361,42 @@ class TwoStageController(Controller):
             return Plan(start, 0, np.zeros((0, n)), np.zeros((0, n, 2)), np.zeros(0),
                         np.asarray(p0, dtype=float)[None].copy())  # fmt: skip
         plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
+        plan = self._weighted(plan, p0, theta0)
+        plan.solve_time_s = time.perf_counter() - t0
+        return plan
+
+    def _receding(self, p0: np.ndarray, theta0: np.ndarray, start: int) -> Plan:
+        """The shortest plan the voltage bound can deliver (``two_stage_horizon``)."""
+        t0 = time.perf_counter()
+        st, model = self.settings, self.predict
+        prev = self.plan
+        guess = st.k if prev is None else prev.steps - (start - prev.start)
+        shortest = max(2 * st.replan_every, 4 * model.n_wires, 1)
+
+        def plan_of(steps: int) -> Plan:
+            plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
+            return self._weighted(plan, p0, theta0)
+
+        def ok(plan: Plan) -> bool:
+            every = max(1, plan.steps // CHECKED_STEPS)
+            volts = plan_unit_voltages(model, plan, st.regularization, every)
+            return deliverable(plan.e0[::every], volts, FIELD_SCALE)
+
+        # never past the run's end: a plan that always ends max_steps from now would never arrive
+        plan = receding_plan(plan_of, ok, guess, shortest, max(shortest, self._longest - start))
+        plan.solve_time_s = time.perf_counter() - t0
+        return plan
+
+    def _weighted(self, plan: Plan, p0: np.ndarray, theta0: np.ndarray) -> Plan:
+        """The voltage-weighted plan over the same steps (the paper's when the weighting is 0)."""
+        st, model = self.settings, self.predict
         if st.voltage_weighting > 0.0:
             for _ in range(st.plan_iterations):
-                gain = model.gains(plan.trajectory[:-1])  # (K, n, 2, m)
-                a_par, a_perp = stage2_rows(gain, plan.headings, model.u_bound)
-                z = unit_field_voltages(a_par, a_perp, _tracking_weights(model), st.regularization)
-                volts = np.max(np.abs(z), axis=1)
+                volts = plan_unit_voltages(model, plan, st.regularization)
                 floor = 1e-3 * max(float(np.median(volts)), 1e-12)
                 cost = np.maximum(volts, floor) ** st.voltage_weighting
-                plan = plan_stage1(model, p0, theta0, self._targets, steps, start,
+                plan = plan_stage1(model, p0, theta0, self._targets, plan.steps, plan.start,
                                    st.heading_phase, step_cost=cost)  # fmt: skip
-        plan.solve_time_s = time.perf_counter() - t0
         return plan
 
     def _replan_if_needed(self, obs: Observation) -> None:

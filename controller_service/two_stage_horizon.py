@@ -1,0 +1,65 @@
+"""The closed loop's receding horizon: each re-plan of stage 1 asks for the shortest plan that the
+voltage bound can deliver.
+
+A re-plan for the steps left of a fixed k fails both ways: late in the run it asks for the rest of
+the way in too few steps (stage 2 saturates at every step, the wires leave the plan, and each
+re-plan asks for more), and with k at max_steps the plan arrives only at the run's last step, so
+the noise and what is left of the model error have no time to be corrected. The field a plan asks
+for scales with the distance left over its horizon, so the horizon that stage 2 can just deliver
+shrinks as the wires near their targets.
+
+A plan is deliverable when at the share ``DELIVERABLE_SHARE`` of its steps the voltage stage 2
+would need for the planned common field (``plan_unit_voltages`` times |E0(j)|, bounds left out)
+stays within ``VOLTAGE_MARGIN`` of the bound: the rest of the bound is left for the tracking
+corrections, and a few nearly singular steps (heading combinations at which the common field is
+expensive) may saturate; the voltages are checked at about CHECKED_STEPS evenly spaced steps. The
+horizons searched are a geometric grid; the search starts from the previous plan's remaining steps
+and evaluates at most MAX_PLANS plans, the next re-plan going on from there.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["CHECKED_STEPS", "DELIVERABLE_SHARE", "GROWTH", "MAX_PLANS", "VOLTAGE_MARGIN", "deliverable", "receding_plan"]
+
+VOLTAGE_MARGIN = 0.8  # share of the bound a plan may use at its deliverable steps
+DELIVERABLE_SHARE = 0.9  # share of a plan's steps that must be within the margin
+GROWTH = 1.25  # ratio of consecutive horizons searched
+MAX_PLANS = 3  # plans evaluated per re-plan: the next re-plan goes on from where this one stopped
+CHECKED_STEPS = 200  # a plan's voltages are checked at about this many of its steps
+
+
+def deliverable(e0: np.ndarray, unit_volts: np.ndarray, field_scale: float) -> bool:
+    """Whether a plan's field magnitudes e0 (K,) V/m need at most VOLTAGE_MARGIN of the bound at
+    DELIVERABLE_SHARE of its steps, unit_volts (K,) being the scaled voltage per field_scale."""
+    demand = np.abs(e0) / field_scale * unit_volts
+    return bool(np.quantile(demand, DELIVERABLE_SHARE) <= VOLTAGE_MARGIN)
+
+
+def receding_plan(plan_of: Callable[[int], object], ok: Callable[[object], bool], guess: int,
+                  shortest: int, longest: int):  # fmt: skip
+    """The plan (``plan_of(steps)``) of the shortest horizon on the grid, between shortest and
+    longest, that ``ok`` accepts, searched from ``guess``; the longest when none is accepted."""
+    steps = min(max(guess, shortest), longest)
+    plan = plan_of(steps)
+    tries = 1
+    if ok(plan):  # shrink while the shorter plan is still deliverable
+        while steps > shortest and tries < MAX_PLANS:
+            tries += 1
+            shorter = max(shortest, math.floor(steps / GROWTH))
+            candidate = plan_of(shorter)
+            if not ok(candidate):
+                break
+            steps, plan = shorter, candidate
+        return plan
+    while steps < longest and tries < MAX_PLANS:  # grow until deliverable
+        tries += 1
+        steps = min(longest, math.ceil(steps * GROWTH))
+        plan = plan_of(steps)
+        if ok(plan):
+            break
+    return plan
