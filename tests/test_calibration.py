@@ -42,7 +42,9 @@ def test_calibration_recovers_the_hidden_parameters_of_an_excitation_run(tmp_pat
     assert cal.row("ac_power").identifiable
     written = Scenario.from_dict(calibrated_scenario(cal))
     assert written.nominal["zeta_par_V"] == tuple(round(cal.row("zeta_par", w).estimate, 6) for w in range(plan.n_wires))
-    assert written.wires == plan.wires  # the plant's values stay the recording's
+    # the twin's plant (and a shadow's FMU) steps with [[wires]]: they carry the estimates too
+    assert [w.epsilon for w in written.wires] == [round(cal.row("epsilon", w).estimate, 6) for w in range(plan.n_wires)]
+    assert [(w.x_um, w.target_x_um) for w in written.wires] == [(w.x_um, w.target_x_um) for w in plan.wires]
 
 
 def test_a_run_with_the_field_along_the_headings_leaves_zeta_perp_unexcited(tmp_path):
@@ -59,7 +61,8 @@ def test_a_run_with_the_field_along_the_headings_leaves_zeta_perp_unexcited(tmp_
     text = format_table(cal)
     assert "zeta_perp of wire 0: the field was along the wire" in text
     written = calibrated_scenario(cal)
-    assert written["nominal"]["zeta_perp_V"] == [w["zeta_perp_V"] for w in d["wires"]]  # kept: not identified
+    kept = [w["zeta_perp_V"] for w in d["wires"]]  # not identified: the nominal value stays
+    assert written["nominal"]["zeta_perp_V"] == kept and [w["zeta_perp_V"] for w in written["wires"]] == kept
 
 
 def test_a_broken_recording_gives_a_clear_error(tmp_path, capsys):

@@ -27,7 +27,8 @@ def calibrate_command(args, load_scenario) -> int:
     print(format_table(cal))
     out = Path(args.output or Path(args.recording).with_suffix("").name + "-calibrated.toml")
     _write(out, dict_to_toml(calibrated_scenario(cal)), args.force)
-    print(f"wrote {out}: the scenario with the estimates as its [nominal]")
+    print(f"wrote {out}: the scenario with the estimates as its [nominal] and in its [[wires]] "
+          "(a twin or a shadow --scenario predicts with them)")  # fmt: skip
     return 0
 
 

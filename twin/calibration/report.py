@@ -162,13 +162,19 @@ def format_table(cal: Calibration) -> str:
 
 
 def calibrated_scenario(cal: Calibration) -> dict:
-    """The recorded scenario with the identified estimates as its [nominal] (the rest nominal)."""
+    """The recorded scenario with the identified estimates (the rest nominal) as its [nominal],
+    what the controllers predict with, and in its [[wires]], what a twin's plant and a shadow's
+    FMU step with: the calibrated scenario is the device as learnt."""
     d = cal.scenario.to_dict()
     nominal = dict(d.get("nominal", {}))
+    wires = [dict(w) for w in d["wires"]]
     for name, key in SCENARIO_KEYS.items():
-        nominal[key] = [round(r.estimate if r.identifiable else r.nominal, 6)
-                        for r in sorted((r for r in cal.rows if r.parameter == name), key=lambda r: r.wire)]  # fmt: skip
-    d["nominal"] = nominal
+        values = [round(r.estimate if r.identifiable else r.nominal, 6)
+                  for r in sorted((r for r in cal.rows if r.parameter == name), key=lambda r: r.wire)]  # fmt: skip
+        nominal[key] = values
+        for w, v in zip(wires, values):
+            w[key] = v
+    d["nominal"], d["wires"] = nominal, wires
     d["name"] = cal.scenario.name[: NAME_MAX - len("-calibrated")] + "-calibrated"
     d["description"] = f"{cal.scenario.name} calibrated from {cal.path.name} (twin calibrate)"
     return d
