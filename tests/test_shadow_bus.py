@@ -50,8 +50,12 @@ def start_shadow(endpoint: str, device: str, record: Path, *args: str) -> subpro
     proc = subprocess.Popen(cli("shadow", "--follow", device, "--connect", endpoint, "--once", "--json",
                                 "--record", str(record), "--device-timeout", "60", *args),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
-    line = proc.stderr.readline()
-    assert f"follows {device}" in line, line + proc.stderr.read()
+    said = []
+    while len(said) < 3 and not any(f"follows {device}" in line for line in said):
+        said.append(proc.stderr.readline())  # the live view's address may come first
+    if not any(f"follows {device}" in line for line in said):
+        proc.kill()
+        raise AssertionError("".join(said) + proc.stderr.read())
     return proc
 
 
@@ -206,3 +210,28 @@ def test_a_rig_30_percent_off_its_nominal_alarms_until_the_shadow_predicts_with_
                if m["horizon"] == 10 and m["model"] == "nominal"]  # fmt: skip
         error[name] = np.median(np.hypot([m["dx_m"] for m in res], [m["dy_m"] for m in res]), axis=0)
     assert np.all(error["calibrated"] < error["nominal"]), error
+
+
+def test_the_live_view_shows_the_predicted_wires_beside_the_measured_ones(tmp_path):
+    from test_foxglove import FoxgloveClient
+
+    port = free_port()
+    twin, endpoint = start_twin(str(_scenario(tmp_path, 150)), "--publish-applied", "--controller", "two-stage")
+    shadow = start_shadow(endpoint, "twin0", tmp_path / "shadow.mcap", "--foxglove", str(port))
+    controller = start_controller("two-stage", endpoint, "twin0")
+    scene, prediction = "nanowire/twin0/scene", "nanowire/shadow0/shadow/prediction"
+
+    def ghosts_and_wires(got) -> bool:
+        ids = {e["id"] for t, _, m in got if t == scene for e in m.get("entities", [])}
+        return {"predicted_wires", "wires"} <= ids
+
+    try:
+        with FoxgloveClient(port) as viewer:
+            viewer.advertised({scene, prediction})
+            viewer.subscribe({scene, prediction, "nanowire/shadow0/shadow/residual"})
+            got = viewer.messages(ghosts_and_wires)
+        _summary(shadow)
+    finally:
+        stop_all(twin, shadow, controller)
+    ghosts = next(e for t, _, m in got if t == scene for e in m["entities"] if e["id"] == "predicted_wires")
+    assert len(ghosts["cubes"]) == 3 and all(c["color"]["a"] < 0.5 for c in ghosts["cubes"])

@@ -202,16 +202,21 @@ def cmd_shadow(args) -> int:
             _use_secure(args, "reader")
     model = _scenario(args.scenario) if args.scenario else None
     connect = args.connect or ([] if args.zenoh_config else [loopback_endpoint(DEFAULT_PORT)])
-    with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
-        service = ShadowService(session, args.follow, args.shadow_id, args.horizon_steps, record, args.fmu,
-                                once=args.once, device_timeout_s=args.device_timeout,
-                                estimator=None if args.no_estimator else "rls", model=model)  # fmt: skip
-        _install_stop_handlers(service.stop)
-        try:
-            summary = service.run()
-        except ShadowError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return EXIT_ERROR
+    live = _start_foxglove(args, []) if args.foxglove is not None else None
+    try:
+        with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
+            service = ShadowService(session, args.follow, args.shadow_id, args.horizon_steps, record, args.fmu,
+                                    once=args.once, device_timeout_s=args.device_timeout,
+                                    estimator=None if args.no_estimator else "rls", model=model, live=live)  # fmt: skip
+            _install_stop_handlers(service.stop)
+            try:
+                summary = service.run()
+            except ShadowError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return EXIT_ERROR
+    finally:
+        if live is not None:
+            live.close()
     print(summary.to_json() if args.json else summary.table())
     return 0
 
@@ -669,6 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device-timeout", type=float, default=30.0, metavar="S",
                    help="how long to wait for the device's scenario (default 30)")
     s.add_argument("--fmu", metavar="PATH", help="use this plant FMU instead of building one")
+    add_foxglove_arguments(s)
     s.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="endpoint to connect to (default tcp/127.0.0.1:7447)")
     s.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration (router, TLS, auth)")

@@ -31,8 +31,10 @@ from nanowire_core.messages import (
     decode_event,
     decode_state,
 )
+from twin.recording import _json_default
 
 log = logging.getLogger("twin.shadow")
+_encode = msgspec.json.Encoder(enc_hook=_json_default).encode  # the scene's numbers may be numpy's
 
 QUERY_TIMEOUT_S = 2.0
 QUEUE_BOUND = 10_000  # samples; far beyond any backlog a shadow that keeps up has
@@ -101,9 +103,10 @@ class ShadowService:
 
     def __init__(self, session, device: str, shadow_id: str, horizon: int = 10, record: Path | None = None,
                  fmu_path: str | None = None, once: bool = False, device_timeout_s: float = 30.0,
-                 estimator: str | None = "rls", model=None) -> None:  # fmt: skip
+                 estimator: str | None = "rls", model=None, live=None) -> None:  # fmt: skip
         """model: the scenario to predict with (a calibrated one, from twin calibrate) instead of
-        the one the device tells; it must describe the same device and wires."""
+        the one the device tells; it must describe the same device and wires. live: a
+        ``twin.live.FoxgloveLive`` that shows what the recording holds, as it happens."""
         self.session = session
         self.device = Keys(device)
         self.shadow_id = shadow_id
@@ -114,6 +117,7 @@ class ShadowService:
         self.device_timeout_s = device_timeout_s
         self.estimator = estimator
         self.model = model
+        self.live = live
         self._inbox: queue.Queue = queue.Queue(maxsize=QUEUE_BOUND)
         self._stop = threading.Event()
         self.backlog_max = 0
@@ -145,6 +149,10 @@ class ShadowService:
             scenario = self.model
         shadow = Shadow(scenario, self.shadow_id, self.device.twin, self.horizon, self.fmu_path, self.estimator)
         recorder = self._recorder(scenario, shadow)
+        sinks = [x for x in (recorder, self.live) if x is not None]
+        from twin.scene import SceneChannels
+
+        self._scene = SceneChannels(scenario, self.device, shadow=shadow.keys, ghost_horizon=self.horizon)
         subs = [self.session.declare_subscriber(self.device.state, self._on("state")),
                 self.session.declare_subscriber(self.device.command, self._on("command")),
                 self.session.declare_subscriber(self.device.events, self._on("event"))]  # fmt: skip
@@ -159,7 +167,7 @@ class ShadowService:
                 except queue.Empty:
                     continue
                 self.backlog_max = max(self.backlog_max, self._inbox.qsize() + 1)
-                if self._handle(shadow, kind, payload, t_ns, recorder, publishers):
+                if self._handle(shadow, kind, payload, t_ns, sinks, publishers):
                     break
         finally:
             for s in subs:
@@ -181,14 +189,11 @@ class ShadowService:
         if self.record_path is None:
             return None
         from twin.recording import Recorder
-        from twin.scene import SceneChannels
-
-        self._scene = SceneChannels(scenario, self.device, shadow=shadow.keys, ghost_horizon=self.horizon)
         meta = {"kind": "shadow", "shadow": self.shadow_id, "device": self.device.twin, "horizon": self.horizon,
                 "window": shadow.drift.wires[0].window if shadow.drift.wires else 0}  # fmt: skip
         return Recorder(self.record_path, scenario, metadata=meta, fmu_path=shadow.plant.runner.fmu_path)
 
-    def _handle(self, shadow, kind: str, payload: bytes, t_ns: int, recorder, publishers) -> bool:
+    def _handle(self, shadow, kind: str, payload: bytes, t_ns: int, sinks: list, publishers) -> bool:
         """One sample from the device; True when the shadow is done (once, the run finished)."""
         key = {"state": self.device.state, "command": self.device.command, "event": self.device.events}[kind]
         try:
@@ -200,28 +205,30 @@ class ShadowService:
                 out = shadow.command(c.step, c.u_V, c.ac_scale)
             else:
                 e = decode_event(payload)
-                if recorder is not None:
-                    self._record(recorder, key, payload, t_ns)
+                self._record(sinks, key, payload, t_ns)
                 return self.once and e.kind == "finish"
         except MessageRejected as exc:
             log.warning("ignored a %s from the device: %s", kind, exc)
             return False
-        if recorder is not None:
-            self._record(recorder, key, payload, t_ns)
+        self._record(sinks, key, payload, t_ns)
         for out_key, out_payload in out:
             pub = publishers.get(out_key)
             if pub is None:
                 pub = publishers[out_key] = self.session.declare_publisher(out_key, encoding=JSON)
             pub.put(out_payload)
-            if recorder is not None:
-                self._record(recorder, out_key, out_payload, time.time_ns())
+            self._record(sinks, out_key, out_payload, time.time_ns())
             if out_key.endswith("/events"):
                 log.warning("drift: %s", out_payload.decode())
         return False
 
-    def _record(self, recorder, key: str, payload: bytes, t_ns: int) -> None:
+    def _record(self, sinks: list, key: str, payload: bytes, t_ns: int) -> None:
         """The message, and the Foxglove channels drawn from it (the device's wires and the
-        shadow's predicted ones as ghost rods)."""
-        recorder.write_raw(key, payload, t_ns)
-        for topic, message in self._scene.derive(key, msgspec.json.decode(payload), t_ns):
-            recorder.write(topic, message, t_ns)
+        shadow's predicted ones as ghost rods), to the recording and the live view."""
+        if not sinks:
+            return
+        message = msgspec.json.decode(payload)
+        derived = [(topic, _encode(m)) for topic, m in self._scene.derive(key, message, t_ns)]
+        for sink in sinks:
+            sink.write_raw(key, payload, t_ns)
+            for topic, data in derived:
+                sink.write_raw(topic, data, t_ns)
