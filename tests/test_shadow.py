@@ -144,3 +144,28 @@ def test_the_shadows_predicted_wires_are_ghost_rods_in_the_scene(matched):
     assert all(c["color"]["a"] < 0.5 for c in ghosts["cubes"])
     assert ghosts["cubes"][0]["pose"]["position"]["x"] == pytest.approx(prediction["x_m"][0] * 1e3)
     jsonschema.Draft202012Validator(SCHEMAS["scene"]).validate(scene)
+
+
+def test_a_new_run_of_the_device_starts_the_shadow_afresh_and_a_repeated_state_changes_nothing():
+    sc = _scenario(40)
+    sink = _Sink()
+    run_in_process(sc, record=sink, stop_on_success=False)
+    stream = [(t, p) for t, p in sink.messages if t in (f"nanowire/{DEVICE}/state", f"nanowire/{DEVICE}/command")]
+    shadow = Shadow(sc, "shadow0", DEVICE)
+    try:
+        outs = []
+        for _ in range(2):  # the same run twice, each State put twice as a twin waiting for a controller does
+            out = []
+            for topic, payload in stream:
+                for _ in range(2 if topic.endswith("/state") else 1):
+                    if topic.endswith("/state"):
+                        out += shadow.state(decode_state(payload))
+                    else:
+                        c = decode_command(payload)
+                        out += shadow.command(c.step, c.u_V, c.ac_scale)
+            outs.append(out)
+        assert shadow.stats.restarts == 1 and shadow.stats.predicted == 2 * 39
+        first, second = ([p for k, p in out if k.endswith("/prediction")] for out in outs)
+        assert first == second  # a fresh start: the same predictions, the estimator's included
+    finally:
+        shadow.close()
