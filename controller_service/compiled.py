@@ -29,7 +29,7 @@ import casadi as ca
 from plant_fmu.build import cache_dir as fmu_cache_dir
 from plant_fmu.build import in_directory
 
-__all__ = ["CompileError", "cache_dir", "compiled_nlpsols"]
+__all__ = ["CompileError", "cache_dir", "compiled_functions", "compiled_nlpsols"]
 
 FLAGS = ("-O2", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 600.0
@@ -54,6 +54,34 @@ def compiled_nlpsols(items: list[tuple[str, str, ca.Function, dict]]) -> list[ca
     Each item is (name, plugin, solver, opts); each result the compiled solver or the
     CompileError that says why it could not be had.
     """
+    def generate(item, sub: Path) -> None:
+        with in_directory(sub):
+            item[2].generate_dependencies("nlp.c")
+
+    def load(item, path: Path) -> ca.Function:
+        name, plugin, _solver, opts = item
+        return ca.nlpsol(name, plugin, str(path), opts)
+
+    return _compiled([item[0] for item in items], items, generate, load)
+
+
+def compiled_functions(items: list[tuple[str, ca.Function]]) -> list[ca.Function | CompileError]:
+    """Plain functions compiled to C and loaded back (``ca.external``), cached as the solvers are.
+
+    Each item is (name, function); each result the compiled function or its CompileError."""
+    def generate(item, sub: Path) -> None:
+        with in_directory(sub):
+            item[1].generate("nlp.c", {"with_header": False})
+
+    def load(item, path: Path) -> ca.Function:
+        return ca.external(item[1].name(), str(path))
+
+    return _compiled([item[0] for item in items], items, generate, load)
+
+
+def _compiled(names: list[str], items: list, generate, load) -> list:
+    """Each item's C written by ``generate(item, directory)`` as nlp.c there, compiled into the
+    cache (by the hash of its source) unless it is there already, and loaded by ``load(item, path)``."""
     cc = _compiler()
     if cc is None:
         return [CompileError("no C compiler found (set CC or install gcc)") for _ in items]
@@ -63,15 +91,14 @@ def compiled_nlpsols(items: list[tuple[str, str, ca.Function, dict]]) -> list[ca
             directory = cache_dir()
             directory.mkdir(parents=True, exist_ok=True)
             jobs = []  # (index, C source, library)
-            for k, (name, _plugin, solver, _opts) in enumerate(items):
+            for k, item in enumerate(items):
                 try:
                     sub = Path(tmp, str(k))
                     sub.mkdir()
-                    with in_directory(sub):
-                        solver.generate_dependencies("nlp.c")
+                    generate(item, sub)
                     source = (sub / "nlp.c").read_bytes()
                     key = hashlib.sha256(source + " ".join((cc, *FLAGS, ca.__version__)).encode()).hexdigest()
-                    jobs.append((k, sub / "nlp.c", directory / f"{name}-{key[:16]}.so"))
+                    jobs.append((k, sub / "nlp.c", directory / f"{names[k]}-{key[:16]}.so"))
                 except (OSError, RuntimeError) as exc:
                     results[k] = CompileError(f"the NLP could not be generated: {exc}")
             if any(not path.exists() for _, _, path in jobs):
@@ -81,9 +108,8 @@ def compiled_nlpsols(items: list[tuple[str, str, ca.Function, dict]]) -> list[ca
                         results[k] = error
             for k, _, path in jobs:
                 if results[k] is None:
-                    name, plugin, _solver, opts = items[k]
                     try:
-                        results[k] = ca.nlpsol(name, plugin, str(path), opts)
+                        results[k] = load(items[k], path)
                     except RuntimeError as exc:
                         results[k] = CompileError(f"the compiled NLP could not be loaded: {exc}")
     except OSError as exc:  # cache not writable

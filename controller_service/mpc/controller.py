@@ -11,6 +11,7 @@ import numpy as np
 from controller_service.base import Command, Controller, Diagnostics, Observation
 from controller_service.estimation import ESTIMATED, Observer
 from controller_service.mpc.problem import UM, MPCProblem, compile_problems
+from controller_service.mpc.rti import RTIProblem, compile_rti
 from controller_service.mpc.separation import pair_gaps, separation_parameters, separations
 from controller_service.mpc.settings import MPCSettings
 from controller_service.nominal import WIRE_PARAMETERS, NominalModel
@@ -40,14 +41,15 @@ class MPCController(Controller):
     def reset(self, scenario) -> None:
         self.settings = MPCSettings.from_controller(self._own_settings(scenario))
         self.model = NominalModel(scenario)
-        self.problem = MPCProblem(self.model, self.settings, compile_now=False)
+        kind, compile_all = (RTIProblem, compile_rti) if self.settings.scheme == "rti" else (MPCProblem, compile_problems)
+        self.problem = kind(self.model, self.settings, compile_now=False)
         # the same problem with the pairs kept apart, solved only on steps where a pair could come
         # within its separation over the horizon: elsewhere it would cost a third more for nothing
         self.apart = None
         if self.settings.min_separation > 0 and self.model.n_wires > 1:
-            self.apart = MPCProblem(self.model, self.settings, separation=True, compile_now=False)
+            self.apart = kind(self.model, self.settings, separation=True, compile_now=False)
             self._reach_per_mobility_um = REACH_SAFETY * self.model.max_field() * self.problem.N * self.model.dt / UM
-        compile_problems([self.problem] + ([self.apart] if self.apart is not None else []))
+        compile_all([self.problem] + ([self.apart] if self.apart is not None else []))
         self.observer = Observer(self.model, scenario, create_estimator(self.settings.estimator))
         self._set_parameters(self.observer.parameters())
         t = scenario.targets_m() / UM

@@ -19,6 +19,7 @@ _CHOICES = {
     "weighting": ("mobility", "none"),
     "solver": ("auto", "fatrop", "ipopt"),
     "field_model": ("frozen", "linear", "exact"),
+    "scheme": ("full", "rti"),
 }
 
 
@@ -26,6 +27,7 @@ _CHOICES = {
 class MPCSettings:
     """The MPC's keys of a scenario's [controller] table, every one optional."""
 
+    scheme: str = "full"  # "full": the NLP solved each step; "rti": one real-time iteration a step
     horizon: int = 5  # prediction horizon N_h, steps
     q_position: float = 1.0  # per um^2, on every predicted stage 1..N
     q_terminal: float = 0.0  # per um^2, added on stage N
@@ -82,6 +84,9 @@ class MPCSettings:
                 f'controller.alignment: "hard" with {n_wires} wires on {n_electrodes} electrodes '
                 'leaves only zero voltages; use "soft"'
             )
+        if self.scheme == "rti" and self.heading_model == "ac" and self.alignment != "soft":
+            raise ValueError('controller.scheme: "rti" keeps alignment soft; with heading_model = "ac" '
+                             'set alignment = "soft"')
 
 
 def _checked(f: Field, value: Any) -> Any:
