@@ -63,9 +63,17 @@ does not reach the targets however large the voltage bound.
 
 Closed loop (``replan_every`` > 0, the default with an estimator). Every ``replan_every`` steps
 stage 1 is planned again from the observed poses, with the estimator's parameters when there is
-one, for the steps left of k but never fewer than k / 4, so that a late re-plan does not ask for
-the remaining way in a few steps; stage 2 tracks the new plan with the same model. This is the
-paper's law with the measurement fed back at the rate of its plans.
+one; stage 2 tracks the new plan with the same model. This is the paper's law with the
+measurement fed back at the rate of its plans. The plan's horizon (setting ``horizon``):
+
+- ``"receding"`` (the default with an estimator): the shortest plan whose fields stage 2 can
+  deliver within the voltage bound, never past the run's end (``two_stage_horizon``). It shrinks
+  as the wires near their targets; with the horizon of k a plan arrives only at step k, and a
+  late re-plan asks for the rest of the way in too few steps and saturates.
+- ``"k"`` (the default without): the steps left of k but never fewer than k / 4.
+
+Magnitudes (setting ``magnitudes``): ``"common"``, the paper's E0(j), or ``"per-wire"`` (up to
+rows*cols / 2 wires), a magnitude per wire of least squared voltage (``two_stage_wires``).
 
 Swapped in mid-run: when the first observation after ``reset`` is not step 0 or its poses differ
 from the scenario's start, stage 1 is planned again from the observed poses for the steps left of k
@@ -92,6 +100,8 @@ qp_solver           qpoases    CasADi conic plugin: qpoases, or osqp (run at 1e-
 estimator           none       a registered estimator (``rls``): re-plans use its parameters
 replan_every        0 / 50     steps between re-plans of stage 1 from the observed poses (closed
                                loop); 0: the paper's open loop; 50 when an estimator is set
+horizon             k / reced. "k" or "receding" (the default with an estimator), see above
+magnitudes          common     "common" (the paper's E0) or "per-wire", see above
 ==================  =========  =================================================================
 """
 
@@ -108,7 +118,16 @@ from controller_service.estimation import Observer
 from controller_service.nominal import NominalModel
 from controller_service.quiet import native_stdout_silenced
 from controller_service.registry import check_estimator, create_estimator
-from controller_service.two_stage_horizon import CHECKED_STEPS, deliverable, receding_plan
+from controller_service.two_stage_horizon import (
+    CHECKED_STEPS,
+    deliverable,
+    receding_plan,
+)
+from controller_service.two_stage_wires import (
+    fits,
+    least_voltage_magnitudes,
+    magnitude_voltages,
+)
 from plant_fmu import physics
 
 __all__ = [
@@ -122,6 +141,7 @@ ANGLE_TOLERANCE_RAD = 1e-9
 SATURATION_MARGIN = 1e-9  # relative: a voltage this close to the bound counts as saturated
 POSITION_MODES = ("predicted", "observed")
 HORIZON_MODES = ("k", "receding")
+MAGNITUDE_MODES = ("common", "per-wire")
 REPLAN_EVERY = 50  # steps between closed-loop re-plans when an estimator is set
 
 def _qp_solver(n: int, m: int, plugin: str) -> ca.Function:
@@ -156,6 +176,7 @@ class Settings:
     estimator: str = "none"
     replan_every: int = 0
     horizon: str = "k"
+    magnitudes: str = "common"
 
     @classmethod
     def from_scenario(cls, scenario) -> "Settings":
@@ -169,7 +190,7 @@ class Settings:
             c = {}
         known = ("k", "positions", "tracking_gain", "heading_phase", "voltage_weighting",
                  "plan_iterations", "regularization", "qp_solver", "estimator", "replan_every",
-                 "horizon")  # fmt: skip
+                 "horizon", "magnitudes")  # fmt: skip
         for key in c:
             if key != "name" and key not in known:
                 raise ValueError(
@@ -220,6 +241,7 @@ class Settings:
             estimator=estimator,
             replan_every=integer("replan_every", default_replan, 0, float("inf")),
             horizon=horizon,
+            magnitudes=_magnitudes(c, scenario),
         )
 
 
@@ -236,7 +258,7 @@ class Plan:
     steps: int
     headings: np.ndarray  # (K, n) rad: th_i(j)
     columns: np.ndarray  # (K, n, 2) m per V/m: B^_i(j)
-    e0: np.ndarray  # (K,) V/m: E0(j)
+    e0: np.ndarray  # (K,) V/m: E0(j); (K, n) with a magnitude per wire (``two_stage_wires``)
     trajectory: np.ndarray  # (K + 1, n, 2) m: p_f(0..K)
     solve_time_s: float = 0.0
 
@@ -360,8 +382,7 @@ class TwoStageController(Controller):
             n = model.n_wires
             return Plan(start, 0, np.zeros((0, n)), np.zeros((0, n, 2)), np.zeros(0),
                         np.asarray(p0, dtype=float)[None].copy())  # fmt: skip
-        plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
-        plan = self._weighted(plan, p0, theta0)
+        plan = self._stage1(p0, theta0, steps, start)
         plan.solve_time_s = time.perf_counter() - t0
         return plan
 
@@ -374,18 +395,45 @@ class TwoStageController(Controller):
         shortest = max(2 * st.replan_every, 4 * model.n_wires, 1)
 
         def plan_of(steps: int) -> Plan:
-            plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
-            return self._weighted(plan, p0, theta0)
+            return self._stage1(p0, theta0, steps, start)
 
         def ok(plan: Plan) -> bool:
             every = max(1, plan.steps // CHECKED_STEPS)
+            if plan.e0.ndim > 1:
+                z = self._magnitude_voltages(plan, every)
+                volts = np.einsum("kmi,ki->km", z, plan.e0[::every])
+                return deliverable(np.max(np.abs(volts), axis=1) / FIELD_SCALE)
             volts = plan_unit_voltages(model, plan, st.regularization, every)
-            return deliverable(plan.e0[::every], volts, FIELD_SCALE)
+            return deliverable(np.abs(plan.e0[::every]) / FIELD_SCALE * volts)
 
         # never past the run's end: a plan that always ends max_steps from now would never arrive
         plan = receding_plan(plan_of, ok, guess, shortest, max(shortest, self._longest - start))
         plan.solve_time_s = time.perf_counter() - t0
         return plan
+
+    def _stage1(self, p0: np.ndarray, theta0: np.ndarray, steps: int, start: int) -> Plan:
+        """A plan over ``steps``: the common magnitude (voltage-weighted if so set) or one per wire."""
+        st, model = self.settings, self.predict
+        if st.magnitudes == "common":
+            plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
+            return self._weighted(plan, p0, theta0)
+        headings = model.predicted_headings(theta0, steps, st.heading_phase)
+        cols = model.step_columns(headings)
+        dp = np.asarray(self._targets, dtype=float) - np.asarray(p0, dtype=float)
+        plan = None
+        for _ in range(2):  # each wire's least-norm magnitudes, then the least voltages along them
+            z = None if plan is None else self._magnitude_voltages(plan)
+            e = least_voltage_magnitudes(cols, dp, z)
+            traj = np.empty((steps + 1, model.n_wires, 2))
+            traj[0] = p0
+            traj[1:] = p0 + np.cumsum(cols * e[:, :, None], axis=0)
+            plan = Plan(start, steps, headings, cols, e, traj)
+        return plan
+
+    def _magnitude_voltages(self, plan: Plan, every: int = 1) -> np.ndarray:
+        """Z (K, m, n) of ``two_stage_wires`` along the plan (every every-th step)."""
+        gain = self.predict.gains(plan.trajectory[:-1:every])
+        return magnitude_voltages(*stage2_rows(gain, plan.headings[::every], self.predict.u_bound))
 
     def _weighted(self, plan: Plan, p0: np.ndarray, theta0: np.ndarray) -> Plan:
         """The voltage-weighted plan over the same steps (the paper's when the weighting is 0)."""
@@ -422,7 +470,7 @@ class TwoStageController(Controller):
         """Field along each heading (V/m) that takes each wire from pos onto p_f(j+1)."""
         plan = self.plan
         if self.settings.tracking_gain == 0.0:
-            return np.full(self.model.n_wires, plan.e0[j])
+            return np.broadcast_to(plan.e0[j], (self.model.n_wires,)).astype(float)
         cols = plan.columns[j]  # (n, 2)
         lag = plan.trajectory[j] - pos
         along = np.einsum("ij,ij->i", lag, cols) / np.einsum("ij,ij->i", cols, cols)
@@ -484,7 +532,7 @@ class TwoStageController(Controller):
         extra.update(
             stage="track",
             plan_step=j,
-            e0_V_per_m=float(plan.e0[j]),
+            e0_V_per_m=plan.e0[j].tolist() if plan.e0.ndim > 1 else float(plan.e0[j]),
             wanted_V_per_m=wanted.tolist(),
             along_V_per_m=along.tolist(),
             across_V_per_m=across.tolist(),
@@ -510,3 +558,15 @@ def _tracking_weights(model: NominalModel) -> np.ndarray:
 def _wrap(a: np.ndarray) -> np.ndarray:
     """Angles to (-pi, pi]."""
     return np.angle(np.exp(1j * np.asarray(a, dtype=float)))
+
+
+def _magnitudes(c: dict, scenario) -> str:
+    """The setting ``magnitudes``: the paper's common one, or one per wire where stage 2 has the
+    voltages for it (``two_stage_wires.fits``)."""
+    n, m = scenario.n_wires, scenario.device.rows * scenario.device.cols
+    mode = c.get("magnitudes", "common")
+    if mode not in MAGNITUDE_MODES:
+        raise ValueError(f"controller.magnitudes: must be one of {', '.join(MAGNITUDE_MODES)}, got {mode!r}")
+    if mode == "per-wire" and not fits(n, m):
+        raise ValueError(f"controller.magnitudes: per-wire needs at most {m // 2} wires on {m} electrodes, got {n}")
+    return mode

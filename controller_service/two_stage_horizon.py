@@ -9,8 +9,7 @@ for scales with the distance left over its horizon, so the horizon that stage 2 
 shrinks as the wires near their targets.
 
 A plan is deliverable when at the share ``DELIVERABLE_SHARE`` of its steps the voltage stage 2
-would need for the planned common field (``plan_unit_voltages`` times |E0(j)|, bounds left out)
-stays within ``VOLTAGE_MARGIN`` of the bound: the rest of the bound is left for the tracking
+would need for the planned fields (bounds left out) stays within ``VOLTAGE_MARGIN`` of the bound: the rest of the bound is left for the tracking
 corrections, and a few nearly singular steps (heading combinations at which the common field is
 expensive) may saturate; the voltages are checked at about CHECKED_STEPS evenly spaced steps. The
 horizons searched are a geometric grid; the search starts from the previous plan's remaining steps
@@ -20,7 +19,7 @@ and evaluates at most MAX_PLANS plans, the next re-plan going on from there.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -33,10 +32,9 @@ MAX_PLANS = 3  # plans evaluated per re-plan: the next re-plan goes on from wher
 CHECKED_STEPS = 200  # a plan's voltages are checked at about this many of its steps
 
 
-def deliverable(e0: np.ndarray, unit_volts: np.ndarray, field_scale: float) -> bool:
-    """Whether a plan's field magnitudes e0 (K,) V/m need at most VOLTAGE_MARGIN of the bound at
-    DELIVERABLE_SHARE of its steps, unit_volts (K,) being the scaled voltage per field_scale."""
-    demand = np.abs(e0) / field_scale * unit_volts
+def deliverable(demand: np.ndarray) -> bool:
+    """Whether a plan whose steps need the largest voltages ``demand`` (K,), as a share of the
+    bound, stays within VOLTAGE_MARGIN at DELIVERABLE_SHARE of its steps."""
     return bool(np.quantile(demand, DELIVERABLE_SHARE) <= VOLTAGE_MARGIN)
 
 

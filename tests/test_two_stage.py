@@ -15,9 +15,9 @@ import pytest
 from controller_service.base import Observation
 from controller_service.registry import create
 from controller_service.two_stage import TwoStageController
+from nanowire_core.scenario import Scenario, load_scenario
 from plant_fmu import coupling, physics
 from twin.inprocess import run_in_process
-from nanowire_core.scenario import load_scenario
 
 UM = 1e-6
 TWO_STAGE = [
@@ -271,3 +271,78 @@ def test_zeta_mismatch_grows_the_open_loop_error(run_of):
     assert e_obs < s_off.tolerance_m < e_off, (
         f"observed positions: {e_obs / UM:.2f} um, open loop: {e_off / UM:.2f} um"
     )
+
+
+# --------------------------------------------------------------------------------------------
+# (5) The closed loop's receding horizon
+# --------------------------------------------------------------------------------------------
+
+
+def test_receding_search_takes_the_shortest_accepted_horizon_within_its_budget():
+    from controller_service.two_stage_horizon import GROWTH, MAX_PLANS, receding_plan
+
+    asked = []
+
+    def plan_of(steps):
+        asked.append(steps)
+        return steps
+
+    def at_least(n):
+        return lambda steps: steps >= n
+
+    assert receding_plan(plan_of, at_least(300), 400, 100, 6000) == 320  # shrinks while accepted
+    assert asked == [400, 320, 256]
+    asked.clear()
+    assert receding_plan(plan_of, at_least(450), 400, 100, 6000) == 500  # grows until accepted
+    asked.clear()
+    # never more than MAX_PLANS plans per re-plan, never past longest, never below shortest
+    far = receding_plan(plan_of, at_least(10**6), 400, 100, 6000)
+    assert len(asked) == MAX_PLANS and far == int(np.ceil(np.ceil(400 * GROWTH) * GROWTH))
+    assert receding_plan(plan_of, at_least(10**6), 5000, 100, 6000) == 6000
+    assert receding_plan(plan_of, at_least(0), 50, 100, 6000) == 100
+
+
+def test_horizon_is_receding_with_an_estimator_and_k_without():
+    base = load_scenario("paper-two-stage-3-k2500")
+    ctrl = TwoStageController()
+    ctrl.reset(base)
+    assert ctrl.settings.horizon == "k" and ctrl.plan.steps == base.controller["k"]
+    ctrl.reset(base.with_changes(controller={"estimator": "rls"}))
+    assert ctrl.settings.horizon == "receding" and ctrl.settings.replan_every > 0
+    with pytest.raises(ValueError, match="controller.horizon"):
+        TwoStageController.check_settings(base.with_changes(controller={"horizon": "short"}))
+
+
+HELD_OUT_SEED = 4242  # drawn for this test only: neither the design's cases (seed 101) nor the bench's (2027)
+
+
+def test_closed_loop_with_rls_reaches_fresh_two_wire_cases():
+    """Long (about a minute and a half): five fresh 2-wire cases at +-30 % mismatch, noise on,
+    drawn with a seed nobody looked at while designing the receding horizon; the closed loop
+    arrives in all but at most one within 6,000 steps. Three wires are not yet reached reliably
+    (docs/controllers.md, two-stage)."""
+    from twin.sweep import Family, family_scenario
+
+    fam = Family(name="two-stage-held-out", base="paper-two-stage-3-k2500", cases=5, wires=(2, 2),
+                 mismatch=0.3, noise=True, max_steps=6000)  # fmt: skip
+    results = []
+    for i in range(fam.cases):
+        d = family_scenario(fam, i, HELD_OUT_SEED)
+        d["controller"] = {"name": "two-stage", "estimator": "rls"}
+        results.append(run_in_process(Scenario.from_dict(d, source=d["name"])).summary)
+    assert sum(not r.success for r in results) <= 1, [(r.steps, r.max_final_error_um) for r in results]
+
+
+def test_per_wire_plan_reaches_the_targets_in_its_model_and_is_opt_in():
+    base = load_scenario("paper-two-stage-3-k2500")
+    ctrl = TwoStageController()
+    ctrl.reset(base.with_changes(controller={"estimator": "rls"}))
+    assert ctrl.settings.magnitudes == "common" and ctrl.plan.e0.ndim == 1
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "magnitudes": "per-wire"}))
+    plan = ctrl.plan
+    assert plan.e0.shape == (plan.steps, base.n_wires)
+    move = np.linalg.norm(base.targets_m() - start_positions(base), axis=1).max()
+    np.testing.assert_allclose(plan.trajectory[-1], base.targets_m(), rtol=0, atol=1e-9 * move)
+    four = load_scenario("paper-two-stage-4-k800").with_changes(controller={"magnitudes": "per-wire"})
+    with pytest.raises(ValueError, match="at most 3 wires on 6 electrodes"):
+        TwoStageController.check_settings(four)
