@@ -247,11 +247,12 @@ def test_mpc_with_rls_learns_the_wires_and_arrives_despite_50_percent_mismatch()
     assert r.summary.success, r.summary
 
 
-def test_two_stage_closed_loop_with_rls_arrives_where_open_loop_does_not():
-    """The first six draws of a family with zeta and epsilon 30 % off: open loop, none arrives;
-    re-planned with the estimates, most do, and each ends nearer its targets."""
+@pytest.mark.parametrize("draws", [range(0, 3), range(3, 6)], ids=["draws 0-2", "draws 3-5"])
+def test_two_stage_closed_loop_with_rls_arrives_where_open_loop_does_not(draws):
+    """The first six draws of a family with zeta and epsilon 30 % off, in two halves (each a
+    worker's): open loop, none arrives; re-planned with the estimates, most of each half do (so
+    four of the six), and each ends nearer its targets."""
     ctrl = {"name": "two-stage", "k": 2500}
-    draws = range(6)
     open_loop = [run_in_process(_mismatched(i, 0.3, (2, 2), ctrl)).summary for i in draws]
     closed = [run_in_process(_mismatched(i, 0.3, (2, 2), {**ctrl, "estimator": "rls"})).summary for i in draws]
     assert not any(r.success for r in open_loop), open_loop
