@@ -1,9 +1,13 @@
-"""MPC solve time, median and p95, against wire count and array size, solver variants side by side:
-random family scenarios (seeded), each run in process for a fixed number of steps, every variant on
-the same cases in the same run; the figures pool every step of the cases of a size.
+"""MPC solve time (median, p95, p99), steps and path length against wire count and array size,
+variants side by side (by default the full solve against the real-time iteration): bundled
+scenarios and random family scenarios (seeded), each run in process until it arrives (or for
+--steps), every variant on the same cases in the same run; the solve figures pool every step of
+the cases of a row, steps are summed, and the path figure is the median wire's path length over
+its start-to-target distance.
 
-Prints one row per size and variant. Usage:
-  python bench/mpc_solve.py [--steps N] [--sizes 2x3:6,4x4:16] [--variants NAME=k:v+k:v;...]
+Prints one row per case set and variant. Usage:
+  python bench/mpc_solve.py [--steps N] [--scenarios paper-mpc-6] [--sizes 2x3:6,4x4:16]
+                            [--variants NAME=k:v+k:v;...]
 """
 
 from __future__ import annotations
@@ -20,13 +24,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 from twin.inprocess import run_in_process  # noqa: E402
-from nanowire_core.scenario import Scenario  # noqa: E402
+from nanowire_core.scenario import Scenario, load_scenario  # noqa: E402
 from twin.sweep import Family, family_scenario  # noqa: E402
 
-DEFAULT_SIZES = "2x3:4,2x3:6,3x3:9,4x4:16"
+DEFAULT_SIZES = "4x4:16"
+DEFAULT_VARIANTS = "full=scheme:full;rti=scheme:rti"
 # the solver as it was (exact field, interpreted, unscaled cost, fatrop's default bound push), and
-# the alternatives now: the two solvers with the frozen and the first-order field
-DEFAULT_VARIANTS = (
+# the alternatives of the full solve: the two solvers with the frozen and the first-order field
+SOLVER_VARIANTS = (
     "before=field_model:exact+compile:false+expand:true+cost_scale:1+bound_push:0.01+solver:fatrop;"
     "fatrop=solver:fatrop;ipopt=solver:ipopt;"
     "fatrop-linear=solver:fatrop+field_model:linear;ipopt-linear=solver:ipopt+field_model:linear;"
@@ -52,40 +57,66 @@ def parse_variants(text: str) -> list[tuple[str, dict]]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=None, help="steps per case (default: until it arrives)")
+    ap.add_argument("--scenarios", default="paper-mpc-6", help="bundled scenarios, comma separated ('' for none)")
     ap.add_argument("--sizes", default=DEFAULT_SIZES, help=f"rowsxcols:wires, comma separated (default {DEFAULT_SIZES})")
-    ap.add_argument("--variants", default=DEFAULT_VARIANTS, help="name=setting:value+...;... (MPC settings)")
+    ap.add_argument("--variants", default=DEFAULT_VARIANTS,
+                    help=f"name=setting:value+...;... (MPC settings; the solvers': {SOLVER_VARIANTS})")
     ap.add_argument("--seed", type=int, default=2)
-    ap.add_argument("--cases", type=int, default=3, help="random cases per size")
+    ap.add_argument("--cases", type=int, default=1, help="random cases per size")
     args = ap.parse_args()
     variants = parse_variants(args.variants)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
-    print(f"MPC (horizon 5, full heading model), {args.steps} steps in process, {args.cases} random cases per size")
+    print(f"MPC, {args.steps or 'until arrival,'} steps in process, {args.cases} random cases per size")
     for name, settings in variants:
         print(f"  {name}: {settings or 'defaults'}")
-    print("| array | wires | variant | solve median (ms) | p95 (ms) | max (ms) |")
-    print("|---|---|---|---|---|---|")
-    for item in args.sizes.split(","):
+    print("| cases | wires | variant | solve median (ms) | p95 (ms) | p99 (ms) | max (ms) | steps | arrived | path / distance |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for label, wires, cases in case_sets(args):
+        for name, settings in variants:
+            figures = [run_figures(Scenario.from_dict({**case, "controller": {**case.get("controller", {}),
+                                                                           "name": "mpc", **settings}}), args.steps)
+                       for case in cases]  # fmt: skip
+            ms = 1e3 * np.concatenate([f["times"] for f in figures])
+            ratio = np.median(np.concatenate([f["path_ratio"] for f in figures]))
+            print(f"| {label} | {wires} | {name} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
+                  f"{np.percentile(ms, 99):.1f} | {ms.max():.1f} | {sum(f['steps'] for f in figures)} | "
+                  f"{sum(f['arrived'] for f in figures)}/{len(figures)} | {ratio:.2f} |", flush=True)
+
+
+def case_sets(args) -> list[tuple[str, int, list[dict]]]:
+    """(label, wires, scenario dicts) of every row: the bundled scenarios, then the random sizes."""
+    out = []
+    for name in filter(None, args.scenarios.split(",")):
+        sc = load_scenario(name)
+        out.append((name, sc.n_wires, [sc.to_dict()]))
+    for item in filter(None, args.sizes.split(",")):
         shape, wires = item.split(":")
         rows, cols = (int(v) for v in shape.split("x"))
         fam = Family(name=f"solve-{rows}x{cols}-{wires}", base="paper-mpc-4", rows=rows, cols=cols,
-                     wires=(int(wires), int(wires)), move_um=(40.0, 80.0), max_steps=args.steps)  # fmt: skip
-        cases = [family_scenario(fam, i, args.seed) for i in range(args.cases)]
-        for name, settings in variants:
-            times = []
-            for case in cases:
-                scenario = Scenario.from_dict({**case, "controller": {"name": "mpc", **settings}})
-                times += solve_times(scenario)
-            ms = 1e3 * np.array(times)
-            print(f"| {rows} x {cols} | {wires} | {name} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
-                  f"{ms.max():.1f} |", flush=True)
+                     wires=(int(wires), int(wires)), move_um=(40.0, 80.0))  # fmt: skip
+        out.append((f"{rows} x {cols} random", int(wires), [family_scenario(fam, i, args.seed) for i in range(args.cases)]))
+    return out
 
 
-def solve_times(scenario) -> list[float]:
-    """Every step's solve time (s) of the MPC on the scenario, in process."""
+def run_figures(scenario, steps: int | None) -> dict:
+    """One run's solve times (s), steps, whether it arrived and each wire's path length over its
+    start-to-target distance."""
     times = []
-    run_in_process(scenario, "mpc", on_command=lambda k, out, cmd: times.append(cmd.diagnostics.solve_time_s))
-    return times
+    r = run_in_process(scenario, "mpc", max_steps=steps,
+                       on_command=lambda k, out, cmd: times.append(cmd.diagnostics.solve_time_s))  # fmt: skip
+    return {"times": np.array(times), "steps": len(times), "arrived": bool(r.summary.success),
+            "path_ratio": path_ratios(scenario, r.states)}
+
+
+def path_ratios(scenario, states: np.ndarray) -> np.ndarray:
+    """Each wire's path length over its start-to-target distance; states rows are x(n), y(n),
+    theta(n) per step, row 0 the start."""
+    n = scenario.n_wires
+    x, y = states[:, :n], states[:, n : 2 * n]
+    path = np.hypot(np.diff(x, axis=0), np.diff(y, axis=0)).sum(axis=0)
+    dist = np.hypot(*(scenario.targets_m() - np.column_stack([x[0], y[0]])).T)
+    return path / dist
 
 
 if __name__ == "__main__":

@@ -91,7 +91,10 @@ class RTIProblem(MPCProblem):
         r, J, c, C, E, X = (np.asarray(v, dtype=float) for v in self.linearise(U0, p))
         r = r.ravel()
         H, g = J.T @ J, J.T @ r
-        kw = dict(h=H, g=g, lbx=-1.0 - U0, ubx=1.0 - U0)
+        # a trust region: full Gauss-Newton steps jump between the voltage bounds from one step to
+        # the next (the residuals are large, so its Hessian misses much of the curvature)
+        step = self.s.rti_step
+        kw = dict(h=H, g=g, lbx=np.maximum(-1.0 - U0, -step), ubx=np.minimum(1.0 - U0, step))
         if self.P:
             kw.update(a=C, lba=-c.ravel(), uba=np.inf)
         out = self._qp(**kw)
