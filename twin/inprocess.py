@@ -77,7 +77,8 @@ def run_in_process(
                 cmd = ctrl.step(_observation(run))
                 if on_command is not None:
                     on_command(k, out, cmd)
-                run.diagnostics(ctrl.name, diagnostics_payload(ctrl.name, k, cmd), cmd.diagnostics.solve_time_s, True)
+                run.diagnostics(ctrl.name, diagnostics_payload(ctrl.name, k, cmd) if record is not None else b"",
+                                cmd.diagnostics.solve_time_s, True)  # fmt: skip
                 u = _checked(run, keys, ctrl.name, k, cmd, rejected)
                 if on_step is not None:
                     on_step(k, plant.time, out, np.zeros(run.n_electrodes) if u is None else u)

@@ -119,14 +119,21 @@ class Run:
         self.publish_state()
         self._check_done()
 
+    @property
+    def _heard(self) -> bool:
+        """Whether anything takes the run's messages (a bus, a recording): else none is encoded."""
+        return self._publish is not None or self.record is not None
+
     def publish_state(self) -> None:
         self.t_s = self.plant.time
         if self.camera is None:
             self.seen, self.detected = self.outputs, None
-            self.state_payload = encode_state(self.step, self.t_s, self.outputs)
         else:  # controllers see what the camera measured; the truth is recorded beside it
             self.seen, self.detected = self.camera.measure(self.outputs)
-            self.state_payload = encode_state(self.step, self.t_s, self.seen, self.detected)
+        if not self._heard:
+            return
+        self.state_payload = encode_state(self.step, self.t_s, self.seen, self.detected)
+        if self.camera is not None:
             self.write(self.keys.truth, encode_state(self.step, self.t_s, self.outputs))
         self.send(self.keys.state, self.state_payload)
 
@@ -149,12 +156,12 @@ class Run:
             return
         self.step += 1
         self.publish_state()
-        # recorded after the State is out, with the time it was applied
-        applied = encode_command(controller, self.step - 1, u, ac_scale)
-        if self.publish_applied:
-            self.send(self.keys.command, applied, t_ns=applied_ns)
-        else:
-            self.write(self.keys.command, applied, applied_ns)
+        if self._heard:  # recorded after the State is out, with the time it was applied
+            applied = encode_command(controller, self.step - 1, u, ac_scale)
+            if self.publish_applied:
+                self.send(self.keys.command, applied, t_ns=applied_ns)
+            else:
+                self.write(self.keys.command, applied, applied_ns)
         self._check_collisions()
         self._check_done()
 
