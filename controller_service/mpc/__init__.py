@@ -11,16 +11,17 @@ Every step the controller solves, from the observed poses,
 
 and applies u(0). Distances in um and voltages in V, so q is per um^2 and r per V^2. The package
 by idea: ``settings`` (the [controller] keys, checked), ``problem`` (the NLP, built in named
-stages, solved in a killable child), ``separation`` (keeping wires apart), ``controller`` (the
-step). Each setting, and the tuning behind it: docs/controllers.md.
+stages, solved in a killable child), ``rti`` (the same prediction by one real-time iteration a
+step, ``scheme = "rti"``), ``separation`` (keeping wires apart), ``controller`` (the step). Each setting, and the tuning behind it: docs/controllers.md.
 """
 
 from controller_service.mpc.controller import MPCController
 from controller_service.mpc.problem import MPCProblem, compile_problems
+from controller_service.mpc.rti import RTIProblem
 from controller_service.mpc.separation import pair_gaps, pair_slots, separation_parameters, separations
 from controller_service.mpc.settings import MPCSettings
 
 __all__ = [
-    "MPCController", "MPCProblem", "MPCSettings", "compile_problems", "pair_gaps", "pair_slots",
+    "MPCController", "MPCProblem", "MPCSettings", "RTIProblem", "compile_problems", "pair_gaps", "pair_slots",
     "separation_parameters", "separations",
 ]  # fmt: skip
