@@ -5,7 +5,9 @@ secure mode; access control only decides who may put where).
 
 Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
 Prints, per attack, the median over --runs of the quiet rate, the rate under attack, their ratio,
-and the recording's growth per second during the attack. Goals (issue: abuse by peers with
+and the recording's growth per second during the attack. The same flood on a key nobody
+subscribes to ("unheard-key") measures what the attacker's own work costs a run it shares two
+cores with: no defence in the twin can do better than that ratio. Goals (issue: abuse by peers with
 credentials): >= 0.8 x the quiet rate, recording growth <= 1 MB/s.
 Usage: python bench/abuse.py [--runs R] [--seconds S]
 """
@@ -73,9 +75,12 @@ def one(attack: str, seconds: float) -> tuple[float, float, float]:
             w.wait_step(200, timeout_s=120)
             quiet = _rate(w, seconds)
             part = rec.with_name(rec.name + ".part")
+            blob = _diagnostics("other", 360)
             if attack == "standby-diagnostics":
-                blob = _diagnostics("other", 360)
                 target = (s, "nanowire/twin0/diagnostics/other", lambda i: blob, 6000.0, stop)
+            elif attack == "unheard-key":  # the same flood on a key nobody subscribes to: the
+                # attacker's own cost on a machine it shares with the run, the floor of every ratio
+                target = (s, "nanowire/elsewhere/diagnostics/other", lambda i: blob, 6000.0, stop)
             else:
                 target = (s, "nanowire/twin0/command/zero",
                           lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
@@ -99,10 +104,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--attack", choices=["standby-diagnostics", "active-key-commands"], action="append")
+    ap.add_argument("--attack", choices=["standby-diagnostics", "active-key-commands", "unheard-key"], action="append")
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
-    for attack in args.attack or ["standby-diagnostics", "active-key-commands"]:
+    for attack in args.attack or ["unheard-key", "standby-diagnostics", "active-key-commands"]:
         rows = np.array([one(attack, args.seconds) for _ in range(args.runs)])
         q, a, g = np.median(rows, axis=0)
         ratio = np.median(rows[:, 1] / rows[:, 0])

@@ -280,8 +280,6 @@ class TwinService:
     # ---- the run ----
 
     def run(self) -> RunSummary:
-        import zenoh
-
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
@@ -289,10 +287,8 @@ class TwinService:
                                 publish_applied=self.publish_applied)  # fmt: skip
             # Everything a controller may ask for exists before the token says the twin is here.
             declared = [
-                # In Zenoh's own thread: no queue of up to 256 samples of 4 MiB behind a Python
-                # thread (zenoh-python's default), and no hand-over between threads per command.
-                s.declare_subscriber(keys.commands, zenoh.handlers.Callback(self._on_command, indirect=False)),
-                s.declare_subscriber(keys.all_diagnostics, zenoh.handlers.Callback(self._on_diagnostics, indirect=False)),
+                s.declare_subscriber(keys.commands, self._on_command),
+                s.declare_subscriber(keys.all_diagnostics, self._on_diagnostics),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
                 s.declare_queryable(keys.select, self._on_select_query),
