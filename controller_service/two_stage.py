@@ -73,7 +73,7 @@ measurement fed back at the rate of its plans. The plan's horizon (setting ``hor
 - ``"k"`` (the default without): the steps left of k but never fewer than k / 4.
 
 Magnitudes (setting ``magnitudes``): ``"common"``, the paper's E0(j), or ``"per-wire"`` (up to
-rows*cols / 2 wires), a magnitude per wire of least squared voltage (``two_stage_wires``).
+rows*cols / 2 wires), each wire's own least-norm magnitudes (``two_stage_wires``).
 
 Swapped in mid-run: when the first observation after ``reset`` is not step 0 or its poses differ
 from the scenario's start, stage 1 is planned again from the observed poses for the steps left of k
@@ -420,15 +420,13 @@ class TwoStageController(Controller):
         headings = model.predicted_headings(theta0, steps, st.heading_phase)
         cols = model.step_columns(headings)
         dp = np.asarray(self._targets, dtype=float) - np.asarray(p0, dtype=float)
-        plan = None
-        for _ in range(2):  # each wire's least-norm magnitudes, then the least voltages along them
-            z = None if plan is None else self._magnitude_voltages(plan)
-            e = least_voltage_magnitudes(cols, dp, z)
-            traj = np.empty((steps + 1, model.n_wires, 2))
-            traj[0] = p0
-            traj[1:] = p0 + np.cumsum(cols * e[:, :, None], axis=0)
-            plan = Plan(start, steps, headings, cols, e, traj)
-        return plan
+        # each wire's own least-norm magnitudes: the least-voltage metric along this trajectory
+        # moved the trajectory it was evaluated on and drove some wires away (docs/controllers.md)
+        e = least_voltage_magnitudes(cols, dp, None)
+        traj = np.empty((steps + 1, model.n_wires, 2))
+        traj[0] = p0
+        traj[1:] = p0 + np.cumsum(cols * e[:, :, None], axis=0)
+        return Plan(start, steps, headings, cols, e, traj)
 
     def _magnitude_voltages(self, plan: Plan, every: int = 1) -> np.ndarray:
         """Z (K, m, n) of ``two_stage_wires`` along the plan (every every-th step)."""

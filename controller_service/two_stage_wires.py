@@ -15,8 +15,10 @@ the voltages stage 2 needs for them (bounds left out):
 a least-norm problem in the metric W: e(j) = W(j)^-1 A(j)' lambda with (sum_j A(j) W(j)^-1 A(j)')
 lambda = dp, A(j) (2n x n) block-diagonal with the columns B^_i(j). Z(j) is the minimum-norm
 solution of the direction and magnitude conditions at the plan's positions (the pseudoinverse of
-the stacked rows of stage 2), so it needs a trajectory: the first pass takes W = I (each wire's own
-least-norm magnitudes), the second the voltages along the first pass's trajectory.
+the stacked rows of stage 2), so it needs a trajectory. The controller plans with W = I, each
+wire's own least-norm magnitudes: a second pass in the voltages along the first pass's trajectory
+moved the trajectory it was evaluated on, asked for several times the bound at most of its steps,
+and drove some wires away from their targets (5 of 10 fresh cases arrived against 8 of 10).
 """
 
 from __future__ import annotations
