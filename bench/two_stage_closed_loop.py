@@ -1,6 +1,6 @@
 """The two-stage closed loop (estimator rls, re-planned from the observed poses) on fresh random
 cases, side by side in one run: today's fixed plan horizon (re-plans for the steps left of k),
-the receding horizon (the default with an estimator), and the receding horizon with a magnitude
+the receding horizon (setting ``horizon = "receding"``), and the receding horizon with a magnitude
 per wire (setting ``magnitudes``).
 
     python bench/two_stage_closed_loop.py [--cases 20] [--seed 2027] [--base paper-two-stage-3-k2500]

@@ -66,11 +66,11 @@ stage 1 is planned again from the observed poses, with the estimator's parameter
 one; stage 2 tracks the new plan with the same model. This is the paper's law with the
 measurement fed back at the rate of its plans. The plan's horizon (setting ``horizon``):
 
-- ``"receding"`` (the default with an estimator): the shortest plan whose fields stage 2 can
+- ``"receding"``: the shortest plan whose fields stage 2 can
   deliver within the voltage bound, never past the run's end (``two_stage_horizon``). It shrinks
   as the wires near their targets; with the horizon of k a plan arrives only at step k, and a
   late re-plan asks for the rest of the way in too few steps and saturates.
-- ``"k"`` (the default without): the steps left of k but never fewer than k / 4.
+- ``"k"`` (the default): the steps left of k but never fewer than k / 4.
 
 Magnitudes (setting ``magnitudes``): ``"common"``, the paper's E0(j), or ``"per-wire"`` (up to
 rows*cols / 2 wires), each wire's own least-norm magnitudes (``two_stage_wires``).
@@ -100,7 +100,7 @@ qp_solver           qpoases    CasADi conic plugin: qpoases, or osqp (run at 1e-
 estimator           none       a registered estimator (``rls``): re-plans use its parameters
 replan_every        0 / 50     steps between re-plans of stage 1 from the observed poses (closed
                                loop); 0: the paper's open loop; 50 when an estimator is set
-horizon             k / reced. "k" or "receding" (the default with an estimator), see above
+horizon             k          "k" or "receding" (closed loop), see above
 magnitudes          common     "common" (the paper's E0) or "per-wire", see above
 ==================  =========  =================================================================
 """
@@ -224,7 +224,7 @@ class Settings:
         estimator = c.get("estimator", "none")
         check_estimator(estimator)
         default_replan = 0 if estimator == "none" else REPLAN_EVERY
-        horizon = c.get("horizon", "k" if estimator == "none" else "receding")
+        horizon = c.get("horizon", "k")
         if horizon not in HORIZON_MODES:
             raise ValueError(
                 f"controller.horizon: must be one of {', '.join(HORIZON_MODES)}, got {horizon!r}"

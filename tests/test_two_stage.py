@@ -302,12 +302,14 @@ def test_receding_search_takes_the_shortest_accepted_horizon_within_its_budget()
     assert receding_plan(plan_of, at_least(0), 50, 100, 6000) == 100
 
 
-def test_horizon_is_receding_with_an_estimator_and_k_without():
+def test_horizon_is_k_unless_asked_for_receding():
     base = load_scenario("paper-two-stage-3-k2500")
     ctrl = TwoStageController()
     ctrl.reset(base)
     assert ctrl.settings.horizon == "k" and ctrl.plan.steps == base.controller["k"]
     ctrl.reset(base.with_changes(controller={"estimator": "rls"}))
+    assert ctrl.settings.horizon == "k"
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "horizon": "receding"}))
     assert ctrl.settings.horizon == "receding" and ctrl.settings.replan_every > 0
     with pytest.raises(ValueError, match="controller.horizon"):
         TwoStageController.check_settings(base.with_changes(controller={"horizon": "short"}))
@@ -328,7 +330,7 @@ def test_closed_loop_with_rls_reaches_fresh_two_wire_cases():
     results = []
     for i in range(fam.cases):
         d = family_scenario(fam, i, HELD_OUT_SEED)
-        d["controller"] = {"name": "two-stage", "estimator": "rls"}
+        d["controller"] = {"name": "two-stage", "estimator": "rls", "horizon": "receding"}
         results.append(run_in_process(Scenario.from_dict(d, source=d["name"])).summary)
     assert sum(not r.success for r in results) <= 1, [(r.steps, r.max_final_error_um) for r in results]
 
