@@ -38,6 +38,7 @@ LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
 IDLE_S = 0.1  # the run thread wakes at least this often: flushes the recording, checks its clocks
 OTHERS_PER_WAKE = 256  # items of the other lane the run thread takes each time it wakes
 OTHERS_PER_STEP = 4  # ... and after each step taken in a command's callback
+DIAGNOSTICS_RING = 64  # other controllers' diagnostics waiting for the run thread; beyond, Zenoh drops
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
 
 STARTING, RUNNING, FINISHED = "starting", "running", "finished"
@@ -130,6 +131,9 @@ class TwinService:
         self._safe_announced = False
         self._dropped_reported = 0
         self.replayed = 0
+        self._diagnostics_ring = None  # every controller's diagnostics, dropped in Zenoh beyond the ring
+        self._active_diagnostics = None
+        self._diagnostics_of: str | None = None
 
     # ---- what the run core and the status see ----
 
@@ -280,6 +284,8 @@ class TwinService:
     # ---- the run ----
 
     def run(self) -> RunSummary:
+        import zenoh
+
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
@@ -288,17 +294,22 @@ class TwinService:
             # Everything a controller may ask for exists before the token says the twin is here.
             declared = [
                 s.declare_subscriber(keys.commands, self._on_command),
-                s.declare_subscriber(keys.all_diagnostics, self._on_diagnostics),
+                # every controller's diagnostics into a ring that drops in Zenoh, not in Python: a
+                # standby flooding its own key costs the run no callbacks; the active controller's
+                # come through a callback subscriber of their own (_follow_active_diagnostics)
+                s.declare_subscriber(keys.all_diagnostics, zenoh.handlers.RingChannel(DIAGNOSTICS_RING)),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
                 s.declare_queryable(keys.select, self._on_select_query),
             ]
             # Status stays answerable until the session closes, so "finished" can be seen.
             s.declare_queryable(keys.control, self._on_control_query)
+            self._diagnostics_ring = declared[1]
             token = s.liveliness().declare_token(keys.alive_twin)
             try:
                 self._loop()
             finally:
+                self._follow_active_diagnostics(None)
                 with self._run_lock:  # no callback steps the plant from here on
                     self.phase = FINISHED
                 token.undeclare()
@@ -328,12 +339,34 @@ class TwinService:
                 self._housekeeping()
 
     def _take_others(self, n: int) -> None:
-        """Up to n items of the other lane (foreign commands, diagnostics), which ring no bell."""
+        """Up to n items of the other lane (foreign commands, diagnostics), which ring no bell, and
+        up to n diagnostics of other controllers from their ring."""
         for _ in range(n):
             item = self.inbox.take_other()
             if item is None:
-                return
+                break
             self._dispatch(item)
+        ring, active = self._diagnostics_ring, self.arb.active
+        for _ in range(n if ring is not None else 0):
+            sample = ring.try_recv()
+            if sample is None:
+                return
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            if name != active and not (sample.attachment is not None and self._replayed_here(sample)) \
+                    and not self.inbox.diagnostics_full(name, len(sample.payload), False):  # fmt: skip
+                self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
+
+    def _follow_active_diagnostics(self, name: str | None) -> None:
+        """A callback subscriber on the active controller's diagnostics alone (they come once a
+        step and must not wait in the ring with the others'), moved when the active one changes."""
+        if name == self._diagnostics_of:
+            return
+        if self._active_diagnostics is not None:
+            self._active_diagnostics.undeclare()
+            self._active_diagnostics = None
+        self._diagnostics_of = name
+        if name is not None:
+            self._active_diagnostics = self.session.declare_subscriber(self.keys.diagnostics(name), self._on_diagnostics)
 
     def _dispatch(self, item: Item) -> None:
         try:
@@ -388,6 +421,7 @@ class TwinService:
             return
         self.phase = RUNNING
         self.event("switch", active=decision.active, previous=None, reason=decision.reason)
+        self._follow_active_diagnostics(decision.active)
         self.run_core.start()
         self._waited_since = self._next_tick = time.monotonic()
         self._next_tick += self.scenario.run.dt_s
@@ -466,6 +500,7 @@ class TwinService:
         if decision.active is None:
             return
         detail = {} if decision.reason is None else {"reason": decision.reason}
+        self._follow_active_diagnostics(decision.active)
         self.event(decision.kind, active=decision.active, previous=decision.previous, **detail)
         self.run_core.republish_state()  # the newly active controller learns it is active only now
         self._waited_since = time.monotonic()
@@ -514,6 +549,7 @@ class TwinService:
     def _lose_active(self, why: str) -> None:
         """Safe voltages at once; then fail over or wait for a selection."""
         lost, decision = self.arb.lose()
+        self._follow_active_diagnostics(decision.active)
         self.event("controller_lost", controller=lost, reason=why)
         self._latest = None
         if self.mode != "realtime":  # in realtime the clock takes the next step, with safe voltages
