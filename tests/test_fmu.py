@@ -125,9 +125,27 @@ def test_same_seed_same_noisy_run_other_seed_differs(fmu_2x3):
     assert not np.array_equal(a, quiet), "noise on must change the run"
     _, c = run_twice(fmu_2x3, params, seed_b=43)
     assert not np.array_equal(a, c), "another seed must give another run"
-    # The spread is Brownian: x moves by about sqrt(2 D_t t) = 0.04 um/sqrt(s) * sqrt(3 s).
-    spread = np.abs(a[-1, :2] - quiet[-1, :2]).max()
-    assert 1e-9 < spread < 1e-6, f"noise displacement {spread:g} m is not of Brownian size"
+
+
+def test_the_noise_has_the_brownian_size_of_the_physics(fmu_2x3):
+    """Over 64 seeds, the mean square of each wire's displacement from the quiet run after 3 s is
+    2 D_t t with D_t from physics.brownian_coefficients: 256 samples give it to about 9 %, so the
+    30 % band is 3.4 standard deviations wide, and noise ten times too small (100 x in the mean
+    square) or too large fails by far."""
+    from plant_fmu.physics import brownian_coefficients
+
+    params = start_parameters(Structure(2, 3, 2), noise=True)
+    steps, dt = 30, 0.1
+    quiet, _ = run_twice(fmu_2x3, {**params, "noise": False}, steps=steps)
+    squares = []
+    for seed in range(1, 65):
+        noisy, _ = run_twice(fmu_2x3, {**params, "seed": seed}, steps=steps)
+        squares.append((noisy[-1, :4] - quiet[-1, :4]) ** 2)  # x and y of both wires
+    d_t, _ = brownian_coefficients(np.asarray(params["length"]), np.asarray(params["diameter"]),
+                                   float(params["viscosity"]), float(params["temperature"]))  # fmt: skip
+    expected = 2 * float(np.mean(as_array(d_t))) * steps * dt
+    measured = float(np.mean(squares))
+    assert 0.7 < measured / expected < 1.3, f"mean square {measured:.3g} m^2, Brownian {expected:.3g} m^2"
 
 
 def test_nan_input_is_rejected_and_the_instance_keeps_running(fmu_2x3):
