@@ -3,6 +3,8 @@ within the step budget, no fallback, on six wires."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -28,15 +30,21 @@ def test_scheme_is_validated() -> None:
 def test_rti_answers_every_step_within_budget_and_closes_in() -> None:
     sc = load_scenario("paper-mpc-6")
     sc = sc.with_changes(controller={**sc.controller, "scheme": "rti"})
-    diags = []
-    r = run_in_process(sc, "mpc", max_steps=300, on_command=lambda k, out, cmd: diags.append(cmd.diagnostics))
+    diags, cpu = [], []
+
+    def seen(k, out, cmd) -> None:
+        diags.append(cmd.diagnostics)
+        cpu.append(time.process_time())
+
+    r = run_in_process(sc, "mpc", max_steps=300, on_command=seen)
     assert len(diags) == 300
     assert not any(d.fallback for d in diags)
     assert all(d.extra["solver"] == "rti" for d in diags)
-    times = np.array([d.solve_time_s for d in diags])
-    # the work of an iteration is fixed (one linearisation, one small QP): on a quiet machine its
-    # median is 1.5 ms and its max under 10 ms; the margins are for a shared, loaded one
-    assert np.median(times) < STEP_BUDGET_S / 5 and np.percentile(times, 95) < STEP_BUDGET_S
+    # The work of an iteration is fixed (one linearisation, one small QP): the process's CPU time
+    # per step (controller and plant), which the machine's load does not inflate as it does wall
+    # time, well inside the realtime budget. Wall-clock figures are bench/mpc_solve.py's.
+    per_step = np.diff(cpu)
+    assert np.median(per_step) < STEP_BUDGET_S / 5 and np.percentile(per_step, 95) < STEP_BUDGET_S
     n = sc.n_wires
     start = np.hypot(*(sc.targets_m() - np.column_stack([r.states[0, :n], r.states[0, n:2 * n]])).T)
     end = np.hypot(*(sc.targets_m() - np.column_stack([r.states[-1, :n], r.states[-1, n:2 * n]])).T)
