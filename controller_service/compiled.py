@@ -21,7 +21,9 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import casadi as ca
@@ -102,10 +104,16 @@ def _compiled(names: list[str], items: list, generate, load) -> list:
                 except (OSError, RuntimeError) as exc:
                     results[k] = CompileError(f"the NLP could not be generated: {exc}")
             if any(not path.exists() for _, _, path in jobs):
+                todo = [names[k] for k, _, path in jobs if not path.exists()]
+                # a first use can take a minute on a busy machine: say what is being done, and why
+                print(f"compiling {', '.join(todo)} to C with {cc} (first use of this structure; "
+                      f"cached in {directory}, later runs load it at once) ...", file=sys.stderr, flush=True)
+                t0 = time.monotonic()
                 with open(directory / ".lock", "w") as lock:
                     fcntl.flock(lock, fcntl.LOCK_EX)  # one build per key, whatever the processes
                     for k, error in _build_all(cc, [(k, c, path) for k, c, path in jobs if not path.exists()]):
                         results[k] = error
+                print(f"compiled in {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
             for k, _, path in jobs:
                 if results[k] is None:
                     try:

@@ -112,6 +112,8 @@ def cmd_run(args) -> int:
                 sock.bind((args.foxglove_host, 0))
                 args.foxglove = sock.getsockname()[1]
         print(f"twin: Foxglove live view on ws://{args.foxglove_host}:{args.foxglove}", file=sys.stderr)
+    if args.in_process and args.mode == "realtime":
+        raise UsageError("--mode realtime paces a run over the bus; leave out --in-process")
     if args.in_process:
         if len(names) > 1:
             raise UsageError("an in-process run takes one controller; give several only for a run over the bus")
@@ -120,7 +122,7 @@ def cmd_run(args) -> int:
         summary, code, err = run_over_bus(
             scenario, scenario_argument(args.scenario), names, record=args.record, no_record=args.no_record,
             failover=args.failover, max_steps=args.max_steps, progress=progress, foxglove=args.foxglove,
-            foxglove_host=args.foxglove_host,
+            foxglove_host=args.foxglove_host, mode=args.mode,
         )  # fmt: skip
         if summary is None:
             sys.stderr.write(err)
@@ -510,7 +512,7 @@ def cmd_secure_init(args) -> int:
         print(f"  {f.name}")
     removed = sorted(older - {f.resolve() for f in files})
     if older:
-        print(f"replaced the older credentials (restart every process that used them)"
+        print("replaced the older credentials (restart every process that used them)"
               + (f"; removed {', '.join(str(p.relative_to(Path(args.directory).resolve())) for p in removed)}"
                  if removed else ""))  # fmt: skip
     serve, twin_id = ("twin serve SCENARIO", "")
@@ -589,6 +591,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-record", action="store_true", help="do not record")
     s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--max-steps", type=int, help="override the scenario's max_steps")
+    s.add_argument("--mode", choices=("lockstep", "realtime"),
+                   help="override the scenario's mode (realtime: the run takes its simulated time, so that a "
+                        "viewer or a switch can follow it)")
     add_foxglove_arguments(s)
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.set_defaults(func=cmd_run)

@@ -73,6 +73,7 @@ def run_over_bus(
     twin_id: str = "twin0",
     foxglove: int | None = None,
     foxglove_host: str = "127.0.0.1",
+    mode: str | None = None,
 ) -> tuple[RunSummary | None, int, str]:
     """Start twin and controllers as separate processes; returns (summary, exit code, stderr of the twin)."""
     from plant_fmu.build import cached_fmu
@@ -86,7 +87,7 @@ def run_over_bus(
             creds = Path(tempfile.mkdtemp(prefix="nanowire-run-"))
             secure.init(creds, controllers=list(dict.fromkeys(controllers)), twin_id=twin_id, listen=endpoint)
             config = TwinConfig(scenario=scenario_arg, controllers=tuple(controllers), failover=failover,
-                                max_steps=max_steps, record=record, force=True, no_record=no_record,
+                                max_steps=max_steps, mode=mode, record=record, force=True, no_record=no_record,
                                 foxglove=foxglove, foxglove_host=foxglove_host, secure=str(creds), twin_id=twin_id,
                                 json=True)  # twin run has checked the record path itself  # fmt: skip
             return _run(scenario, config, creds, progress=progress)
