@@ -6,11 +6,14 @@ from __future__ import annotations
 import gc
 import os
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 
-from controller_service.forked import CallFailed, CallTimedOut, ChildDied, ForkedCall
+from controller_service.forked import CallFailed, CallTimedOut, ForkedCall
 
 
 def _gone(pid: int, timeout_s: float = 2.0) -> bool:
@@ -57,14 +60,31 @@ def test_a_call_deaf_to_signals_is_ended_at_its_limit():
     assert not call.alive and _gone(call.pid)
 
 
-def test_a_child_killed_from_outside_is_reported_dead():
-    call = ForkedCall(_work, "fatrop")
-    assert call.call(1, 5.0) == 2
-    os.kill(call.pid, signal.SIGKILL)
-    time.sleep(0.2)
-    with pytest.raises(ChildDied, match="the fatrop process died"):
-        call.call(1, 5.0)
+KILLED_FROM_OUTSIDE = """
+import os, signal, sys, time
+from controller_service.forked import ChildDied, ForkedCall
+
+call = ForkedCall(lambda arg: arg * 2, "fatrop")
+assert call.call(1, 5.0) == 2
+os.kill(call.pid, signal.SIGKILL)
+time.sleep(0.2)
+try:
+    call.call(1, 5.0)
+except ChildDied as exc:
+    assert "the fatrop process died" in str(exc), exc
     assert not call.alive
+    print("reported dead")
+    sys.exit(0)
+sys.exit("the dead child was not reported")
+"""
+
+
+def test_a_child_killed_from_outside_is_reported_dead():
+    # In an interpreter of its own: a child forked from a test worker, killed from outside, took
+    # the worker down with it in some runs of the parallel suite.
+    res = subprocess.run([sys.executable, "-c", KILLED_FROM_OUTSIDE], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+    assert res.returncode == 0 and "reported dead" in res.stdout, res.stdout + res.stderr
 
 
 def test_a_dropped_call_ends_its_child():
