@@ -116,6 +116,7 @@ class TwinService:
         self._command_chunk = len(keys.command) + 1  # where the controller's name starts in its key
         self._handlers = {
             "command": self._handle_command,
+            "wrong_step": self._handle_wrong_step,
             "diagnostics": self._handle_diagnostics,
             "alive": self._handle_alive,
             "lost": self._handle_lost,
@@ -175,7 +176,7 @@ class TwinService:
                 if self._wrong_step(item):
                     return
                 if not self._handle_here(item):
-                    self.inbox.put_active(item)
+                    self.inbox.put_active(item)  # its lane holds no command known to be wrong
             elif not self.inbox.other_full():
                 self.inbox.put_other(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
         except Exception:  # a callback that raises would only be logged by Zenoh; keep it quiet
@@ -189,10 +190,15 @@ class TwinService:
         after the step counter moved."""
         if self.mode != "lockstep" or self.phase != RUNNING or self.run_core is None:
             return False
-        step = peek_step(item.payload)
-        if step is None or step == self.run_core.step:
+        step, current = peek_step(item.payload), self.run_core.step
+        if step is None or step == current:
             return False  # not a number, or the current step: the full check decides
-        return self.run_core.count_rejection(reject_key(self.keys, "command", item.name))
+        if not self.run_core.count_rejection(reject_key(self.keys, "command", item.name)):
+            # to be recorded whole, beside the active lane: a flood of wrong steps must not push
+            # the current command out of it (its oldest entry gives way when it is full)
+            if not self.inbox.other_full():
+                self.inbox.put_other(Item("wrong_step", item.name, (item.payload, step, current), item.t))
+        return True
 
     def _handle_here(self, item: Item) -> bool:
         """The active controller's command, handled in the callback itself when the run thread is
@@ -453,6 +459,12 @@ class TwinService:
             self._reject(f"step {cmd.step} is not the current step {self.step}", item, cmd.step)
         else:
             self._apply(cmd.u_V, cmd.ac_scale, cmd.controller)
+
+    def _handle_wrong_step(self, item: Item) -> None:
+        """A command on the active key found in its callback to be for another step: refused with
+        the steps it was compared at (it may never be applied later, whatever step comes)."""
+        raw, step, current = item.payload
+        self._reject(f"step {step} is not the current step {current}", Item("command", item.name, raw, item.t), step)
 
     def _hold(self, cmd, item: Item) -> None:
         """Realtime: keep the newest command for the next tick; refuse the future and the past."""
