@@ -93,6 +93,12 @@ def _serve(fn: Callable[[Any], Any], conn, parent: int) -> None:
     """The child: answers calls until the pipe closes."""
     if not become_child(parent):
         return
+    # Every descriptor the parent had but the pipe, closed: a fork's copies of the parent's
+    # sockets and channels (Zenoh's, a test runner's) must never be written from here; one killed
+    # in mid-write broke the channel of the process that forked it.
+    keep = conn.fileno()
+    os.closerange(3, keep)
+    os.closerange(keep + 1, _max_fd())
     while True:
         try:
             argument = conn.recv()
@@ -103,6 +109,13 @@ def _serve(fn: Callable[[Any], Any], conn, parent: int) -> None:
         except Exception as exc:
             reply = (False, str(exc))
         conn.send(reply)
+
+
+def _max_fd() -> int:
+    try:
+        return os.sysconf("SC_OPEN_MAX")
+    except (ValueError, OSError):
+        return 4096
 
 
 def _end_child(pid: int, conn) -> None:
