@@ -287,9 +287,14 @@ def peek_step(payload: bytes) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def bounded_name(name: str) -> str:
+    """A key's last chunk as recorded: a key may be long."""
+    return name if len(name) <= 64 else name[:64] + "..."
+
+
 def reject_key(keys: Keys, kind: str, name: str) -> str:
-    """The key a refused item came on, its name bounded (a key may be long)."""
-    name = name if len(name) <= 64 else name[:64] + "..."
+    """The key a refused item came on, its name bounded."""
+    name = bounded_name(name)
     return f"{keys.command}/{name}" if kind == "command" else keys.diagnostics(name)
 
 

@@ -29,7 +29,7 @@ from nanowire_core.messages import (
 from twin.arbitration import Arbiter, Decision
 from twin.inbox import Inbox, Item
 from twin.plant import open_plant
-from twin.run import SAFE, Run, peek_step, reject_key
+from twin.run import SAFE, Run, bounded_name, peek_step, reject_key
 from twin.summary import RunSummary
 
 log = logging.getLogger("twin.service")
@@ -521,8 +521,8 @@ class TwinService:
     # ---- stepping ----
 
     def _reject(self, reason: str, item: Item, step: int | None = None) -> None:
-        name = item.name if len(item.name) <= 64 else item.name[:64] + "..."
-        self.run_core.reject(reason, reject_key(self.keys, item.kind, item.name), name, step, item.payload)
+        self.run_core.reject(reason, reject_key(self.keys, item.kind, item.name), bounded_name(item.name), step,
+                             item.payload)  # fmt: skip
 
     def _apply(self, u, ac_scale: float, controller: str) -> None:
         self.run_core.apply(u, ac_scale, controller)

@@ -157,6 +157,11 @@ class _Dynamics:
         return (ca.mtimes(sym.Ax, x[:n]) + ca.mtimes(sym.Ay, x[n : 2 * n]) - sym.R) / SEPARATION_UNIT_UM
 
 
+# How many gain matrices each field model takes as parameters: none (exact), B (frozen), B and
+# its two gradients (linear).
+GAINS_PER_FIELD_MODEL = {"exact": 0, "frozen": 1, "linear": 3}
+
+
 class MPCProblem:
     """The multiple-shooting NLP of Eq. 10 for one scenario, built once.
 
@@ -180,7 +185,7 @@ class MPCProblem:
                  compile_now: bool = True) -> None:  # fmt: skip
         self.model, self.s = model, s
         self._sizes(separation)
-        sym = _Symbols.make(self, {"exact": 0, "frozen": 1, "linear": 3}[s.field_model])
+        sym = _Symbols.make(self, GAINS_PER_FIELD_MODEL[s.field_model])
         dyn = _Dynamics(self, sym)
         cost, g, inequality = self._shooting(sym, dyn)
         w, gains = sym.decisions(), sym.gains()

@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from controller_service.compiled import CompileError, compiled_functions
-from controller_service.mpc.problem import MPCProblem, _Dynamics, _Symbols
+from controller_service.mpc.problem import GAINS_PER_FIELD_MODEL, MPCProblem, _Dynamics, _Symbols
 from controller_service.mpc.settings import MPCSettings
 from controller_service.nominal import NominalModel
 
@@ -37,7 +37,7 @@ class RTIProblem(MPCProblem):
                  compile_now: bool = True) -> None:  # fmt: skip
         self.model, self.s = model, s
         self._sizes(separation)
-        sym = _Symbols.make(self, {"exact": 0, "frozen": 1, "linear": 3}[s.field_model])
+        sym = _Symbols.make(self, GAINS_PER_FIELD_MODEL[s.field_model])
         dyn = _Dynamics(self, sym)
         gains = sym.gains()
         self._bounds(self.N * (self.nu + self.nx), 0, np.zeros(0, dtype=bool))
