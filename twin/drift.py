@@ -84,9 +84,9 @@ class WireDriftTest:
         rho = -self.c / self.var
         mean = 3.0 * window
         var = 2.0 * 3 * window + 4.0 * float(np.sum(rho**2)) * (window - 1)
-        scale, dof = var / (2 * mean), 2 * mean**2 / var
+        self.spread_scale, self.spread_dof = var / (2 * mean), 2 * mean**2 / var
         self.thresholds = {"gain": float(stats.chi2.isf(a, 1)), "bias": float(stats.chi2.isf(a, 2)),
-                           "spread": float(scale * stats.chi2.isf(a, dof))}  # fmt: skip
+                           "spread": float(self.spread_scale * stats.chi2.isf(a, self.spread_dof))}  # fmt: skip
         self._samples: deque[_Sample] = deque(maxlen=window)
         self._alarmed = False
         self._quiet = 0
