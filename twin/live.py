@@ -11,6 +11,16 @@ by default, plus the origins given), and relays the others to the SDK's server b
 server serves TLS alone, with a certificate made for it and trusted by the gate alone, so that a
 page that finds its port cannot complete a handshake with it either. Bad messages from viewers
 are logged at most once a second.
+
+The SDK's server speaks the WebSocket subprotocols ``foxglove.sdk.v1`` and ``foxglove.sdk.v1.1``
+only, and answers any other offer with HTTP 400. ``foxglove.websocket.v1`` is the older name of
+the same protocol (the ws-protocol specification; Foxglove renamed it when the SDK replaced
+ws-protocol and keeps the messages identical under ``foxglove.sdk.v1``, while ``v1.1`` moves the
+schemas into a table): the ``@foxglove/ws-protocol`` client, older Foxglove apps and Lichtblick
+before its SDK support offer only that name. So the gate relays such a handshake to the SDK as
+``foxglove.sdk.v1`` and names ``foxglove.websocket.v1`` back in the reply; the bytes after the
+handshake are the same either way. A handshake that offers neither is refused here, with the
+names it offered and the ones spoken, in the log and in the reply.
 """
 
 from __future__ import annotations
@@ -34,6 +44,9 @@ LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "::1")  # the pages allowed by defau
 MAX_HEAD_BYTES = 16 * 1024  # an HTTP upgrade request's head
 HEAD_TIMEOUT_S = 5.0
 MAX_VIEWERS = 32  # connections at once through the gate
+SDK_SUBPROTOCOL = "foxglove.sdk.v1"  # what the SDK's server speaks (and SDK_SUBPROTOCOLS)
+SDK_SUBPROTOCOLS = (SDK_SUBPROTOCOL, "foxglove.sdk.v1.1")
+LEGACY_SUBPROTOCOL = "foxglove.websocket.v1"  # the same messages under their older name
 
 log = logging.getLogger("twin.live")
 
@@ -145,13 +158,38 @@ class OriginPolicy:
                 and parts.username is None and not parts.path)  # fmt: skip
 
 
-def _origin_of(head: bytes) -> str | None:
-    """The Origin header of an HTTP request head (None without one)."""
+def _header_values(head: bytes, header: bytes) -> list[str]:
+    """Every value of a header in an HTTP head, in order (a header may be given more than once)."""
+    values = []
     for line in head.split(b"\r\n")[1:]:
         name, _, value = line.partition(b":")
-        if name.strip().lower() == b"origin":
-            return value.strip().decode("latin-1")
-    return None
+        if name.strip().lower() == header:
+            values.append(value.strip().decode("latin-1"))
+    return values
+
+
+def _origin_of(head: bytes) -> str | None:
+    """The Origin header of an HTTP request head (None without one)."""
+    values = _header_values(head, b"origin")
+    return values[0] if values else None
+
+
+def _offered_subprotocols(head: bytes) -> list[str]:
+    """The subprotocols a WebSocket handshake offers, in its order."""
+    return [p.strip() for v in _header_values(head, b"sec-websocket-protocol") for p in v.split(",") if p.strip()]
+
+
+def _with_subprotocol(head: bytes, protocol: str) -> bytes:
+    """The HTTP head with its Sec-WebSocket-Protocol header(s) replaced by one naming protocol."""
+    lines = head.rstrip(b"\r\n").split(b"\r\n")
+    kept = [lines[0]] + [ln for ln in lines[1:] if ln.partition(b":")[0].strip().lower() != b"sec-websocket-protocol"]
+    return b"\r\n".join([*kept, b"Sec-WebSocket-Protocol: " + protocol.encode()]) + b"\r\n\r\n"
+
+
+def _bad_request(reason: str) -> bytes:
+    body = reason.encode()
+    return (b"HTTP/1.1 400 Bad Request\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: "
+            + str(len(body)).encode() + b"\r\nConnection: close\r\n\r\n" + body)  # fmt: skip
 
 
 class _OriginGate:
@@ -208,10 +246,28 @@ class _OriginGate:
             writer.write(b"HTTP/1.1 403 Forbidden\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
             await writer.drain()
             return
+        offered = _offered_subprotocols(head)
+        legacy = not set(offered) & set(SDK_SUBPROTOCOLS) and LEGACY_SUBPROTOCOL in offered
+        if legacy:  # the same protocol under its older name: the SDK hears its own
+            head = _with_subprotocol(head, SDK_SUBPROTOCOL)
+        elif not set(offered) & set(SDK_SUBPROTOCOLS):
+            why = (f"the viewer offered the WebSocket subprotocols {', '.join(offered)[:200] or '(none)'}; the live "
+                   f"view speaks {', '.join((*SDK_SUBPROTOCOLS, LEGACY_SUBPROTOCOL))} (Foxglove WebSocket: in "
+                   "Foxglove, Open connection, Foxglove WebSocket)")  # fmt: skip
+            self._log.warn("subprotocol", f"refused a viewer: {why}")
+            writer.write(_bad_request(why))
+            await writer.drain()
+            return
         up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self._inner_port, ssl=self._tls,
                                                              server_hostname="127.0.0.1")  # fmt: skip
         try:
             up_writer.write(head)
+            await up_writer.drain()
+            reply = await asyncio.wait_for(up_reader.readuntil(b"\r\n\r\n"), HEAD_TIMEOUT_S)
+            if legacy and reply.startswith(b"HTTP/1.1 101"):
+                reply = _with_subprotocol(reply, LEGACY_SUBPROTOCOL)
+            writer.write(reply)
+            await writer.drain()
             await asyncio.gather(_pipe(reader, up_writer), _pipe(up_reader, writer))
         finally:
             up_writer.close()
