@@ -102,6 +102,9 @@ def cmd_run(args) -> int:
     if args.max_steps is not None and args.max_steps < 0:
         raise UsageError("--max-steps must be >= 0")
     progress = not args.json and sys.stderr.isatty()
+    from twin.serve import check_wait_viewer, waiting_message
+
+    check_wait_viewer(args.wait_viewer, args.foxglove)
     if args.foxglove is not None:
         if args.in_process:
             raise UsageError("--foxglove shows a run over the bus; leave out --in-process")
@@ -111,7 +114,10 @@ def cmd_run(args) -> int:
             with socket.socket() as sock:
                 sock.bind((args.foxglove_host, 0))
                 args.foxglove = sock.getsockname()[1]
-        print(f"twin: Foxglove live view on ws://{args.foxglove_host}:{args.foxglove}", file=sys.stderr)
+        url = f"ws://{args.foxglove_host}:{args.foxglove}"
+        print(f"twin: Foxglove live view on {url}", file=sys.stderr)
+        if args.wait_viewer is not None:  # the twin's own word on it stays in its log
+            print(waiting_message(url, args.wait_viewer), file=sys.stderr, flush=True)
     if args.in_process and args.mode == "realtime":
         raise UsageError("--mode realtime paces a run over the bus; leave out --in-process")
     if args.in_process:
@@ -122,7 +128,7 @@ def cmd_run(args) -> int:
         summary, code, err = run_over_bus(
             scenario, scenario_argument(args.scenario), names, record=args.record, no_record=args.no_record,
             failover=args.failover, max_steps=args.max_steps, progress=progress, foxglove=args.foxglove,
-            foxglove_host=args.foxglove_host, mode=args.mode,
+            foxglove_host=args.foxglove_host, mode=args.mode, wait_viewer_s=args.wait_viewer,
         )  # fmt: skip
         if summary is None:
             sys.stderr.write(err)
@@ -144,13 +150,19 @@ def _start_foxglove(args, topics: list[str]):
     return start_foxglove(args.foxglove, args.foxglove_host, topics)
 
 
-def add_foxglove_arguments(s) -> None:
+def add_foxglove_arguments(s, wait_viewer: bool = False) -> None:
     from twin.live import DEFAULT_PORT
 
     s.add_argument("--foxglove", type=int, nargs="?", const=DEFAULT_PORT, metavar="PORT",
                    help=f"serve the run live to Foxglove on a WebSocket (default port {DEFAULT_PORT}; 0: a free one)")
     s.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
                    help="address the Foxglove server listens on (default loopback; 0.0.0.0 exposes it to the network)")
+    if wait_viewer:
+        from twin.serve import DEFAULT_WAIT_VIEWER_S
+
+        s.add_argument("--wait-viewer", type=float, nargs="?", const=DEFAULT_WAIT_VIEWER_S, metavar="S",
+                       help="with --foxglove: start stepping once a viewer subscribes, or after S seconds without "
+                            f"one (default {DEFAULT_WAIT_VIEWER_S:g})")  # fmt: skip
 
 
 def cmd_serve(args) -> int:
@@ -594,7 +606,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=("lockstep", "realtime"),
                    help="override the scenario's mode (realtime: the run takes its simulated time, so that a "
                         "viewer or a switch can follow it)")
-    add_foxglove_arguments(s)
+    add_foxglove_arguments(s, wait_viewer=True)
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.set_defaults(func=cmd_run)
 
@@ -615,7 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="replace an existing --record file")
     s.add_argument("--max-command-bytes", type=int, metavar="N",
                    help="largest command payload accepted (default 65536); larger ones are rejected")
-    add_foxglove_arguments(s)
+    add_foxglove_arguments(s, wait_viewer=True)
     s.add_argument("--no-scene", action="store_true",
                    help="leave the Foxglove scene, log and errors channels out of the recording and live view")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")

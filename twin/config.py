@@ -39,6 +39,7 @@ class TwinConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     json: bool = False  # the summary as one JSON object
     verbose: bool = False
     publish_applied: bool = False  # put the applied command on <p>/command, for a shadow that follows
+    wait_viewer_s: float | None = None  # with foxglove: start stepping once a viewer subscribes, or after this
 
     @classmethod
     def from_args(cls, args) -> TwinConfig:
@@ -50,7 +51,8 @@ class TwinConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
                    connect=tuple(args.connect or ()), zenoh_config=args.zenoh_config, twin_id=args.twin_id,
                    command_timeout_s=args.command_timeout, start_timeout_s=args.start_timeout,
                    max_command_bytes=args.max_command_bytes, fmu=args.fmu, json=args.json,
-                   verbose=args.verbose, publish_applied=args.publish_applied)  # fmt: skip
+                   verbose=args.verbose, publish_applied=args.publish_applied,
+                   wait_viewer_s=args.wait_viewer)  # fmt: skip
 
     def write(self, path: Path) -> Path:
         path.write_bytes(msgspec.json.encode(self))

@@ -74,6 +74,7 @@ def run_over_bus(
     foxglove: int | None = None,
     foxglove_host: str = "127.0.0.1",
     mode: str | None = None,
+    wait_viewer_s: float | None = None,
 ) -> tuple[RunSummary | None, int, str]:
     """Start twin and controllers as separate processes; returns (summary, exit code, stderr of the twin)."""
     from plant_fmu.build import cached_fmu
@@ -89,7 +90,7 @@ def run_over_bus(
             config = TwinConfig(scenario=scenario_arg, controllers=tuple(controllers), failover=failover,
                                 max_steps=max_steps, mode=mode, record=record, force=True, no_record=no_record,
                                 foxglove=foxglove, foxglove_host=foxglove_host, secure=str(creds), twin_id=twin_id,
-                                json=True)  # twin run has checked the record path itself  # fmt: skip
+                                wait_viewer_s=wait_viewer_s, json=True)  # twin run has checked the record path itself  # fmt: skip
             return _run(scenario, config, creds, progress=progress)
         except _Stopped as stop:  # before the twin could say how its run ended
             return None, 128 + stop.signum, ""

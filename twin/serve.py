@@ -87,6 +87,42 @@ def start_foxglove(port: int, host: str, topics: list[str]):
     return live
 
 
+DEFAULT_WAIT_VIEWER_S = 300.0  # --wait-viewer without a number
+
+
+def check_wait_viewer(wait_viewer_s: float | None, foxglove: int | None) -> None:
+    if wait_viewer_s is None:
+        return
+    if foxglove is None:
+        raise UsageError("--wait-viewer waits for a Foxglove viewer: give --foxglove [PORT] too")
+    if not wait_viewer_s > 0:
+        raise UsageError("--wait-viewer S: the longest wait in seconds, > 0")
+
+
+def waiting_message(url: str, wait_s: float) -> str:
+    return (f"twin: waiting up to {wait_s:g} s for a Foxglove viewer: open {url} in Foxglove (Open connection, "
+            "Foxglove WebSocket); the run starts when it subscribes")  # fmt: skip
+
+
+def viewer_gate(live, url: str, wait_s: float):
+    """A start gate for the twin: open once a viewer has subscribed to a channel, or after wait_s
+    (the run then goes on without one); each outcome said once on stderr."""
+    print(waiting_message(url, wait_s), file=sys.stderr, flush=True)
+    deadline = time.monotonic() + wait_s
+
+    def is_open() -> bool:
+        if live.wait_for_viewer(0):
+            print("twin: a viewer subscribed; the run starts", file=sys.stderr, flush=True)
+            return True
+        if time.monotonic() >= deadline:
+            print(f"twin: no viewer subscribed within {wait_s:g} s; the run starts without one", file=sys.stderr,
+                  flush=True)  # fmt: skip
+            return True
+        return False
+
+    return is_open
+
+
 def _zenoh_config(config: TwinConfig) -> str | None:
     """The role's Zenoh configuration: from the credentials' folder in secure mode."""
     if not config.secure:
@@ -120,6 +156,7 @@ def serve(config: TwinConfig) -> RunSummary | None:
     names = list(config.controllers) or [scenario.controller["name"]]
     check_names(names)
     check_record_path(config.record, config.no_record, config.force)
+    check_wait_viewer(config.wait_viewer_s, config.foxglove)
     lim = limits(config.max_command_bytes)
     zenoh_config = _zenoh_config(config)
     fmu = Path(config.fmu) if config.fmu else cached_fmu(scenario.structure)
@@ -130,11 +167,13 @@ def serve(config: TwinConfig) -> RunSummary | None:
     keys = Keys(config.twin_id)
     truth = camera_for(scenario) is not None
     with ExitStack() as stack:
-        live = recorder = None
+        live = recorder = gate = None
         if config.foxglove is not None:
             live = start_foxglove(config.foxglove, config.foxglove_host,
                                   live_topics(keys, names) + ([keys.truth] if truth else []))  # fmt: skip
             stack.callback(live.close)
+            if config.wait_viewer_s is not None:
+                gate = viewer_gate(live, f"ws://{config.foxglove_host}:{live.port}", config.wait_viewer_s)
         if not config.no_record:
             from twin.recording import Recorder, default_path
 
@@ -156,7 +195,7 @@ def serve(config: TwinConfig) -> RunSummary | None:
             service = TwinService(scenario, session, keys, controllers=names, failover=config.failover,
                                   recorder=outputs, fmu_path=fmu, command_timeout_s=config.command_timeout_s,
                                   start_timeout_s=config.start_timeout_s, limits=lim,
-                                  publish_applied=config.publish_applied)  # fmt: skip
+                                  publish_applied=config.publish_applied, start_gate=gate)  # fmt: skip
             stop_on_signals(service.stop)
             try:
                 summary = service.run()

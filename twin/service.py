@@ -87,7 +87,10 @@ class TwinService:
         inbox: Inbox | None = None,
         published_scenario=None,
         publish_applied: bool = False,
+        start_gate=None,
     ) -> None:
+        """start_gate: a callable; the run does not start while it returns False (a viewer to wait
+        for), and the start timeout counts from when it first returns True."""
         self.scenario = scenario
         # what controllers are told: a device's twin steps the hidden truth, and says the nominal
         self.published_scenario = published_scenario or scenario
@@ -135,6 +138,7 @@ class TwinService:
         self._diagnostics_ring = None  # every controller's diagnostics, dropped in Zenoh beyond the ring
         self._active_diagnostics = None
         self._diagnostics_of: str | None = None
+        self._start_gate = start_gate
 
     # ---- what the run core and the status see ----
 
@@ -417,6 +421,11 @@ class TwinService:
     # ---- start ----
 
     def _try_start(self, now: float) -> None:
+        if self._start_gate is not None:
+            if not self._start_gate():
+                self._start_deadline = now + self.start_timeout_s
+                return
+            self._start_gate = None
         decision = self.arb.initial(timed_out=now > self._start_deadline)
         if decision.active is None:
             if now > self._start_deadline:
