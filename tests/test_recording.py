@@ -358,48 +358,112 @@ def test_recover_truncated_file(tmp_path, fmu):
         read_recording(path).messages
 
 
+def test_after_any_write_every_message_an_interval_older_is_on_disk(tmp_path, monkeypatch):
+    """What bounds a crash's loss to the last flush interval: once a write at time t returns, every
+    message written at t - flush_interval_s or before is on disk, however irregular the writes. The
+    recorder's clock is the test's (exact binary fractions of a second), so no load can blur it."""
+    import types
+
+    import numpy as np
+
+    from twin.recording import writer
+
+    now = [0.0]
+    monkeypatch.setattr(writer, "time", types.SimpleNamespace(monotonic=lambda: now[0], time_ns=time.time_ns))
+    path = tmp_path / "clocked.mcap"
+    part = Path(str(path) + ".part")
+    interval = 1.0
+    # 4 ms to 0.25 s between writes, and twice a pause longer than the interval
+    gaps = np.random.default_rng(7).integers(1, 64, size=120) / 256.0
+    gaps[[40, 80]] = 1.5
+    written: list[float] = []
+    short_of_all = 0
+    # a chunk far larger than the data: only the timed flush puts messages on disk
+    with Recorder(path, SCENARIO, chunk_size=1 << 26, flush_interval_s=interval) as rec:
+        for k, gap in enumerate(gaps):
+            now[0] += float(gap)
+            rec.write(f"{T}/state", state(k))
+            written.append(now[0])
+            on_disk = [s["step"] for s in read_recording(part).states()]
+            assert on_disk == list(range(len(on_disk))), k
+            due = sum(t <= now[0] - interval for t in written)
+            assert len(on_disk) >= due, (k, now[0], len(on_disk), due)
+            short_of_all += len(on_disk) < len(written)
+    assert short_of_all > len(gaps) // 2, "the newest messages wait for the interval: the chunk is not flushed per write"
+    assert [s["step"] for s in read_recording(path).states()] == list(range(len(gaps)))
+
+
 CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
     from twin.recording import Recorder
-    path, log, fmu = Path(sys.argv[1]), open(sys.argv[2], "w"), Path(sys.argv[3])
+    path, log, fmu, first = Path(sys.argv[1]), open(sys.argv[2], "w"), Path(sys.argv[3]), int(sys.argv[4])
     scenario = {"name": "killed", "controller": {"name": "mpc"}}
-    # chunks far larger than 2.5 s of states: only the timed flush can put them on disk
-    rec = Recorder(path, scenario, metadata={"child": "yes"}, fmu_path=fmu, chunk_size=1 << 22)
+    # chunks far larger than all the states a test waits for: only the timed flush puts them on disk
+    rec = Recorder(path, scenario, metadata={"child": "yes"}, fmu_path=fmu, chunk_size=1 << 26)
     rec.write("nanowire/twin0/events", {"kind": "start", "step": 0, "t_s": 0.0, "detail": {}})
-    t0 = time.monotonic()
-    k = 0
-    while True:
+
+    def write(k):
         rec.write("nanowire/twin0/state", {"step": k, "t_s": 0.005 * k, "x_m": [0.0, 1e-6],
                   "y_m": [0.0, 0.0], "theta_rad": [0.0, 0.1],
                   "field_V_per_m": [[0.0, 0.0], [1.0, 1.0]]})
-        log.write(f"{k} {time.monotonic()}\\n")
-        log.flush()
+
+    for k in range(first):
+        write(k)
+        time.sleep(0.005)
+    rec.flush()
+    # a sleep lasts at least this long at any load: the next write finds the interval passed since
+    # the last flush, and must put itself on disk
+    time.sleep(1.5 * rec.flush_interval_s)
+    write(first)
+    log.write(f"written {first}\\n")
+    log.flush()
+    k = first + 1
+    while True:  # written on at 200 Hz until killed, a chunk open most of the time
+        write(k)
         k += 1
-        delay = t0 + 0.005 * k - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        time.sleep(0.005)
 """)
 
 
-def test_sigkill_loses_at_most_the_last_second(tmp_path, fmu):
+def _steps_on_disk(part: Path) -> list[int]:
+    try:
+        return [s["step"] for s in read_recording(part).states()]
+    except Exception:  # the file may be empty or in the middle of its first chunk
+        return []
+
+
+def test_sigkill_loses_at_most_the_last_interval(tmp_path, fmu):
+    """Once a write finds the flush interval passed, every state before it is on disk; a process
+    killed outright while writing leaves a readable .part holding all that was on disk, and recover()
+    makes it a complete file. The child writes at 200 Hz, flushes, pauses longer than the interval,
+    writes one state and says so, and writes on until the test has seen a later timed flush and kills it.
+    How many seconds a kill loses is bench/recording_flush.py's to measure."""
     path = tmp_path / "killed.mcap"
     part = Path(str(path) + ".part")
     log = tmp_path / "steps.log"
+    first = 300
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path), str(log), str(fmu)],
+    child = subprocess.Popen([sys.executable, "-c", CHILD, str(path), str(log), str(fmu), str(first)],
                              env=env, stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 30
-        while not (log.exists() and log.read_text()):
+        # bounds only a child that never writes or never flushes can reach (a flush is due every second)
+        deadline = time.monotonic() + 120
+        while not (log.exists() and log.read_text().strip() == f"written {first}"):
             assert child.poll() is None, child.stderr.read().decode()
-            assert time.monotonic() < deadline, "child never started"
-            time.sleep(0.02)
-        time.sleep(2.5)
-        killed_at = time.monotonic()
+            assert time.monotonic() < deadline, f"the child did not write its first {first} states within 120 s"
+            time.sleep(0.05)
+        # the write after the pause has returned: it is on disk, with everything before it
+        steps = _steps_on_disk(part)
+        assert steps[: first + 1] == list(range(first + 1)), f"on disk: {len(steps)} of the first {first + 1} states"
+        deadline = time.monotonic() + 60
+        while (seen := _steps_on_disk(part))[-1] <= first:
+            assert child.poll() is None, child.stderr.read().decode()
+            assert time.monotonic() < deadline, f"no timed flush beyond step {first} within 60 s"
+            time.sleep(0.05)
         child.send_signal(signal.SIGKILL)
-        child.wait(timeout=10)
+        child.wait(timeout=30)
     finally:
         if child.poll() is None:
             child.kill()
@@ -407,21 +471,12 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path, fmu):
         child.stderr.close()
     assert child.returncode == -signal.SIGKILL
 
-    written = []
-    for line in log.read_text().splitlines():
-        parts = line.split()
-        if len(parts) == 2:
-            written.append((int(parts[0]), float(parts[1])))
-    must_have = [k for k, t in written if t < killed_at - 1.1]
-    assert len(must_have) > 150  # ~1.4 s of 200 Hz states
     assert not path.exists() and part.exists()
-
     rec = read_recording(part)
     assert not rec.complete
     steps = [s["step"] for s in rec.states()]
     assert steps == list(range(len(steps)))  # consecutive from 0
-    assert len(steps) <= len(written)
-    assert len(steps) > must_have[-1], (len(steps), must_have[-1])  # steps are 0..len-1
+    assert len(steps) >= len(seen) > first + 1, (len(steps), len(seen))  # what was on disk stays there
     assert rec.scenario["name"] == "killed" and rec.run == {"child": "yes"}
     assert rec.attachments == {"plant.fmu": fmu.read_bytes()}
     assert [e["kind"] for e in rec.events()] == ["start"]
