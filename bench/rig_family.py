@@ -97,34 +97,39 @@ def _last_json(text: str) -> dict:
 def on_rig(scenario: Path, truth: Path, controller: str, device: str, record: Path | None = None,
            shadow: bool = True, timeout_s: float = 1200.0) -> dict:  # fmt: skip
     """One run of scenario on a rig with the truth, the controller and (with shadow) a shadow as
-    processes on loopback; the rig's summary and the shadow's."""
+    processes on loopback; the rig's summary and the shadow's. Each process's error stream goes to
+    a log beside the scenario (a pipe nobody reads would stall a process that logs much)."""
     port = free_port()
     ep = loopback_endpoint(port)
     rig_cmd = cli("rig", str(scenario), "--truth", str(truth), "--device-id", device, "--listen", ep, "--json",
                   "--start-timeout", "300")  # fmt: skip
     if record is not None:
         rig_cmd += ["--record", str(record), "--force"]
-    procs = []
+    procs, logs = [], []
+
+    def start(cmd: list[str], role: str, stdout=subprocess.DEVNULL) -> subprocess.Popen:
+        log = open(scenario.with_name(f"{device}-{role}.log"), "w")
+        logs.append(log)
+        p = subprocess.Popen(cmd, stdout=stdout, stderr=log, text=True, env=ENV)
+        procs.append(p)
+        return p
+
     t0 = time.monotonic()
     try:
-        rig = subprocess.Popen(rig_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
-        procs.append(rig)
+        rig = start(rig_cmd, "rig", subprocess.PIPE)
         _wait_listening(port, rig)
         sh = None
         if shadow:
-            sh = subprocess.Popen(cli("shadow", "--follow", device, "--shadow-id", f"s-{device}", "--connect", ep,
-                                      "--once", "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  env=ENV)  # fmt: skip
-            procs.append(sh)
+            sh = start(cli("shadow", "--follow", device, "--shadow-id", f"s-{device}", "--connect", ep, "--once",
+                           "--json"), "shadow", subprocess.PIPE)  # fmt: skip
             time.sleep(3.0)  # the shadow subscribed before the controller starts the run
-        ctrl = subprocess.Popen(cli("controller", "--controller", controller, "--connect", ep, "--twin-id", device,
-                                    "--once", "--twin-timeout", "120"), stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
-        procs.append(ctrl)
-        out, err = rig.communicate(timeout=timeout_s)
+        start(cli("controller", "--controller", controller, "--connect", ep, "--twin-id", device, "--once",
+                  "--twin-timeout", "120"), "controller")  # fmt: skip
+        out, _ = rig.communicate(timeout=timeout_s)
         summary = _last_json(out)
         if not summary:
-            summary = {"error": err[-1000:]}
+            summary = {"error": f"the rig exited with {rig.returncode}: "
+                       + scenario.with_name(f"{device}-rig.log").read_text()[-500:]}  # fmt: skip
         shadow_summary = {}
         if sh is not None:
             try:
@@ -142,6 +147,8 @@ def on_rig(scenario: Path, truth: Path, controller: str, device: str, record: Pa
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
+        for log in logs:
+            log.close()
 
 
 def calibrated_control_scenario(nominal: Path, truth: Path, folder: Path, index: int) -> tuple[Path, dict]:
@@ -152,6 +159,8 @@ def calibrated_control_scenario(nominal: Path, truth: Path, folder: Path, index:
                    check=True, capture_output=True, env=ENV)  # fmt: skip
     record = folder / f"case-{index}-plan.mcap"
     run = on_rig(plan, truth, "excitation", f"rigp{index}", record=record, shadow=False)
+    if not run["rig"].get("steps"):
+        raise RuntimeError(f"the plan did not run: {run['rig'].get('error')}")
     cal = folder / f"case-{index}-calibrated.toml"
     out = subprocess.run(cli("calibrate", str(record), "-o", str(cal), "--force"), capture_output=True, text=True,
                          env=ENV)  # fmt: skip
