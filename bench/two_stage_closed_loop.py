@@ -55,15 +55,17 @@ def main() -> None:
     ap.add_argument("--mismatch", type=float, default=0.3)
     ap.add_argument("--max-steps", type=int, default=6000)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--only", nargs="+", choices=list(SETTINGS), help="run only these settings")
     a = ap.parse_args()
+    settings = {k: v for k, v in SETTINGS.items() if not a.only or k in a.only}
     fam = Family(name="two-stage-closed-loop", base=a.base, cases=a.cases, wires=tuple(a.wires),
                  mismatch=a.mismatch, noise=True, max_steps=a.max_steps)  # fmt: skip
-    jobs = [(fam, i, a.seed, c) for c in SETTINGS.values() for i in range(a.cases)]
+    jobs = [(fam, i, a.seed, c) for c in settings.values() for i in range(a.cases)]
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(run_case, jobs))
     print(f"family: {a.base}, {a.cases} cases, {a.wires[0]}-{a.wires[1]} wires, +-{a.mismatch:.0%} mismatch, "
           f"noise, {a.max_steps} steps, seed {a.seed}")  # fmt: skip
-    for k, name in enumerate(SETTINGS):
+    for k, name in enumerate(settings):
         rs = rows[k * a.cases : (k + 1) * a.cases]
         ok = [r for r in rs if r["success"]]
         lo, hi = wilson(len(ok), len(rs))

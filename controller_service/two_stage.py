@@ -73,7 +73,8 @@ measurement fed back at the rate of its plans. The plan's horizon (setting ``hor
 - ``"k"`` (the default): the steps left of k but never fewer than k / 4.
 
 Magnitudes (setting ``magnitudes``): ``"common"``, the paper's E0(j), or ``"per-wire"`` (up to
-rows*cols / 2 wires), each wire's own least-norm magnitudes (``two_stage_wires``).
+rows*cols / 2 wires), a magnitude per wire of least squared voltage, the voltages per field taken
+at the re-plan's positions and held over the plan (``two_stage_wires``).
 
 Swapped in mid-run: when the first observation after ``reset`` is not step 0 or its poses differ
 from the scenario's start, stage 1 is planned again from the observed poses for the steps left of k
@@ -394,25 +395,31 @@ class TwoStageController(Controller):
         guess = st.k if prev is None else prev.steps - (start - prev.start)
         shortest = max(2 * st.replan_every, 4 * model.n_wires, 1)
 
+        # never past the run's end: a plan that always ends max_steps from now would never arrive
+        longest = max(shortest, self._longest - start)
+        # per wire: the voltages per field along the longest plan's headings, once; every shorter
+        # plan's headings are its first steps
+        z = self._frozen_voltages(p0, theta0, longest) if st.magnitudes == "per-wire" else None
+
         def plan_of(steps: int) -> Plan:
-            return self._stage1(p0, theta0, steps, start)
+            return self._stage1(p0, theta0, steps, start, None if z is None else z[:steps])
 
         def ok(plan: Plan) -> bool:
             every = max(1, plan.steps // CHECKED_STEPS)
             if plan.e0.ndim > 1:
-                z = self._magnitude_voltages(plan, every)
-                volts = np.einsum("kmi,ki->km", z, plan.e0[::every])
+                volts = np.einsum("kmi,ki->km", z[: plan.steps : every], plan.e0[::every])
                 return deliverable(np.max(np.abs(volts), axis=1) / FIELD_SCALE)
             volts = plan_unit_voltages(model, plan, st.regularization, every)
             return deliverable(np.abs(plan.e0[::every]) / FIELD_SCALE * volts)
 
-        # never past the run's end: a plan that always ends max_steps from now would never arrive
-        plan = receding_plan(plan_of, ok, guess, shortest, max(shortest, self._longest - start))
+        plan = receding_plan(plan_of, ok, guess, shortest, longest)
         plan.solve_time_s = time.perf_counter() - t0
         return plan
 
-    def _stage1(self, p0: np.ndarray, theta0: np.ndarray, steps: int, start: int) -> Plan:
-        """A plan over ``steps``: the common magnitude (voltage-weighted if so set) or one per wire."""
+    def _stage1(self, p0: np.ndarray, theta0: np.ndarray, steps: int, start: int,
+                z: np.ndarray | None = None) -> Plan:  # fmt: skip
+        """A plan over ``steps``: the common magnitude (voltage-weighted if so set) or one per wire
+        (of least squared voltage, with the voltages per field z of ``_frozen_voltages``)."""
         st, model = self.settings, self.predict
         if st.magnitudes == "common":
             plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
@@ -420,18 +427,23 @@ class TwoStageController(Controller):
         headings = model.predicted_headings(theta0, steps, st.heading_phase)
         cols = model.step_columns(headings)
         dp = np.asarray(self._targets, dtype=float) - np.asarray(p0, dtype=float)
-        # each wire's own least-norm magnitudes: the least-voltage metric along this trajectory
-        # moved the trajectory it was evaluated on and drove some wires away (docs/controllers.md)
-        e = least_voltage_magnitudes(cols, dp, None)
+        if z is None:
+            z = self._frozen_voltages(p0, theta0, steps)
+        e = least_voltage_magnitudes(cols, dp, z)
         traj = np.empty((steps + 1, model.n_wires, 2))
         traj[0] = p0
         traj[1:] = p0 + np.cumsum(cols * e[:, :, None], axis=0)
         return Plan(start, steps, headings, cols, e, traj)
 
-    def _magnitude_voltages(self, plan: Plan, every: int = 1) -> np.ndarray:
-        """Z (K, m, n) of ``two_stage_wires`` along the plan (every every-th step)."""
-        gain = self.predict.gains(plan.trajectory[:-1:every])
-        return magnitude_voltages(*stage2_rows(gain, plan.headings[::every], self.predict.u_bound))
+    def _frozen_voltages(self, p0: np.ndarray, theta0: np.ndarray, steps: int) -> np.ndarray:
+        """Z (K, m, n) of ``two_stage_wires``: at the positions p0 of the re-plan, held over the
+        plan (the field varies over tens of micrometres and the plan is made again every
+        replan_every steps), along the predicted headings."""
+        model = self.predict
+        headings = model.predicted_headings(theta0, steps, self.settings.heading_phase)
+        gain = model.gains(np.asarray(p0, dtype=float))
+        gain = np.broadcast_to(gain, (steps,) + gain.shape)
+        return magnitude_voltages(*stage2_rows(gain, headings, model.u_bound))
 
     def _weighted(self, plan: Plan, p0: np.ndarray, theta0: np.ndarray) -> Plan:
         """The voltage-weighted plan over the same steps (the paper's when the weighting is 0)."""

@@ -14,11 +14,17 @@ the voltages stage 2 needs for them (bounds left out):
 
 a least-norm problem in the metric W: e(j) = W(j)^-1 A(j)' lambda with (sum_j A(j) W(j)^-1 A(j)')
 lambda = dp, A(j) (2n x n) block-diagonal with the columns B^_i(j). Z(j) is the minimum-norm
-solution of the direction and magnitude conditions at the plan's positions (the pseudoinverse of
-the stacked rows of stage 2), so it needs a trajectory. The controller plans with W = I, each
-wire's own least-norm magnitudes: a second pass in the voltages along the first pass's trajectory
-moved the trajectory it was evaluated on, asked for several times the bound at most of its steps,
-and drove some wires away from their targets (5 of 10 fresh cases arrived against 8 of 10).
+solution of the direction and magnitude conditions (the pseudoinverse of the stacked rows of
+stage 2). The controller evaluates it at the positions of the re-plan, held over the plan, along
+the predicted headings: the conditions' cost in volts changes by orders of magnitude with the
+heading combination (three wires on six electrodes leave no spare voltage direction, and some
+combinations are nearly singular), but little over the micrometres a wire moves between re-plans.
+Each wire's own least-norm magnitudes (W = I) spread the field over every step, the expensive
+ones too: on the fresh cases of ``bench/two_stage_closed_loop.py`` (seed 2027) the receding
+horizon could then shrink only while those steps stayed within the bound, and three-wire cases
+took 4,830-5,315 steps or did not arrive; with W = Z'Z at the re-plan's positions the same cases
+took 566 and 3,106. An earlier version evaluated Z along the trajectory of a first W = I pass:
+the second pass moved the trajectory it was evaluated on and drove some wires away.
 """
 
 from __future__ import annotations
@@ -37,7 +43,13 @@ def magnitude_voltages(a_par: np.ndarray, a_perp: np.ndarray) -> np.ndarray:
     """Z (K, m, n): scaled voltages per FIELD_SCALE of field along each wire's heading alone, none
     across any, from the rows a_par, a_perp (K, n, m) of ``stage2_rows``."""
     n = a_par.shape[1]
-    return np.linalg.pinv(np.concatenate([a_par, a_perp], axis=1))[:, :, :n]
+    a = np.concatenate([a_par, a_perp], axis=1)  # (K, 2n, m), 2n <= m
+    # the pseudoinverse a' (a a')^-1 of rows of full rank, by a solve (a tenth of pinv's time);
+    # a step whose rows are nearly dependent gets the huge voltages it needs
+    aat = np.einsum("kim,kjm->kij", a, a)
+    tiny = 1e-14 * np.maximum(np.trace(aat, axis1=1, axis2=2) / (2 * n), 1e-300)
+    aat += tiny[:, None, None] * np.eye(2 * n)
+    return np.einsum("kim,kij->kmj", a, np.linalg.inv(aat))[:, :, :n]
 
 
 def least_voltage_magnitudes(columns: np.ndarray, dp: np.ndarray, z: np.ndarray | None,
