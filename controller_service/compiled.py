@@ -28,13 +28,13 @@ from pathlib import Path
 
 import casadi as ca
 
+from controller_service.compile_report import COMPILE_TIMEOUT_S, Elapsed, done_line, on_terminal, started_line
 from plant_fmu.build import cache_dir as fmu_cache_dir
 from plant_fmu.build import in_directory
 
 __all__ = ["CompileError", "cache_dir", "compiled_functions", "compiled_nlpsols"]
 
 FLAGS = ("-O2", "-fPIC", "-shared")
-COMPILE_TIMEOUT_S = 600.0
 
 
 class CompileError(RuntimeError):
@@ -105,15 +105,16 @@ def _compiled(names: list[str], items: list, generate, load) -> list:
                     results[k] = CompileError(f"the NLP could not be generated: {exc}")
             if any(not path.exists() for _, _, path in jobs):
                 todo = [names[k] for k, _, path in jobs if not path.exists()]
-                # a first use can take a minute on a busy machine: say what is being done, and why
-                print(f"compiling {', '.join(todo)} to C with {cc} (first use of this structure; "
-                      f"cached in {directory}, later runs load it at once) ...", file=sys.stderr, flush=True)
+                # a first use can take a minute on a busy machine: say what is being done, and why,
+                # and count the seconds on a terminal
+                print(started_line(todo, cc, directory), file=sys.stderr, flush=True)
                 t0 = time.monotonic()
-                with open(directory / ".lock", "w") as lock:
+                with Elapsed(f"compiling {', '.join(todo)}", enabled=on_terminal()), \
+                        open(directory / ".lock", "w") as lock:  # fmt: skip
                     fcntl.flock(lock, fcntl.LOCK_EX)  # one build per key, whatever the processes
                     for k, error in _build_all(cc, [(k, c, path) for k, c, path in jobs if not path.exists()]):
                         results[k] = error
-                print(f"compiled in {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
+                print(done_line(time.monotonic() - t0), file=sys.stderr, flush=True)
             for k, _, path in jobs:
                 if results[k] is None:
                     try:

@@ -70,8 +70,12 @@ class ControllerService:
         once: bool = False,
         step_budget_s: float | None = None,
         limits: Limits = DEFAULT_LIMITS,
+        announce=None,
     ) -> None:
+        """announce: told in a line when the service is live for a run (its first compile, if any,
+        said before by the controller itself); None: logged at info."""
         self.name = name
+        self._announce = announce or log.info
         self.session = session
         self.keys = keys
         self.twin_timeout_s = twin_timeout_s
@@ -202,7 +206,7 @@ class ControllerService:
             s.liveliness().declare_subscriber(keys.alive_twin, self._on_twin_liveliness),
         ]
         token = s.liveliness().declare_token(keys.alive_controller(self.name))
-        log.info("controller %s ready for scenario %s (step budget %g s)", self.name, scenario.name, budget)
+        self._announce(f"live for scenario {scenario.name} on twin {keys.twin} (step budget {budget:g} s)")
         self.runs += 1
         try:
             self._loop(run)

@@ -250,7 +250,9 @@ def cmd_controller(args) -> int:
     twin_timeout = args.twin_timeout if args.twin_timeout is not None else (30.0 if args.once else None)
     with open_session(listen=_client_listen(args), connect=connect, config_file=args.zenoh_config) as session:
         service = ControllerService(args.controller, session, Keys(args.twin_id), twin_timeout_s=twin_timeout,
-                                    once=args.once, step_budget_s=args.step_budget, limits=_limits(args))  # fmt: skip
+                                    once=args.once, step_budget_s=args.step_budget, limits=_limits(args),
+                                    announce=lambda line: print(f"controller {args.controller}: {line}",
+                                                                file=sys.stderr, flush=True))  # fmt: skip
         _install_stop_handlers(service.stop)
         try:
             return service.run()

@@ -14,6 +14,9 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from collections import deque
+
+from controller_service.compile_report import COMPILE_TIMEOUT_S, DONE, STARTED, Elapsed
 from twin import secure
 from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
 from nanowire_core.messages import MessageRejected, decode_state
@@ -24,6 +27,10 @@ from twin.summary import RunSummary
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 STOP_WAIT_S = 1.5  # after SIGTERM or SIGHUP, the children's time to end before they are killed
+# The twin's wait for its first controller: long enough for a first compile on a busy machine
+# (a controller that fails ends the run at once, _await_twin).
+START_TIMEOUT_S = COMPILE_TIMEOUT_S + 60.0
+LOG_KEEP_CHARS = 4000  # of each controller's stderr, for the report of a run it could not serve
 
 
 class _Stopped(Exception):
@@ -90,7 +97,7 @@ def run_over_bus(
             config = TwinConfig(scenario=scenario_arg, controllers=tuple(controllers), failover=failover,
                                 max_steps=max_steps, mode=mode, record=record, force=True, no_record=no_record,
                                 foxglove=foxglove, foxglove_host=foxglove_host, secure=str(creds), twin_id=twin_id,
-                                wait_viewer_s=wait_viewer_s, json=True)  # twin run has checked the record path itself  # fmt: skip
+                                wait_viewer_s=wait_viewer_s, start_timeout_s=START_TIMEOUT_S, json=True)  # twin run has checked the record path itself  # fmt: skip
             return _run(scenario, config, creds, progress=progress)
         except _Stopped as stop:  # before the twin could say how its run ended
             return None, 128 + stop.signum, ""
@@ -103,18 +110,96 @@ def _run(scenario, config: TwinConfig, creds: Path, *, progress: bool) -> tuple[
     serve = ["serve", "--config", str(config.write(creds / "twin-config.json"))]
     controllers, twin_id, max_steps = config.controllers, config.twin_id, config.max_steps
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    logs = [tempfile.TemporaryFile("w+") for _ in controllers]
     children: list[subprocess.Popen] = []  # each one stopped on the way out, however the way goes
+    logs: list[ControllerLog] = []
     try:
         twin = _start(children, _cli(*serve), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-        procs = [
-            _start(children, _cli("controller", "--controller", name, "--secure", str(creds), "--twin-id", twin_id,
-                                  "--once"), stdout=subprocess.DEVNULL, stderr=log, text=True, env=env)  # fmt: skip
-            for name, log in zip(controllers, logs)
-        ]
+        procs = []
+        for name in controllers:
+            procs.append(_start(children, _cli("controller", "--controller", name, "--secure", str(creds), "--twin-id",
+                                               twin_id, "--once"),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env))  # fmt: skip
+            logs.append(ControllerLog(name, procs[-1].stderr, count=progress))
         return _watch(scenario, twin, procs, logs, creds, twin_id, max_steps, progress)
     finally:
         _stop(children)
+        for log in logs:
+            log.close()
+
+
+class ControllerLog:
+    """A controller process's stderr, read as it comes: its end kept (LOG_KEEP_CHARS), for the
+    report of a run it could not serve, and what it says of a first compile shown on the terminal at
+    once, with a line counting the seconds (count) until the compile ends, the controller's output
+    ends or the run's steps begin (their bar is the progress then)."""
+
+    def __init__(self, name: str, stream, *, count: bool, terminal=None) -> None:
+        self.name = name
+        self._stream = stream
+        self._count = count
+        self._terminal = terminal
+        self._kept: deque[str] = deque()
+        self._size = 0
+        self._lock = threading.Lock()
+        self._elapsed: Elapsed | None = None
+        self._stepping = False
+        self._thread = threading.Thread(target=self._read, name=f"controller {name} log", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for line in self._stream:
+                self._keep(line)
+                self._note(line.rstrip("\n"))
+        except (OSError, ValueError):  # the pipe closed under the reader
+            pass
+        finally:
+            self._quiet()
+
+    def _keep(self, line: str) -> None:
+        with self._lock:
+            self._kept.append(line)
+            self._size += len(line)
+            while self._size > LOG_KEEP_CHARS and len(self._kept) > 1:
+                self._size -= len(self._kept.popleft())
+
+    def _note(self, line: str) -> None:
+        if line.startswith(STARTED):
+            self._say(line)
+            with self._lock:
+                if self._count and not self._stepping and self._elapsed is None:
+                    self._elapsed = Elapsed(f"controller {self.name}: compiling", file=self._terminal)
+        elif line.startswith(DONE):
+            self._quiet()
+            self._say(line)
+
+    def _say(self, line: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(f"controller {self.name}: {line}", file=self._terminal or sys.stderr)  # beside any bar
+
+    def _quiet(self) -> None:
+        with self._lock:
+            elapsed, self._elapsed = self._elapsed, None
+        if elapsed is not None:
+            elapsed.close()
+
+    def stepping(self) -> None:
+        """The run's steps have begun: no counting line from here on."""
+        with self._lock:
+            self._stepping = True
+        self._quiet()
+
+    def text(self, wait_s: float = 2.0) -> str:
+        """What is kept of the controller's output (all of its end, once the process has ended)."""
+        self._thread.join(wait_s)
+        with self._lock:
+            return "".join(self._kept)
+
+    def close(self) -> None:
+        """No counting line from here on. The reader is not waited for: a controller's worker,
+        stopped after it, may hold the pipe open a moment longer."""
+        self.stepping()
 
 
 def _start(children: list[subprocess.Popen], cmd: list[str], **kwargs) -> subprocess.Popen:
@@ -129,12 +214,17 @@ def _watch(scenario, twin, procs, logs, creds: Path, twin_id: str, max_steps, pr
     bar = RunProgress(scenario, limit, progress)
     keys = Keys(twin_id)
     last = [0]
+    stepping = threading.Event()
 
     def on_state(sample) -> None:
         try:
             st = decode_state(sample.payload.to_bytes(), scenario.n_wires)
         except MessageRejected:
             return
+        if not stepping.is_set():
+            stepping.set()
+            for log in logs:
+                log.stepping()
         if st.step > last[0]:
             last[0] = st.step
             bar.update(st.step, st.x_m, st.y_m)
@@ -205,8 +295,7 @@ def _await_twin(twin: subprocess.Popen, procs: list[subprocess.Popen], logs) -> 
                 twin.terminate()
                 out, err = twin.communicate()
                 for log in logs:
-                    log.seek(0)
-                    err += log.read()[-4000:]
+                    err += log.text()
                 return out, err + "every controller ended with an error; the twin was stopped\n", True
 
 

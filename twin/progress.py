@@ -35,16 +35,25 @@ def expected_end(history: deque, tolerance_um: float, limit: int) -> int:
 
 
 class RunProgress:
-    """tqdm over a run's steps; ``update(step, x_m, y_m)`` with the poses after that step."""
+    """tqdm over a run's steps; ``update(step, x_m, y_m)`` with the poses after that step.
+
+    The bar appears with the first step, not before: until then the terminal is the startup's
+    (a controller's first compile says what it compiles and counts its seconds there)."""
 
     def __init__(self, scenario, limit: int, enabled: bool) -> None:
         self._targets = np.asarray(scenario.targets_m(), dtype=float)
         self._tol = float(scenario.run.tolerance_um)
         self._limit = int(limit)
         self._history: deque = deque()
-        self._bar = tqdm(total=self._limit, disable=not enabled, unit="step", desc=scenario.name, leave=False)
+        self._name = scenario.name
+        self._bar: tqdm | None = None
         self.enabled = enabled
         self._drawn = 0.0
+
+    def _shown(self) -> tqdm:
+        if self._bar is None:
+            self._bar = tqdm(total=self._limit, unit="step", desc=self._name, leave=False)
+        return self._bar
 
     def update(self, step: int, x_m, y_m) -> None:
         if not self.enabled:
@@ -57,15 +66,17 @@ class RunProgress:
         if now - self._drawn < REFRESH_S:
             return
         self._drawn = now
-        self._bar.total = expected_end(self._history, self._tol, self._limit)
-        self._bar.n = step
-        self._bar.set_postfix_str(f"worst wire {worst:.1f} um", refresh=False)
-        self._bar.refresh()
+        bar = self._shown()
+        bar.total = expected_end(self._history, self._tol, self._limit)
+        bar.n = step
+        bar.set_postfix_str(f"worst wire {worst:.1f} um", refresh=False)
+        bar.refresh()
 
     def close(self, steps: int | None = None) -> None:
-        if steps is not None and self.enabled:
-            self._bar.total = self._bar.n = max(steps, 1) if steps else 0
-            if self._history:
-                self._bar.set_postfix_str(f"worst wire {self._history[-1][1]:.1f} um", refresh=False)
-            self._bar.refresh()
-        self._bar.close()
+        if steps is not None and self.enabled and self._history:
+            bar = self._shown()
+            bar.total = bar.n = max(steps, 1) if steps else 0
+            bar.set_postfix_str(f"worst wire {self._history[-1][1]:.1f} um", refresh=False)
+            bar.refresh()
+        if self._bar is not None:
+            self._bar.close()
