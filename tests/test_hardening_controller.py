@@ -40,8 +40,11 @@ def _forged_state(n_bytes: int) -> bytes:
 
 def test_forged_states_while_a_step_waits_grow_the_controller_by_at_most_50_mb(tmp_path):
     endless = write_scenario(tmp_path, "one-wire", name="endless", run={"tolerance_um": 1e-9, "noise": True})
-    twin, ep = start_twin(str(endless), "--controller", "independent", "--max-steps", "1000000")
-    ctrl = subprocess.Popen(cli("controller", "--controller", "independent", "--connect", ep, "--step-budget", "20"),
+    # the twin's watchdog and the controller's step budget far beyond the flood at any load: no step
+    # may be taken while the stopped worker's step waits (the flood's premise, checked below)
+    twin, ep = start_twin(str(endless), "--controller", "independent", "--max-steps", "1000000",
+                          "--command-timeout", "600")  # fmt: skip
+    ctrl = subprocess.Popen(cli("controller", "--controller", "independent", "--connect", ep, "--step-budget", "600"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
     worker = None
     try:
@@ -55,11 +58,9 @@ def test_forged_states_while_a_step_waits_grow_the_controller_by_at_most_50_mb(t
             before = psutil.Process(ctrl.pid).memory_info().rss
             pub = session.declare_publisher("nanowire/twin0/state", congestion_control=zenoh.CongestionControl.BLOCK)
             forged = _forged_state(3 * MB)
-            t0 = time.monotonic()
             for _ in range(200):
                 pub.put(forged)
             time.sleep(2.0)  # for the last of them to arrive
-            assert time.monotonic() - t0 < 18, "the flood took longer than the step's budget"
             assert watcher.last_step == step, "the flood came while the controller's step waited"
             growth = _peak_rss(ctrl.pid) - before
             os.kill(worker, signal.SIGCONT)

@@ -125,9 +125,9 @@ def _grid_wires(n: int) -> list[dict]:
 def test_too_many_wires_are_refused_at_once():
     d = base()
     d["wires"] = _grid_wires(4000)
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # this process's CPU time: a loaded machine does not inflate it
     msg = error(d)
-    assert time.perf_counter() - t0 < 0.5
+    assert time.process_time() - t0 < 0.5
     assert msg.startswith("case.toml: wires: 4000 wires are more than the 99"), msg
     d["wires"] = _grid_wires(limits.MAX_WIRES)
     d["nominal"] = {}
@@ -158,8 +158,8 @@ def test_close_pairs_match_the_double_loop():
 def test_spacing_of_4000_points_is_fast():
     pts = [(float(x), float(y)) for x, y in itertools.product(np.arange(0.0, 800.0, 10.0), np.arange(0.0, 500.0, 10.0))]
     assert len(pts) == 4000
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # this process's CPU time: a loaded machine does not inflate it
     assert first_close_pair(pts, 10.0) is None
     assert first_close_pair(pts + [(395.0, 245.0)], 10.0)[0] == 4000
-    assert time.perf_counter() - t0 < 0.5
+    assert time.process_time() - t0 < 0.5, "the double loop over 4000 points takes seconds"
 

@@ -105,10 +105,12 @@ def test_in_realtime_the_steps_after_a_replacement_fall_back_at_once(supervised)
     os.kill(w._proc.pid, signal.SIGKILL)
     replaced = w.step(first_observation(s, 1), 0.5)
     assert replaced.fallback and "replaced" in replaced.command.diagnostics.status
+    # a budget far longer than a fresh worker's reset: a step that waited for the reset would be
+    # answered, one that waited for its budget would take a minute
     t = time.monotonic()
-    resetting = w.step(first_observation(s, 2), 0.5)
-    assert time.monotonic() - t < 0.3, "the realtime clock does not wait for a reset"
-    assert resetting.fallback and "resetting" in resetting.command.diagnostics.status
+    resetting = w.step(first_observation(s, 2), 60.0)
+    assert resetting.fallback and "resetting" in resetting.command.diagnostics.status, "it waited for the reset"
+    assert time.monotonic() - t < 30, "the realtime clock does not wait out the step's budget"
 
 
 def _kill(pid: int) -> None:

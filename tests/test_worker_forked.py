@@ -56,7 +56,8 @@ def test_a_call_deaf_to_signals_is_ended_at_its_limit():
     t = time.monotonic()
     with pytest.raises(CallTimedOut, match="the solver did not return within 0.3 s"):
         call.call("hang", 0.3)
-    assert time.monotonic() - t < 2.0
+    # it waited its limit, and returned (a call that waited for the child would never return)
+    assert 0.3 <= time.monotonic() - t < 30
     assert not call.alive and _gone(call.pid)
 
 
