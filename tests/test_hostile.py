@@ -298,7 +298,8 @@ def _write_scenario(tmp_path):
 
 
 def _status(session) -> dict | None:
-    for reply in session.get("nanowire/twin0/control", timeout=2.0):
+    # the twin answers between its steps: at a load of 20 on two cores that took over 2 s
+    for reply in session.get("nanowire/twin0/control", timeout=30.0):
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())
     return None
@@ -347,7 +348,7 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
                 # only what a standby may send beyond its own rate (diagnostics by name) is dropped
                 assert after["dropped"] == before["dropped"] or any(k == "diagnostics/intruder" for k, _ in batch)
                 assert twin.poll() is None and ctrl.poll() is None, "no process ended"
-                watcher.wait_step(step + 3, timeout_s=10)  # and the run goes on
+                watcher.wait_step(step + 3, timeout_s=60)  # and the run goes on (3 steps took over 10 s at a load of 20)
 
             attack_once()
             last = watcher.last_step

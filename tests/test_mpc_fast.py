@@ -63,6 +63,12 @@ def test_linear_field_model_is_closer_than_frozen_over_a_horizon():
     assert np.median(lin) < 0.1 * np.median(frozen), (np.median(lin), np.median(frozen))
 
 
+# The interpreted solver's cold first solve is 3-5 times the compiled one's: on a loaded machine
+# it may pass the 1 s solve limit, which is not what these tests are about (beside three other
+# test workers even the compiled one did: a fallback's zero volts instead of the answer).
+INTERPRETED_TIME = {"max_solve_time_s": 30.0}
+
+
 @pytest.mark.parametrize("field_model", ["linear", "frozen", "exact"])
 def test_compiled_solver_gives_the_interpreted_answer(field_model, tmp_path, monkeypatch):
     monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(tmp_path))
@@ -70,10 +76,11 @@ def test_compiled_solver_gives_the_interpreted_answer(field_model, tmp_path, mon
     out = {}
     for compile_ in (True, False):
         ctrl = MPCController()
-        ctrl.reset(s.with_changes(controller={"name": "mpc", "field_model": field_model, "compile": compile_}))
+        ctrl.reset(s.with_changes(controller={"name": "mpc", "field_model": field_model, "compile": compile_,
+                                              **INTERPRETED_TIME}))  # fmt: skip
         assert ctrl.problem.compiled == ("yes" if compile_ else "no (compile = false)")
         cmd = ctrl.step(first_observation(s))
-        assert cmd.diagnostics.status == "ok", cmd.diagnostics.status
+        assert cmd.diagnostics.status == "ok", (compile_, cmd.diagnostics.status)
         out[compile_] = np.asarray(cmd.u_V)
     assert np.max(np.abs(out[True] - out[False])) <= 1e-6 * s.device.u_bound_V, out
 
@@ -96,11 +103,6 @@ def test_one_library_per_structure(tmp_path, monkeypatch):
     ctrl = MPCController()
     ctrl.reset(load_scenario("paper-mpc-5"))
     assert len(sorted((tmp_path / "nlp").glob("*.so"))) == 4
-
-
-# The interpreted solver's cold first solve is 3-5 times the compiled one's: on a loaded machine
-# it may pass the 1 s solve limit, which is not what these tests are about.
-INTERPRETED_TIME = {"max_solve_time_s": 30.0}
 
 
 def test_without_a_compiler_the_interpreted_solver_steps(tmp_path, monkeypatch):
