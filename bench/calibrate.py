@@ -30,10 +30,10 @@ KEYS = {"zeta_par": "zeta_par_V", "zeta_perp": "zeta_perp_V", "epsilon": "epsilo
 COVER_SIGMA = 2.0  # a standard error covers the truth when the error is within this many of it
 
 
-def calibrate_case(index: int, steps: int, seed: int, folder: Path, **plan) -> list[dict]:
+def calibrate_case(index: int, steps: int, seed: int, folder: Path, family: Family = FAMILY, **plan) -> list[dict]:
     """One case: a row per wire with the relative error, std error and cover of each parameter
     (``plan``: excitation_plan's settings)."""
-    truth = family_scenario(FAMILY, index, seed)
+    truth = family_scenario(family, index, seed)
     plan = Scenario.from_dict(excitation_plan(Scenario.from_dict(truth), steps, **plan))
     path = folder / f"case-{index}.mcap"
     with Recorder(path, plan.to_dict(), metadata={"command": "bench"}) as rec:
@@ -58,11 +58,16 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--hold", type=int, default=3, help="the excitation's hold_steps")
     ap.add_argument("--amplitude", type=float, default=1.0, help="the excitation's amplitude")
+    ap.add_argument("--heading-noise", type=float, default=CAMERA["heading_noise_deg"], help="the camera's, degrees")
+    ap.add_argument("--position-noise", type=float, default=CAMERA["position_noise_um"], help="the camera's, um")
     a = ap.parse_args()
+    camera = {**CAMERA, "heading_noise_deg": a.heading_noise, "position_noise_um": a.position_noise}
+    family = Family(FAMILY.name, mismatch=FAMILY.mismatch, noise=FAMILY.noise, sensing=camera)
     with tempfile.TemporaryDirectory() as tmp:
         rows = [r for i in range(a.cases) for r in calibrate_case(
-            i, a.steps, a.seed, Path(tmp), hold_steps=a.hold, amplitude=a.amplitude)]  # fmt: skip
-    print(f"{platform.node()} {platform.machine()}: {a.cases} cases, {len(rows)} wires, {a.steps} steps each")
+            i, a.steps, a.seed, Path(tmp), family, hold_steps=a.hold, amplitude=a.amplitude)]  # fmt: skip
+    print(f"{platform.node()} {platform.machine()}: {a.cases} cases, {len(rows)} wires, {a.steps} steps each; "
+          f"camera {a.position_noise:g} um / {a.heading_noise:g} degrees")  # fmt: skip
     print(f"{'case':>4} {'wire':>4} " + " ".join(f"{k + ' %':>12}" for k in KEYS))
     for r in rows:
         print(f"{r['case']:>4} {r['wire']:>4} " + " ".join(
@@ -71,7 +76,9 @@ def main() -> None:
     for k in KEYS:
         err = np.abs([r[k] for r in rows])
         cover = np.mean([r[f"{k}_cover"] for r in rows])
-        print(f"{k:<10} max |error| {100 * err.max():5.2f} %, median {100 * np.median(err):5.2f} %, "
+        signed = np.median([r[k] for r in rows])
+        print(f"{k:<10} max |error| {100 * err.max():5.2f} %, median {100 * np.median(err):5.2f} % "
+              f"(signed {100 * signed:+5.2f} %), "
               f"within 3 %: {np.mean(err <= 0.03):4.0%}, covered ({COVER_SIGMA:g} std errors): {cover:4.0%}, "
               f"identified: {np.mean([r[f'{k}_known'] for r in rows]):4.0%}")  # fmt: skip
 

@@ -133,10 +133,11 @@ def on_rig(scenario: Path, truth: Path, controller: str, device: str, record: Pa
         shadow_summary = {}
         if sh is not None:
             try:
-                s_out, _ = sh.communicate(timeout=60)
-                shadow_summary = _last_json(s_out)
-            except subprocess.TimeoutExpired:
-                pass
+                s_out, _ = sh.communicate(timeout=15)
+            except subprocess.TimeoutExpired:  # it missed the finish: stopped, it still says what it did
+                sh.terminate()
+                s_out, _ = sh.communicate(timeout=30)
+            shadow_summary = _last_json(s_out)
         return {"rig": summary, "shadow": shadow_summary, "wall_s": time.monotonic() - t0}
     finally:
         for p in procs:
