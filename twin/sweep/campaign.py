@@ -61,10 +61,43 @@ def run_sweep(spec_path: Path | str, out_dir: Path | str, *, scheduler: str | No
                         w.writerow(row)
                         f.flush()
                         bar.update(1)
+                futures.clear()  # the cases' results, and the FMUs the workers hold, are released
+                blobs.clear()
+                if cluster is not None:
+                    _close_workers(client, cluster)
         finally:
             if cluster is not None:
                 cluster.close()
     return read_results(results)
+
+
+async def _stop_heartbeat(dask_worker, wait_s: float = 5.0) -> None:
+    """On a worker: no heartbeat from here on, and none still waiting for the scheduler's answer
+    when this returns (at most wait_s later)."""
+    import asyncio
+    import time
+
+    dask_worker.periodic_callbacks["heartbeat"].stop()
+    deadline = time.monotonic() + wait_s
+    while dask_worker.rpc.active and time.monotonic() < deadline:  # the heartbeat's call is the one left
+        await asyncio.sleep(0.01)
+
+
+def _close_workers(client, cluster, timeout_s: float = 30.0) -> None:
+    """A local cluster's workers closed while its scheduler still answers them, their heartbeats
+    stopped first; the scheduler goes afterwards (cluster.close), with no worker left to call it.
+
+    Left to cluster.close alone, a worker's heartbeat (every 0.5 s) could still wait for the
+    scheduler's answer, slow while it released the run's data and retired the workers, when the
+    worker closed its connections: the worker then logged "Failed to communicate with scheduler
+    during heartbeat" with a traceback, although every result was in."""
+    import time
+
+    client.run(_stop_heartbeat)
+    cluster.scale(0)
+    deadline = time.monotonic() + timeout_s
+    while client.nthreads() and time.monotonic() < deadline:
+        time.sleep(0.05)
 
 
 def _upgrade_header(results: Path) -> None:
