@@ -1,8 +1,8 @@
-"""How long the MPC takes on the states of the run where fatrop once hung (tests/data/mpc_hang_states.json,
-25 steps from 1441), step by step, over several runs: each step's time, the steps that fell back
-(the hang, when it strikes, is ended at the solve limit: the default max_solve_time_s, 1 s, where the test
-gives ten), and how the slowest
-step compares with the controller service's lockstep step budget (2 s).
+"""How long the MPC takes on the states of the run where fatrop once hung
+(tests/data/mpc_hang_states.json, 25 steps from 1441), step by step, over several runs: each step's
+time, the steps that fell back (the hang, when it strikes, is ended at the solve limit: the default
+max_solve_time_s, 1 s, where the test gives ten), and how the slowest step compares with the
+controller service's lockstep step budget (2 s).
 
 tests/test_mpc_repro.py holds the behaviour (every step returns with a safe command, solved or a
 fallback its killed solve reports); the seconds are this bench's, since one sample of them on a
