@@ -61,7 +61,7 @@ class Elapsed:
             self._thread.join()
         self._bar.close()
 
-    def __enter__(self) -> "Elapsed":
+    def __enter__(self) -> Elapsed:
         return self
 
     def __exit__(self, *exc) -> None:

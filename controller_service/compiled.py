@@ -28,7 +28,13 @@ from pathlib import Path
 
 import casadi as ca
 
-from controller_service.compile_report import COMPILE_TIMEOUT_S, Elapsed, done_line, on_terminal, started_line
+from controller_service.compile_report import (
+    COMPILE_TIMEOUT_S,
+    Elapsed,
+    done_line,
+    on_terminal,
+    started_line,
+)
 from plant_fmu.build import cache_dir as fmu_cache_dir
 from plant_fmu.build import in_directory
 

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from busutil import ENV, cli
+
 from controller_service.compile_report import DONE, STARTED, Elapsed
 from twin.launcher import ControllerLog
 

@@ -8,8 +8,9 @@ import subprocess
 import time
 
 from busutil import ENV, cli, finish, stop_all
-from nanowire_core.bus import Keys, free_port
 from test_foxglove import FoxgloveClient
+
+from nanowire_core.bus import Keys, free_port
 
 KEYS = Keys("twin0")
 
