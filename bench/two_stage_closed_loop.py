@@ -32,6 +32,8 @@ SETTINGS = {
     "fixed k (today)": {"name": "two-stage", "estimator": "rls", "horizon": "k"},
     "receding": {"name": "two-stage", "estimator": "rls", "horizon": "receding"},
     "receding per-wire": {"name": "two-stage", "estimator": "rls", "horizon": "receding", "magnitudes": "per-wire"},
+    "per-wire passing apart": {"name": "two-stage", "estimator": "rls", "horizon": "receding", "magnitudes": "per-wire",
+                               "pass_apart_um": 100.0},
 }
 
 

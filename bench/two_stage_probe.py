@@ -9,6 +9,11 @@ largest deviation of the plant from the stage-1 trajectory, and the stage-2 time
 scenario's tolerance, or at max_steps. ``--full`` runs on to max_steps regardless and also prints
 the error at the end of the plan (step k). ``--set`` overrides [controller] settings (value parsed
 as TOML: numbers, true/false, "strings").
+
+``--apart`` prints instead what keeping the field along two nearby wires costs: three wires on the
+2 x 3 array at 500 V, two of them on a line 60 um above the lower row at a distance d, the third far
+off; for random heading combinations, the largest voltage (in bounds) that 1e5 V/m along one wire
+alone needs, median and 10th percentile per wire.
 """
 
 from __future__ import annotations
@@ -125,13 +130,36 @@ def _parse_set(items: list[str]) -> dict:
     return out
 
 
+def apart_costs(samples: int = 2000) -> None:
+    """The table of ``--apart`` (module docstring)."""
+    from controller_service.nominal import NominalModel
+    from controller_service.two_stage import stage2_rows
+    from controller_service.two_stage_wires import magnitude_voltages
+
+    model = NominalModel(load_scenario("paper-two-stage-3-k2500"))
+    rng = np.random.default_rng(0)
+    print("distance (um): voltage per 1e5 V/m along one wire, in bounds, median (p10) for wires 1, 2 and the far 3")
+    for d in (10, 20, 40, 60, 100, 150):
+        pos = np.array([[350 + d / 2, 60], [350 - d / 2, 60], [106, 215]]) * UM
+        gain = model.gains(pos)
+        headings = rng.uniform(0, np.pi, (samples, 3))
+        z = magnitude_voltages(*stage2_rows(np.broadcast_to(gain, (samples,) + gain.shape), headings, model.u_bound))
+        need = np.max(np.abs(z), axis=1)
+        med, p10 = np.median(need, axis=0), np.quantile(need, 0.1, axis=0)
+        print(f"  {d:>4}: " + ", ".join(f"{a:.2f} ({b:.2f})" for a, b in zip(med, p10)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scenarios", nargs="+", help="bundled scenario names or TOML files")
+    ap.add_argument("scenarios", nargs="*", help="bundled scenario names or TOML files")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a [controller] setting")  # fmt: skip
     ap.add_argument("--full", action="store_true", help="run to max_steps even after arrival")
+    ap.add_argument("--apart", action="store_true", help="the cost of fields along two nearby wires")
     args = ap.parse_args(argv)
+    if args.apart:
+        apart_costs()
+        return 0
     changes = _parse_set(args.set)
     for name in args.scenarios:
         s = load_scenario(name)

@@ -76,6 +76,16 @@ Magnitudes (setting ``magnitudes``): ``"common"``, the paper's E0(j), or ``"per-
 rows*cols / 2 wires), a magnitude per wire of least squared voltage, the voltages per field taken
 at the re-plan's positions and held over the plan (``two_stage_wires``).
 
+Passing apart (setting ``pass_apart_um``, closed loop with the receding horizon): two wires that
+share nearly one field cannot be given fields along two headings of their own but at a cost in
+volts that grows as they near each other (three wires on 2 x 3 at 500 V, two of them on a line 60 um
+above the lower row, ``bench/two_stage_probe.py --apart``: the voltages per 1e5 V/m along one of the
+pair, in the median heading combination, 2.5 to 4.9 times the bound at 100 um, 17 to 22 at 40 um,
+43 to 103 at 10-20 um). When the straight paths to the targets, travelled in step, would bring
+a pair closer than this on the way, each re-plan's goals are the points of that closest pass with
+the pair pushed apart to it (``two_stage_horizon.passing_goals``); once the pair is past, the goals
+are the targets again. Targets that are close themselves cannot be gone round.
+
 Swapped in mid-run: when the first observation after ``reset`` is not step 0 or its poses differ
 from the scenario's start, stage 1 is planned again from the observed poses for the steps left of k
 (k - step); the same happens when observations skip steps. A repeated step gets the same command
@@ -103,6 +113,7 @@ replan_every        0 / 50     steps between re-plans of stage 1 from the observ
                                loop); 0: the paper's open loop; 50 when an estimator is set
 horizon             k          "k" or "receding" (closed loop), see above
 magnitudes          common     "common" (the paper's E0) or "per-wire", see above
+pass_apart_um       0          um: re-plans route pairs that would pass closer apart (0: off)
 ==================  =========  =================================================================
 """
 
@@ -122,6 +133,7 @@ from controller_service.registry import check_estimator, create_estimator
 from controller_service.two_stage_horizon import (
     CHECKED_STEPS,
     deliverable,
+    passing_goals,
     receding_plan,
 )
 from controller_service.two_stage_wires import (
@@ -178,6 +190,7 @@ class Settings:
     replan_every: int = 0
     horizon: str = "k"
     magnitudes: str = "common"
+    pass_apart_um: float = 0.0
 
     @classmethod
     def from_scenario(cls, scenario) -> "Settings":
@@ -191,7 +204,7 @@ class Settings:
             c = {}
         known = ("k", "positions", "tracking_gain", "heading_phase", "voltage_weighting",
                  "plan_iterations", "regularization", "qp_solver", "estimator", "replan_every",
-                 "horizon", "magnitudes")  # fmt: skip
+                 "horizon", "magnitudes", "pass_apart_um")  # fmt: skip
         for key in c:
             if key != "name" and key not in known:
                 raise ValueError(
@@ -243,6 +256,7 @@ class Settings:
             replan_every=integer("replan_every", default_replan, 0, float("inf")),
             horizon=horizon,
             magnitudes=_magnitudes(c, scenario),
+            pass_apart_um=number("pass_apart_um", 0.0, 0.0, 1e4),
         )
 
 
@@ -354,6 +368,9 @@ class TwoStageController(Controller):
         self.model = NominalModel(scenario)
         n, m = self.model.n_wires, self.model.n_electrodes
         self._targets = scenario.targets_m()
+        self._goals = self._targets  # what the next plan moves the wires to (``_receding``)
+        dev = scenario.device
+        self._box = (0.0, (dev.cols - 1) * dev.pitch_um * 1e-6, 0.0, (dev.rows - 1) * dev.pitch_um * 1e-6)
         x0 = scenario.initial_state()
         self._start_pos = np.column_stack([x0[:n], x0[n : 2 * n]])
         self._start_theta = x0[2 * n :]
@@ -392,6 +409,8 @@ class TwoStageController(Controller):
         t0 = time.perf_counter()
         st, model = self.settings, self.predict
         prev = self.plan
+        if st.pass_apart_um > 0.0:
+            self._goals = passing_goals(p0, self._targets, st.pass_apart_um * 1e-6, self._box)
         guess = st.k if prev is None else prev.steps - (start - prev.start)
         shortest = max(2 * st.replan_every, 4 * model.n_wires, 1)
 
@@ -422,11 +441,11 @@ class TwoStageController(Controller):
         (of least squared voltage, with the voltages per field z of ``_frozen_voltages``)."""
         st, model = self.settings, self.predict
         if st.magnitudes == "common":
-            plan = plan_stage1(model, p0, theta0, self._targets, steps, start, st.heading_phase)
+            plan = plan_stage1(model, p0, theta0, self._goals, steps, start, st.heading_phase)
             return self._weighted(plan, p0, theta0)
         headings = model.predicted_headings(theta0, steps, st.heading_phase)
         cols = model.step_columns(headings)
-        dp = np.asarray(self._targets, dtype=float) - np.asarray(p0, dtype=float)
+        dp = np.asarray(self._goals, dtype=float) - np.asarray(p0, dtype=float)
         if z is None:
             z = self._frozen_voltages(p0, theta0, steps)
         e = least_voltage_magnitudes(cols, dp, z)
@@ -453,7 +472,7 @@ class TwoStageController(Controller):
                 volts = plan_unit_voltages(model, plan, st.regularization)
                 floor = 1e-3 * max(float(np.median(volts)), 1e-12)
                 cost = np.maximum(volts, floor) ** st.voltage_weighting
-                plan = plan_stage1(model, p0, theta0, self._targets, plan.steps, plan.start,
+                plan = plan_stage1(model, p0, theta0, self._goals, plan.steps, plan.start,
                                    st.heading_phase, step_cost=cost)  # fmt: skip
         return plan
 

@@ -23,13 +23,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["CHECKED_STEPS", "DELIVERABLE_SHARE", "GROWTH", "MAX_PLANS", "VOLTAGE_MARGIN", "deliverable", "receding_plan"]
+__all__ = [
+    "CHECKED_STEPS", "DELIVERABLE_SHARE", "GROWTH", "MAX_PLANS", "PATH_SAMPLES", "VOLTAGE_MARGIN", "deliverable",
+    "passing_goals", "receding_plan",
+]  # fmt: skip
 
 VOLTAGE_MARGIN = 0.8  # share of the bound a plan may use at its deliverable steps
 DELIVERABLE_SHARE = 0.9  # share of a plan's steps that must be within the margin
 GROWTH = 1.25  # ratio of consecutive horizons searched
 MAX_PLANS = 3  # plans evaluated per re-plan: the next re-plan goes on from where this one stopped
 CHECKED_STEPS = 200  # a plan's voltages are checked at about this many of its steps
+PATH_SAMPLES = 101  # points along the straight paths at which passing pairs are looked for
 
 
 def deliverable(demand: np.ndarray) -> bool:
@@ -61,3 +65,45 @@ def receding_plan(plan_of: Callable[[int], object], ok: Callable[[object], bool]
         if ok(plan):
             break
     return plan
+
+
+def passing_goals(p0: np.ndarray, targets: np.ndarray, apart: float,
+                  box: tuple[float, float, float, float] | None = None) -> np.ndarray:  # fmt: skip
+    """Goals (n, 2) for the next plan: the targets, or, when two wires moving straight to their
+    targets in step (a plan brings every wire to its goal at its last step) would pass closer than
+    ``apart`` on the way, every wire's point of that closest pass with the pairs closer than
+    ``apart`` there pushed apart to ``apart`` (each by half, across the line between them, or
+    across their relative motion when they would meet). Positions in m; ``box`` (x0, x1, y0, y1)
+    keeps the goals over the array. A pass at the start or at the targets themselves is left: it
+    cannot be gone round."""
+    p0, targets = np.asarray(p0, dtype=float), np.asarray(targets, dtype=float)
+    n = len(p0)
+    s = np.linspace(0.0, 1.0, PATH_SAMPLES)
+    paths = p0[None] + s[:, None, None] * (targets - p0)[None]  # (S, n, 2)
+    worst, at = apart, None
+    for i in range(n):
+        for k in range(i + 1, n):
+            d = np.linalg.norm(paths[:, i] - paths[:, k], axis=1)
+            j = int(np.argmin(d))
+            if 0 < j < len(s) - 1 and d[j] < worst:
+                worst, at = d[j], j
+    if at is None:
+        return targets.copy()
+    goals = paths[at].copy()
+    for i in range(n):
+        for k in range(i + 1, n):
+            gap = goals[i] - goals[k]
+            dist = float(np.linalg.norm(gap))
+            if dist >= apart:
+                continue
+            if dist > 1e-3 * apart:
+                away = gap / dist
+            else:  # they would meet: across their relative motion
+                rel = (targets[i] - p0[i]) - (targets[k] - p0[k])
+                away = np.array([-rel[1], rel[0]]) / max(float(np.linalg.norm(rel)), 1e-300)
+            goals[i] += 0.5 * (apart - dist) * away
+            goals[k] -= 0.5 * (apart - dist) * away
+    if box is not None:
+        goals[:, 0] = np.clip(goals[:, 0], box[0], box[1])
+        goals[:, 1] = np.clip(goals[:, 1], box[2], box[3])
+    return goals

@@ -315,24 +315,36 @@ def test_horizon_is_k_unless_asked_for_receding():
         TwoStageController.check_settings(base.with_changes(controller={"horizon": "short"}))
 
 
-HELD_OUT_SEED = 4242  # drawn for this test only: neither the design's cases (seed 101) nor the bench's (2027)
+HELD_OUT_SEED = 4242  # drawn for these tests only: neither the design's cases (seeds 101, 2027) nor the bench's
+
+
+def held_out(wires: tuple[int, int], index: int, magnitudes: str, max_steps: int = 6000):
+    """The index-th case of a fresh family at +-30 % mismatch, noise on, closed loop with rls."""
+    from twin.sweep import Family, family_scenario
+
+    fam = Family(name="two-stage-held-out", base="paper-two-stage-3-k2500", cases=5, wires=wires,
+                 mismatch=0.3, noise=True, max_steps=max_steps)  # fmt: skip
+    d = family_scenario(fam, index, HELD_OUT_SEED)
+    d["controller"] = {"name": "two-stage", "estimator": "rls", "horizon": "receding", "magnitudes": magnitudes}
+    return Scenario.from_dict(d, source=d["name"])
 
 
 def test_closed_loop_with_rls_reaches_fresh_two_wire_cases():
-    """Long (about a minute and a half): five fresh 2-wire cases at +-30 % mismatch, noise on,
-    drawn with a seed nobody looked at while designing the receding horizon; the closed loop
-    arrives in all but at most one within 6,000 steps. Three wires are not yet reached reliably
-    (docs/controllers.md, two-stage)."""
-    from twin.sweep import Family, family_scenario
+    """About half a minute: five fresh 2-wire cases at +-30 % mismatch, noise on, drawn with a seed
+    nobody looked at while designing; with a magnitude per wire the closed loop arrives in every one
+    within 6,000 steps (measured: 518-1,834), and with the common magnitude in the two it reaches
+    soonest (958 and 644; the other three took 2,626-5,813 steps)."""
+    cases = [(i, "per-wire") for i in range(5)] + [(2, "common"), (3, "common")]
+    results = [run_in_process(held_out((2, 2), i, magnitudes)).summary for i, magnitudes in cases]
+    assert all(r.success for r in results), [(c, r.steps, r.max_final_error_um) for c, r in zip(cases, results)]
 
-    fam = Family(name="two-stage-held-out", base="paper-two-stage-3-k2500", cases=5, wires=(2, 2),
-                 mismatch=0.3, noise=True, max_steps=6000)  # fmt: skip
-    results = []
-    for i in range(fam.cases):
-        d = family_scenario(fam, i, HELD_OUT_SEED)
-        d["controller"] = {"name": "two-stage", "estimator": "rls", "horizon": "receding"}
-        results.append(run_in_process(Scenario.from_dict(d, source=d["name"])).summary)
-    assert sum(not r.success for r in results) <= 1, [(r.steps, r.max_final_error_um) for r in results]
+
+def test_per_wire_closed_loop_reaches_a_fresh_three_wire_case_in_few_steps():
+    """A fresh 3-wire case within 1,000 steps (measured: 723). Each wire's least-norm magnitudes
+    (the plan before the least-voltage one) were still 6.8 um off there: they spread the field over
+    the heading combinations at which the three wires' conditions are nearly singular too."""
+    r = run_in_process(held_out((3, 3), 1, "per-wire", max_steps=1000)).summary
+    assert r.success, (r.steps, r.max_final_error_um)
 
 
 def test_per_wire_plan_reaches_the_targets_in_its_model_and_is_opt_in():
@@ -348,3 +360,29 @@ def test_per_wire_plan_reaches_the_targets_in_its_model_and_is_opt_in():
     four = load_scenario("paper-two-stage-4-k800").with_changes(controller={"magnitudes": "per-wire"})
     with pytest.raises(ValueError, match="at most 3 wires on 6 electrodes"):
         TwoStageController.check_settings(four)
+
+
+def test_passing_goals_push_crossing_pairs_apart_and_leave_others():
+    from controller_service.two_stage_horizon import passing_goals
+
+    apart = 100 * UM
+    # two wires swapping head-on along a line, a third far away: at the meeting point (halfway)
+    # the pair is pushed across its motion to `apart`, the third stops at its halfway point too
+    p0 = np.array([[100.0, 150.0], [300.0, 150.0], [500.0, 50.0]]) * UM
+    targets = np.array([[300.0, 150.0], [100.0, 150.0], [500.0, 250.0]]) * UM
+    goals = passing_goals(p0, targets, apart)
+    np.testing.assert_allclose(np.linalg.norm(goals[0] - goals[1]), apart, rtol=1e-12)
+    np.testing.assert_allclose(goals[:2].mean(axis=0), [200 * UM, 150 * UM], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(goals[0, 0], goals[1, 0], rtol=0, atol=1e-12)  # across the motion
+    np.testing.assert_allclose(goals[2], [500 * UM, 150 * UM], rtol=0, atol=1e-12)
+    # the box keeps the goals over the array
+    boxed = passing_goals(p0, targets, apart, box=(0.0, 600 * UM, 0.0, 180 * UM))
+    assert np.all(boxed[:, 1] <= 180 * UM + 1e-15)
+    # paths that stay apart, a pair that starts close and parts, and a pair whose targets are
+    # close (nothing to go round): the targets themselves
+    for p, t in [
+        (p0[:2] + [[0.0, -60 * UM], [0.0, 60 * UM]], targets[:2] + [[0.0, -60 * UM], [0.0, 60 * UM]]),
+        (np.array([[190.0, 150.0], [210.0, 150.0]]) * UM, np.array([[100.0, 150.0], [300.0, 150.0]]) * UM),
+        (np.array([[100.0, 150.0], [300.0, 150.0]]) * UM, np.array([[190.0, 150.0], [210.0, 150.0]]) * UM),
+    ]:
+        np.testing.assert_array_equal(passing_goals(p, t, apart), t)
