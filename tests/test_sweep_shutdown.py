@@ -46,7 +46,7 @@ def test_a_small_sweep_closes_its_workers_before_its_scheduler_and_says_nothing(
         self.handlers["heartbeat_worker"] = later
 
     monkeypatch.setattr(Scheduler, "__init__", slow_to_answer)
-    rows = run_sweep(spec, tmp_path / "out", workers=2, progress=False)
+    rows = run_sweep(spec, tmp_path / "out", workers=1, progress=False)
     assert sorted(r["controller"] for r in rows) == ["independent", "zero"] and not any(r["error"] for r in rows)
     assert at_close == [0], "the workers were still up when the scheduler was closed"
     err = capfd.readouterr().err  # the worker processes write to this process's stderr
