@@ -11,10 +11,11 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from contextlib import contextmanager
 from pathlib import Path
 
-from collections import deque
+from tqdm import tqdm
 
 from controller_service.compile_report import COMPILE_TIMEOUT_S, DONE, STARTED, Elapsed
 from twin import secure
@@ -97,7 +98,8 @@ def run_over_bus(
             config = TwinConfig(scenario=scenario_arg, controllers=tuple(controllers), failover=failover,
                                 max_steps=max_steps, mode=mode, record=record, force=True, no_record=no_record,
                                 foxglove=foxglove, foxglove_host=foxglove_host, secure=str(creds), twin_id=twin_id,
-                                wait_viewer_s=wait_viewer_s, start_timeout_s=START_TIMEOUT_S, json=True)  # twin run has checked the record path itself  # fmt: skip
+                                wait_viewer_s=wait_viewer_s, start_timeout_s=START_TIMEOUT_S,
+                                json=True)  # twin run has checked the record path itself  # fmt: skip
             return _run(scenario, config, creds, progress=progress)
         except _Stopped as stop:  # before the twin could say how its run ended
             return None, 128 + stop.signum, ""
@@ -174,8 +176,6 @@ class ControllerLog:
             self._say(line)
 
     def _say(self, line: str) -> None:
-        from tqdm import tqdm
-
         tqdm.write(f"controller {self.name}: {line}", file=self._terminal or sys.stderr)  # beside any bar
 
     def _quiet(self) -> None:
