@@ -4,7 +4,7 @@ the receding horizon (setting ``horizon = "receding"``), and the receding horizo
 per wire (setting ``magnitudes``).
 
     python bench/two_stage_closed_loop.py [--cases 20] [--seed 2027] [--base paper-two-stage-3-k2500]
-        [--wires 2 3] [--mismatch 0.3] [--max-steps 6000] [--jobs 2]
+        [--wires 2 3] [--mismatch 0.3] [--max-steps 6000] [--jobs 2] [--only SETTING ...] [--draws NAME]
 
 Each case is drawn by ``twin.sweep.family_scenario`` (nobody picks them), noise on, zeta and
 epsilon off by up to +-mismatch in the controller's model. Prints, per setting, the success rate
@@ -57,11 +57,12 @@ def main() -> None:
     ap.add_argument("--mismatch", type=float, default=0.3)
     ap.add_argument("--max-steps", type=int, default=6000)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--draws", default=None, help="draw the cases as the sweep family of this name does")
     ap.add_argument("--only", nargs="+", choices=list(SETTINGS), help="run only these settings")
     a = ap.parse_args()
     settings = {k: v for k, v in SETTINGS.items() if not a.only or k in a.only}
     fam = Family(name="two-stage-closed-loop", base=a.base, cases=a.cases, wires=tuple(a.wires),
-                 mismatch=a.mismatch, noise=True, max_steps=a.max_steps)  # fmt: skip
+                 mismatch=a.mismatch, noise=True, max_steps=a.max_steps, draws=a.draws)  # fmt: skip
     jobs = [(fam, i, a.seed, c) for c in settings.values() for i in range(a.cases)]
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(run_case, jobs))
