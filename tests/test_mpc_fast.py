@@ -70,8 +70,10 @@ INTERPRETED_TIME = {"max_solve_time_s": 30.0}
 
 
 @pytest.mark.parametrize("field_model", ["linear", "frozen", "exact"])
-def test_compiled_solver_gives_the_interpreted_answer(field_model, tmp_path, monkeypatch):
-    monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(tmp_path))
+def test_compiled_solver_gives_the_interpreted_answer(field_model):
+    # the shared cache, built once a structure: in caches of their own the three field models and
+    # the test beside them compiled side by side, and at a load of 25 one compile took past the
+    # compiler's 600 s limit (test_one_library_per_structure builds in a fresh cache)
     s = load_scenario("paper-mpc-4")
     out = {}
     for compile_ in (True, False):
