@@ -45,6 +45,10 @@ POSITION_FLOOR = 1e-9  # m: ... of a position
 HORIZON = 1  # steps ahead of each prediction: one step did best on the bench (docs/calibration.md)
 MAX_HORIZON = 50
 SMOOTH_HALF = 4  # frames either side averaged for the position the field is evaluated at
+# kappa's bias from the camera's heading noise, taken out by simulation-extrapolation (_kappa_simex)
+SIMEX_REPLICATES = 4
+SIMEX_LAMBDA = 1.0  # the heading noise added, as a multiple of the camera's variance
+SIMEX_SEED = 0x6B6170
 
 
 @dataclass
@@ -219,12 +223,48 @@ def fit(model: NominalModel, scenario, steps: Steps, horizon: int = HORIZON) -> 
     J, resid = prob.jacobian(q), prob.residuals(q)
     std, sv = _standard_errors(J, float(resid @ resid) / max(resid.size - J.shape[1], 1))
     theta, power = prob.unpack(q)
+    heading_sd = float(np.sqrt(camera_noise(sensing_of(scenario))[2]))
+    if heading_sd > 0 and SIMEX_REPLICATES > 0:
+        kappa, spread = _kappa_simex(model, steps, nominal, ac_free, horizon, q, (lo, hi), camera, process,
+                                     heading_sd)  # fmt: skip
+        theta[3] = np.clip(kappa, lo[3 * n: 4 * n] * prob.scale[3], hi[3 * n: 4 * n] * prob.scale[3])
+        kappa_std = std[3 * n: 4 * n] * prob.scale[3]
+        std[3 * n: 4 * n] = np.sqrt(kappa_std**2 + spread**2 / SIMEX_REPLICATES) / prob.scale[3]
     r = prob.evaluate(q)[0]
     diffusion, diffusion_std = _diffusion(model, scenario, r, prob.wire, horizon)
     rms = np.array([[np.sqrt(np.mean(r[:2, prob.wire == w] ** 2)) if used[w] else np.nan,
                      np.sqrt(np.mean(r[2, prob.wire == w] ** 2)) if used[w] else np.nan] for w in range(n)])  # fmt: skip
     return Fit(theta, std[: 4 * n].reshape(4, n) * prob.scale, power, float(std[4 * n]) if ac_free else np.inf,
                diffusion, diffusion_std, sv, rms, used, ac_free, nominal)  # fmt: skip
+
+
+def _kappa_simex(model: NominalModel, steps: Steps, nominal: np.ndarray, ac_free: bool, horizon: int, q: np.ndarray,
+                 bounds, camera: np.ndarray, process: np.ndarray, heading_sd: float) -> tuple[np.ndarray, np.ndarray]:
+    """kappa (n,) with the bias of the camera's heading noise taken out, and the spread (n,) of
+    the replicates (simulation-extrapolation: refitted with as much heading noise again, the
+    estimate moves by about its bias; the step back is extrapolated linearly to no noise)."""
+    rng = np.random.default_rng(SIMEX_SEED)
+    n = model.n_wires
+    replicates = []
+    for _ in range(SIMEX_REPLICATES):
+        # one draw per frame: a frame ends one step and starts the next
+        extra = heading_sd * np.sqrt(SIMEX_LAMBDA) * rng.standard_normal((int(steps.step.max()) + 2, n))
+        before, after = steps.before.copy(), steps.after.copy()
+        before[:, :, 2] += extra[steps.step]
+        after[:, :, 2] += extra[steps.step + 1]
+        noisier = Steps(steps.step, before, after, steps.u, steps.ac, steps.use)
+        prob = _Problem(model, noisier, nominal, ac_free, horizon)
+        cam = camera.copy()
+        cam[:, 2] += SIMEX_LAMBDA * heading_sd**2
+        prob.set_noise(cam, process, prob.evaluate(q)[3])
+        res = least_squares(prob.residuals, q, jac=prob.jacobian, bounds=bounds, method="trf", x_scale="jac",
+                            xtol=1e-10, ftol=1e-10, max_nfev=100)  # fmt: skip
+        replicates.append(prob.unpack(res.x)[0][3])
+    replicates = np.array(replicates)
+    base = q[3 * n: 4 * n] * np.where(nominal[3] != 0, np.abs(nominal[3]), 1.0)
+    kappa = base - (replicates.mean(axis=0) - base) / SIMEX_LAMBDA
+    spread = replicates.std(axis=0, ddof=1) / SIMEX_LAMBDA if len(replicates) > 1 else np.zeros(n)
+    return kappa, spread
 
 
 def _noise_factor(prob: _Problem, q: np.ndarray) -> np.ndarray:
