@@ -130,11 +130,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1, help="cases run side by side (processes)")
     a = ap.parse_args()
     args = [(i, a.steps, a.wires, a.seed, a.amplitude, a.rows, a.cols) for i in range(a.runs)]
-    if a.jobs > 1:
-        with ProcessPoolExecutor(a.jobs) as pool:
-            rows = list(pool.map(run_case, *zip(*args)))
-    else:
-        rows = [run_case(*x) for x in args]
+    rows = []
+    with ProcessPoolExecutor(a.jobs) as pool:
+        for r in pool.map(run_case, *zip(*args)):
+            rows.append(r)  # each case as it ends: a long bench says what it has so far
+            print(f"case {r['case']}: {r['alarms']} alarms in {r['steps']} steps, {r['verdicts']} wire windows, "
+                  f"worst statistic/threshold {max(r['worst'].values()):.3f}", file=sys.stderr, flush=True)
     print(f"{platform.node()} {platform.machine()}: {a.runs} matched runs of {a.steps} steps, "
           f"{a.wires} wires on {a.rows} x {a.cols}, excitation at {a.amplitude:g} of the bound, seed {a.seed}")  # fmt: skip
     print(f"{'case':>4} {'wires':>5} {'steps':>5} {'verdicts':>8} {'alarms':>6} {'travel um':>9} "

@@ -101,8 +101,9 @@ def on_rig(scenario: Path, truth: Path, controller: str, device: str, record: Pa
     a log beside the scenario (a pipe nobody reads would stall a process that logs much)."""
     port = free_port()
     ep = loopback_endpoint(port)
+    # a cold MPC compiles its problem first: on a loaded machine that took more than 300 s
     rig_cmd = cli("rig", str(scenario), "--truth", str(truth), "--device-id", device, "--listen", ep, "--json",
-                  "--start-timeout", "300")  # fmt: skip
+                  "--start-timeout", "900")  # fmt: skip
     if record is not None:
         rig_cmd += ["--record", str(record), "--force"]
     procs, logs = [], []
