@@ -13,6 +13,7 @@ the last one left. Why this and not CasADi's sqpmethod: docs/controllers.md.
 from __future__ import annotations
 
 import math
+import time
 
 import casadi as ca
 import numpy as np
@@ -25,6 +26,8 @@ from controller_service.nominal import NominalModel
 __all__ = ["RTIProblem", "compile_rti"]
 
 QP_MAX_ITER = 200  # active-set changes of one QP: a bound on its work, never reached in the benches
+LINE_SEARCH_HALVINGS = 3  # each trial is one evaluation of the linearisation, reused when accepted
+MIN_CURVATURE = 1e-3  # the QP's Hessian eigenvalues are raised to this (the cost per (u / u_bound)^2)
 
 
 class RTIProblem(MPCProblem):
@@ -48,6 +51,7 @@ class RTIProblem(MPCProblem):
         name = f"mpc_rti_{self.n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
         self.to_compile = (name, self.linearise) if s.compile else None
         self._qp = _dense_qp(self.N * self.m, self.N * self.P)
+        self._curvature: np.ndarray | None = None  # the residuals' curvature learnt (_secant_update)
         if compile_now:
             compile_rti([self])
 
@@ -86,33 +90,87 @@ class RTIProblem(MPCProblem):
         self.to_compile = None
 
     def solve(self, w0, p, lam=None) -> dict:
-        """One real-time iteration from the plan in w0: the new plan, in w0's layout."""
-        U0 = self.split(w0)[0].ravel()
-        r, J, c, C, E, X = (np.asarray(v, dtype=float) for v in self.linearise(U0, p))
-        r = r.ravel()
-        H, g = J.T @ J, J.T @ r
-        # a trust region: full Gauss-Newton steps jump between the voltage bounds from one step to
-        # the next (the residuals are large, so its Hessian misses much of the curvature)
-        step = self.s.rti_step
-        kw = dict(h=H, g=g, lbx=np.maximum(-1.0 - U0, -step), ubx=np.minimum(1.0 - U0, step))
-        if self.P:
-            kw.update(a=C, lba=-c.ravel(), uba=np.inf)
-        out = self._qp(**kw)
-        stats = self._qp.stats()
-        d = np.asarray(out["x"], dtype=float).ravel()
-        if not np.all(np.isfinite(d)):
-            d = np.zeros_like(U0)
-        U = np.clip(U0 + d, -1.0, 1.0)
-        # the fields and states are those of the linearisation point: the controller keeps only U
+        """Real-time iterations from the plan in w0, up to ``rti_iterations`` and none begun that
+        would end past ``rti_time_s``: the best plan found, in w0's layout."""
+        t0 = time.perf_counter()
+        s = self.s
+        U = self.split(w0)[0].ravel()
+        S = self._shifted_curvature()
+        here = self._linearised(U, p)
+        cost = float(here[0] @ here[0])
+        iterations, last, status, success = 0, 0.0, "no iteration", True
+        while iterations < s.rti_iterations:
+            if iterations and time.perf_counter() - t0 + last > s.rti_time_s:
+                break
+            t_it = time.perf_counter()
+            d, status, success = self._qp_step(U, here, S)
+            trial, there, trial_cost = self._line_search(U, d, cost, p)
+            S = _secant_update(S, trial - U, here[1], there[0], there[1])
+            iterations += 1
+            last = time.perf_counter() - t_it
+            if trial_cost >= cost:  # no descent along this step: the plan stays as it was
+                break
+            U, here, cost = trial, there, trial_cost
+        self._curvature = S
+        E, X = here[4], here[5]
         w = np.hstack([U.reshape(self.N, self.m), E.T.reshape(self.N, self.ne), X.T]).ravel()
-        return {
-            "w": w,
-            "lam": None,
-            "cost": float(np.sum((r + J @ d) ** 2)),
-            "success": bool(stats.get("success", False)),
-            "status": str(stats.get("return_status", "unknown")),
-            "iterations": int(stats.get("iter_count", -1)),
-        }
+        return {"w": w, "lam": None, "cost": cost, "success": success, "status": status, "iterations": iterations}
+
+    def _linearised(self, U: np.ndarray, p) -> tuple:
+        """(r, dr/dU, c, dc/dU, fields, states) of the plan U, as numpy values."""
+        r, J, c, C, E, X = (np.asarray(v, dtype=float) for v in self.linearise(U, p))
+        return r.ravel(), J, c.ravel(), C, E, X
+
+    def _qp_step(self, U: np.ndarray, here: tuple, S: np.ndarray) -> tuple[np.ndarray, str, bool]:
+        """The QP's step from U: Gauss-Newton J'J plus the learnt curvature S of the residuals,
+        made positive definite; box bounds within the trust region ``rti_step``; pair rows."""
+        r, J, c, C = here[:4]
+        w, V = np.linalg.eigh(J.T @ J + S)
+        H = (V * np.maximum(w, MIN_CURVATURE)) @ V.T
+        step = self.s.rti_step
+        kw = dict(h=H, g=J.T @ r, lbx=np.maximum(-1.0 - U, -step), ubx=np.minimum(1.0 - U, step))
+        if self.P:
+            kw.update(a=C, lba=-c, uba=np.inf)
+        d = np.asarray(self._qp(**kw)["x"], dtype=float).ravel()
+        stats = self._qp.stats()
+        if not np.all(np.isfinite(d)):
+            d = np.zeros_like(U)
+        return d, str(stats.get("return_status", "unknown")), bool(stats.get("success", False))
+
+    def _line_search(self, U: np.ndarray, d: np.ndarray, cost: float, p) -> tuple[np.ndarray, tuple, float]:
+        """(plan, its linearisation, its cost): the first of d, d/2, d/4, d/8 that lowers
+        the true cost, else the last tried. The QP's model can be far off (docs/controllers.md), so
+        a step is taken only where the prediction itself says it is better; a shorter step keeps the
+        linearised pair rows (zero satisfies them)."""
+        a = 1.0
+        for _ in range(LINE_SEARCH_HALVINGS + 1):
+            trial = np.clip(U + a * d, -1.0, 1.0)
+            there = self._linearised(trial, p)
+            trial_cost = float(there[0] @ there[0])
+            if trial_cost < cost:
+                break
+            a *= 0.5
+        return trial, there, trial_cost
+
+    def _shifted_curvature(self) -> np.ndarray:
+        """The curvature learnt so far, shifted one stage on as the plan is (the new last stage's
+        unknown): the iterations of one control step continue those of the last."""
+        nv, m = self.N * self.m, self.m
+        S = np.zeros((nv, nv))
+        if self._curvature is not None:
+            S[: nv - m, : nv - m] = self._curvature[m:, m:]
+        return S
+
+
+def _secant_update(S: np.ndarray, s: np.ndarray, J: np.ndarray, r_new: np.ndarray, J_new: np.ndarray) -> np.ndarray:
+    """S after a symmetric rank-one update toward the residuals' curvature along the step s taken:
+    S s = (J_new - J)' r_new, the structured secant condition of large-residual least squares
+    (Dennis, Gay and Welsch's NL2SOL), for what Gauss-Newton's J'J leaves out."""
+    v = (J_new - J).T @ r_new - S @ s
+    den = float(v @ s)
+    if not (np.all(np.isfinite(v)) and abs(den) > 1e-8 * np.linalg.norm(v) * np.linalg.norm(s) > 0):
+        return S
+    return S + np.outer(v, v) / den
 
 
 def _dense_qp(nv: int, nc: int) -> ca.Function:

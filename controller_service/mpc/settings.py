@@ -29,6 +29,8 @@ class MPCSettings:
 
     scheme: str = "full"  # "full": the NLP solved each step; "rti": one real-time iteration a step
     rti_step: float = 0.3  # "rti": the most a voltage moves in one iteration, in u_bound
+    rti_iterations: int = 3  # "rti": the most SQP iterations in one control step
+    rti_time_s: float = 0.025  # "rti": no iteration begins that would end later in the step than this
     horizon: int = 5  # prediction horizon N_h, steps
     q_position: float = 1.0  # per um^2, on every predicted stage 1..N
     q_terminal: float = 0.0  # per um^2, added on stage N
@@ -75,6 +77,8 @@ class MPCSettings:
             raise ValueError("controller.cost_scale and controller.bound_push: must be > 0")
         if self.rti_step <= 0:
             raise ValueError("controller.rti_step: must be > 0")
+        if self.rti_time_s <= 0:
+            raise ValueError("controller.rti_time_s: must be > 0")
         if self.max_solve_time_s <= 0:
             raise ValueError("controller.max_solve_time_s: must be > 0")
 
