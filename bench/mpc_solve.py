@@ -3,7 +3,9 @@ variants side by side (by default the full solve against the real-time iteration
 scenarios and random family scenarios (seeded), each run in process until it arrives (or for
 --steps), every variant on the same cases in the same run; the solve figures pool every step of
 the cases of a row, steps are summed, and the path figure is the median wire's path length over
-its start-to-target distance.
+its start-to-target distance. "steps / first" is the median over the row's cases of each case's
+steps against the first variant's on the same case (issue 23's ratio of the new scheme to the
+full solve).
 
 Prints one row per case set and variant. Usage:
   python bench/mpc_solve.py [--steps N] [--scenarios paper-mpc-6] [--sizes 2x3:6,4x4:16]
@@ -70,18 +72,23 @@ def main() -> None:
     print(f"MPC, {args.steps or 'until arrival,'} steps in process, {args.cases} random cases per size")
     for name, settings in variants:
         print(f"  {name}: {settings or 'defaults'}")
-    print("| cases | wires | variant | solve median (ms) | p95 (ms) | p99 (ms) | max (ms) | steps | arrived | path / distance |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| cases | wires | variant | solve median (ms) | p95 (ms) | p99 (ms) | max (ms) | steps | steps / first "
+          "| arrived | path / distance |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for label, wires, cases in case_sets(args):
+        first = None
         for name, settings in variants:
             figures = [run_figures(Scenario.from_dict({**case, "controller": {**case.get("controller", {}),
                                                                            "name": "mpc", **settings}}), args.steps)
                        for case in cases]  # fmt: skip
             ms = 1e3 * np.concatenate([f["times"] for f in figures])
             ratio = np.median(np.concatenate([f["path_ratio"] for f in figures]))
+            steps = np.array([f["steps"] for f in figures], dtype=float)
+            first = steps if first is None else first
             print(f"| {label} | {wires} | {name} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
-                  f"{np.percentile(ms, 99):.1f} | {ms.max():.1f} | {sum(f['steps'] for f in figures)} | "
-                  f"{sum(f['arrived'] for f in figures)}/{len(figures)} | {ratio:.2f} |", flush=True)
+                  f"{np.percentile(ms, 99):.1f} | {ms.max():.1f} | {int(steps.sum())} | "
+                  f"{np.median(steps / first):.3f} | {sum(f['arrived'] for f in figures)}/{len(figures)} | "
+                  f"{ratio:.2f} |", flush=True)
 
 
 def case_sets(args) -> list[tuple[str, int, list[dict]]]:
