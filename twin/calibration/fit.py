@@ -17,6 +17,9 @@ ends the one before, so the residuals of consecutive steps share its noise and a
 correlated; the sums that estimate a velocity telescope, so these standard errors are, if
 anything, too large.
 
+kappa is taken out of the bias the camera's heading noise gives it (the DC alignment torque is
+evaluated at a measured heading) by simulation-extrapolation: ``_kappa_simex``.
+
 The diffusion: what the residuals of the positions hold beyond the camera's noise (twice its
 variance, one at each end), as a factor on the Brownian motion of the physics
 (``physics.brownian_coefficients`` with the scenario's wires and fluid); known only when the
