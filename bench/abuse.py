@@ -1,6 +1,7 @@
 """Steps per second and recording growth of a lockstep run, quiet and under a flood, side by side
-in one run: a standby controller flooding valid 30 KB Diagnostics on its own key, and wrong-step
-Commands on the active controller's key. Open mode (the run thread's budgets are the same in
+in one run: a standby controller flooding 52 KB Diagnostics on its own key (an estimate of 360
+wires: well formed, over the 32 KiB limit, so the few its budget lets through are refused and
+recorded bounded), and wrong-step Commands on the active controller's key. Open mode (the run thread's budgets are the same in
 secure mode; access control only decides who may put where).
 
 Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
@@ -35,7 +36,7 @@ from nanowire_core.messages import encode_command, encode_json  # noqa: E402
 
 
 def _diagnostics(name: str, n: int) -> bytes:
-    """Valid Diagnostics of about 30 KB: an estimate of n wires."""
+    """Well-formed Diagnostics with an estimate of n wires (360: 52 KB)."""
     per_wire = [0.123456789012345] * n
     est = {k: per_wire for k in ("zeta_par", "zeta_perp", "epsilon", "kappa", "zeta_par_std", "zeta_perp_std",
                                  "epsilon_std", "kappa_std")}  # fmt: skip
@@ -85,7 +86,6 @@ def one(attack: str, seconds: float) -> tuple[float, float, float]:
                 target = (s, "nanowire/twin0/command/zero",
                           lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
             th = threading.Thread(target=_flood, args=target, daemon=True)
-            size0 = part.stat().st_size
             th.start()
             time.sleep(0.5)
             t0, s0 = time.monotonic(), part.stat().st_size
@@ -94,7 +94,6 @@ def one(attack: str, seconds: float) -> tuple[float, float, float]:
             stop.set()
             th.join(5)
             w.close()
-            del size0
     finally:
         stop_all(twin, ctrl)
     return quiet, attacked, growth

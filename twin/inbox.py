@@ -1,20 +1,22 @@
-"""The twin's bounded inbox: Zenoh callbacks put, the run thread takes.
+"""The twin's inbox: what Zenoh callbacks hand to the run thread, and the budgets of what the run
+thread takes from Zenoh's own channels.
 
-Three lanes, taken in this order:
+Commands and diagnostics never pass through here: they wait in Zenoh's channels (the service's
+command FIFO, the diagnostics rings), which the run thread drains itself, so a flood on any of
+those keys costs Zenoh's threads and the run thread's own time, never a Python callback per message
+contending with the run for the interpreter. What comes here is few and small:
 
-- control: stop, liveliness changes and selections. Few and small; bounded only as a last guard.
-- active: payloads on the active controller's command key, first in, first out. A short lane:
-  when it overflows the oldest goes (in lockstep only one command is current anyway).
-- other: every other command, and diagnostics. Bounded in length and in rate (foreign commands
-  2,000 a second; the active controller's diagnostics 10,000; those of every other controller
-  20 a second per name and 256 KiB a second together, so that a standby with valid credentials
-  that floods its own key can neither slow the run nor fill the disk; bursts of 256); beyond,
-  what arrives is dropped and counted (per controller for diagnostics), so a flood on foreign
-  keys can neither grow memory nor keep the run thread from the active lane. Putting here rings no bell: the run thread takes these items in batches whenever
-  it is awake (at least every 0.1 s) and after each step.
-
-A payload changes threads at most once: from the callback to the run thread, or not at all
-when the twin handles it in the callback (``TwinService._handle_here``).
+- control: stop, liveliness changes and selections, taken before anything else; bounded only as
+  a last guard. Each rings a bell that the service's clock thread waits on (``wait``), which then
+  wakes the run thread on the command channel.
+- deferred: foreign commands and wrong steps to be recorded whole, which the run thread found
+  in the command channel and handles when it has time (a few after each step, more when its clock
+  wakes it), so that refusing them never delays the active controller's command; bounded (256).
+- the budgets of what the run thread takes from the channels (token buckets): foreign commands
+  and deferred refusals 2,000 a second; the active controller's diagnostics 10,000 a second; those of every other
+  controller 20 a second per name and 256 KiB a second together, so that a standby with valid
+  credentials that floods its own key can neither slow the run nor fill the disk; bursts of 256.
+  Beyond, what arrives is dropped and counted (per controller for diagnostics).
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ from collections import deque
 from typing import Any, NamedTuple
 
 
-class Item(NamedTuple):  # a tuple: cheap to make in a callback that may run 100,000 times a second
-    kind: str  # "command", "diagnostics", "alive", "lost", "select", "stop"
+class Item(NamedTuple):  # a tuple: cheap to make on the run thread's path
+    kind: str  # "command", "wrong_step", "diagnostics", "alive", "lost", "select", "stop", "wake"
     name: str | None = None  # controller (from the key)
     payload: Any = None
     t: float = 0.0  # monotonic arrival (ns since the epoch for diagnostics)
@@ -51,94 +53,91 @@ class _Bucket:
 
 
 COUNTED_NAMES = 64  # controllers whose dropped diagnostics are counted by name; the rest as "*"
+BURST = 256
 
 
 class Inbox:
-    def __init__(self, active_max: int = 64, other_max: int = 256, control_max: int = 4096,
-                 other_per_s: float = 2000.0, diagnostics_per_s: float = 10_000.0,
+    def __init__(self, control_max: int = 4096, other_max: int = 256, other_per_s: float = 2000.0, diagnostics_per_s: float = 10_000.0,
                  standby_diagnostics_per_s: float = 20.0,
                  standby_diagnostics_bytes_per_s: float = 256 * 1024) -> None:  # fmt: skip
-        # Lanes are deques (append and popleft are atomic); a SimpleQueue rings a bell per item
-        # put, the cheapest wake-up between threads that Python has.
-        self._lanes = {"control": deque(), "active": deque(), "other": deque()}
-        self._order = [self._lanes["control"], self._lanes["active"], self._lanes["other"]]
+        self._control: deque = deque()  # append and popleft are atomic
+        # one bell per item put (SimpleQueue.put may be called from a signal handler)
         self._bell: queue.SimpleQueue = queue.SimpleQueue()
-        self._max = {"control": control_max, "active": active_max, "other": other_max}
-        self._lock = threading.Lock()  # for the counters and the bucket, off the fast path
-        self.dropped = {"control": 0, "active": 0, "other": 0}
-        self.commands_bucket = _Bucket(other_per_s, other_max)
+        self._control_max = control_max
+        self._deferred: deque = deque()  # the run thread's own
+        self._other_max = other_max
+        self._lock = threading.Lock()  # for the counters and the buckets
+        self.dropped = {"control": 0, "other": 0}
+        self.commands_bucket = _Bucket(other_per_s, BURST)
         # the active controller's diagnostics come once a step, faster than foreign commands may
-        self.diagnostics_bucket = _Bucket(diagnostics_per_s, other_max)
+        self.diagnostics_bucket = _Bucket(diagnostics_per_s, BURST)
         self._standby_rate = standby_diagnostics_per_s
         self._standby_buckets: dict[str, _Bucket] = {}
         self._standby_bytes = _Bucket(standby_diagnostics_bytes_per_s, standby_diagnostics_bytes_per_s)
         self.dropped_diagnostics: dict[str, int] = {}  # by controller, since the last report
 
-    def _drop(self, lane: str) -> None:
-        with self._lock:
-            self.dropped[lane] += 1
-
-    def _put(self, name: str, item: Item, drop_oldest: bool, ring: bool = True) -> bool:
-        lane = self._lanes[name]
-        if len(lane) >= self._max[name]:
-            self._drop(name)
-            if not drop_oldest:
-                return False
-            try:
-                lane.popleft()
-            except IndexError:
-                pass
-        lane.append(item)
-        if ring:
-            self._bell.put(None)
+    def put_control(self, item: Item) -> bool:
+        if len(self._control) >= self._control_max:
+            with self._lock:
+                self.dropped["control"] += 1
+            return False
+        self._control.append(item)
+        self._bell.put(None)
         return True
 
-    def put_control(self, item: Item) -> bool:
-        return self._put("control", item, drop_oldest=False)
-
-    def put_active(self, item: Item) -> bool:
-        return self._put("active", item, drop_oldest=True)
-
-    def put_other(self, item: Item) -> bool:
-        """Into the other lane without waking the run thread: it takes these when it is awake
-        anyway (``take_other``), so that traffic beside the active controller's commands costs
-        the loop no wake-ups."""
-        return self._put("other", item, drop_oldest=False, ring=False)
-
-    def take_other(self) -> Item | None:
+    def take_control(self) -> Item | None:
         try:
-            return self._lanes["other"].popleft()
+            return self._control.popleft()
         except IndexError:
             return None
 
-    def other_full(self, bucket: _Bucket | None = None) -> bool:
-        """Whether the other lane takes no more now: it is full, or what arrives exceeds its
-        rate (a token bucket: foreign commands by default, ``diagnostics_bucket`` for diagnostics),
-        so a flood cannot keep the run thread busy. A callback asks first and spares itself the
-        copy; a refusal is counted as dropped."""
-        bucket = bucket or self.commands_bucket
+    def ring(self) -> None:
+        """Wake whoever waits on the bell without an item (the run ends)."""
+        self._bell.put(None)
+
+    def wait(self, timeout: float) -> bool:
+        """Until an item was put or timeout seconds passed (one waiter only); True for an item."""
+        try:
+            self._bell.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return False
+        while True:  # one wake-up serves every item put meanwhile
+            try:
+                self._bell.get_nowait()
+            except queue.Empty:
+                return True
+
+    def defer(self, item: Item) -> bool:
+        """Keep an item for the run thread to handle when it has time; False, counted as dropped,
+        when 256 wait already or beyond their rate (a token bucket), so that a flood on other
+        controllers' keys can neither grow memory nor keep the run thread busy."""
         with self._lock:
-            if len(self._lanes["other"]) < self._max["other"] and bucket.take():
-                return False
+            if len(self._deferred) < self._other_max and self.commands_bucket.take():
+                self._deferred.append(item)
+                return True
             self.dropped["other"] += 1
-            return True
+            return False
+
+    def take_deferred(self) -> Item | None:
+        try:
+            return self._deferred.popleft()
+        except IndexError:
+            return None
 
     def diagnostics_full(self, name: str, size: int, active: bool) -> bool:
-        """Whether diagnostics of this controller are taken no more now: the lane is full, or its
-        budget is spent (the active controller's own rate; any other's rate and their bytes
-        together). A refusal is counted, by controller."""
+        """Whether diagnostics of this controller are taken no more now: the budget is spent (the
+        active controller's own rate; any other's rate and their bytes together). A refusal is
+        counted, by controller."""
         with self._lock:
-            # the active controller's have room beyond what a flood of other items may fill
-            if len(self._lanes["other"]) < self._max["other"] * (2 if active else 1):
-                if active:
-                    if self.diagnostics_bucket.take():
-                        return False
-                else:
-                    bucket = self._standby_buckets.get(name)
-                    if bucket is None and len(self._standby_buckets) < COUNTED_NAMES:
-                        bucket = self._standby_buckets[name] = _Bucket(self._standby_rate, self._standby_rate)
-                    if bucket is not None and bucket.take() and self._standby_bytes.take(size):
-                        return False
+            if active:
+                if self.diagnostics_bucket.take():
+                    return False
+            else:
+                bucket = self._standby_buckets.get(name)
+                if bucket is None and len(self._standby_buckets) < COUNTED_NAMES:
+                    bucket = self._standby_buckets[name] = _Bucket(self._standby_rate, self._standby_rate)
+                if bucket is not None and bucket.take() and self._standby_bytes.take(size):
+                    return False
             self.dropped["other"] += 1
             counted = name if name in self.dropped_diagnostics or len(self.dropped_diagnostics) < COUNTED_NAMES else "*"
             self.dropped_diagnostics[counted] = self.dropped_diagnostics.get(counted, 0) + 1
@@ -148,19 +147,6 @@ class Inbox:
         with self._lock:
             out, self.dropped_diagnostics = self.dropped_diagnostics, {}
             return out
-
-    def get(self, timeout: float) -> Item | None:
-        """The next item by lane priority, or None after timeout seconds (one consumer only)."""
-        deadline = time.monotonic() + max(0.0, timeout)
-        while True:
-            try:  # one bell per item put
-                self._bell.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                return None
-            for lane in self._order:
-                if lane:
-                    return lane.popleft()
-            # a bell whose item was dropped as the active lane's oldest: wait on
 
     @property
     def total_dropped(self) -> int:

@@ -5,16 +5,20 @@ State k+1. Realtime: step on the wall clock at dt with the latest valid command;
 than the timeout gives way to safe voltages (all zero).
 
 The run thread owns the run (``Run``: plant, checks, records), the arbitration (``Arbiter``) and the
-recording's order; Zenoh callbacks sort what arrives into the bounded inbox (``twin.inbox``) and
-answer status queries. One exception, for speed: the active controller's command is handled in its
-callback when the run thread is idle, under the run lock (``_handle_here``). Items are handed one at
-a time to the one handler of their kind; anything a handler raises is the rejection of that item,
-never the end of the run.
+recording's order. Commands and diagnostics reach it through Zenoh's own channels, never through a
+Python callback per message: it waits on the command channel (every controller's key, in arrival
+order) and drains the diagnostics rings itself, so a flood on any of those keys costs Zenoh's
+threads and the run thread's own time, not an interpreter shared with a callback thread. The few
+callbacks left (liveliness, queries) put into the inbox (``twin.inbox``), and a clock thread wakes
+the run thread on the command channel for them and for its clocks. Items are handed one at a time
+to the one handler of their kind; anything a handler raises is the rejection of that item, never
+the end of the run.
 """
 
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,9 +40,17 @@ log = logging.getLogger("twin.service")
 
 LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
 IDLE_S = 0.1  # the run thread wakes at least this often: flushes the recording, checks its clocks
-OTHERS_PER_WAKE = 256  # items of the other lane the run thread takes each time it wakes
-OTHERS_PER_STEP = 4  # ... and after each step taken in a command's callback
-DIAGNOSTICS_RING = 64  # other controllers' diagnostics waiting for the run thread; beyond, Zenoh drops
+# Commands wait for the run thread in Zenoh, in arrival order, and none is ever pushed out by later
+# ones (a flood of wrong steps once pushed the current command out of a bounded lane, and lockstep
+# waited for its watchdog); when the channel is full, Zenoh holds the sender's link until there is room.
+COMMANDS_FIFO = 256
+COMMANDS_PER_WAKE = 1024  # commands taken in a row before the run thread looks at anything else
+OTHERS_PER_WAKE = 256  # deferred refusals the run thread handles when its clock wakes it
+OTHERS_PER_STEP = 4  # ... and after each command it took
+ACTIVE_DIAGNOSTICS_RING = 256  # the active controller's diagnostics waiting; beyond, Zenoh drops the oldest
+DIAGNOSTICS_RING = 64  # every controller's diagnostics waiting for the run thread; beyond, Zenoh drops
+STANDBY_DRAIN_S = 0.05  # how often the run thread looks at the ring: beyond 20 a second by name is dropped anyway
+MIN_WAKE_S = 0.001  # the clock thread's shortest wait, so that it never spins on a deadline being served
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
 
 STARTING, RUNNING, FINISHED = "starting", "running", "finished"
@@ -135,7 +147,13 @@ class TwinService:
         self._safe_announced = False
         self._dropped_reported = 0
         self.replayed = 0
+        self._commands = None  # every controller's commands, in Zenoh's FIFO
+        # the clock thread's wake-up: put on the command channel within this process only, and
+        # told apart by a mark no peer can know
+        self._wake_token = secrets.token_bytes(16)
+        self._clock_running = False
         self._diagnostics_ring = None  # every controller's diagnostics, dropped in Zenoh beyond the ring
+        self._standby_next = 0.0  # when the run thread looks at the ring again
         self._active_diagnostics = None
         self._diagnostics_of: str | None = None
         self._start_gate = start_gate
@@ -168,59 +186,52 @@ class TwinService:
         self._stop.set()
         self.inbox.put_control(Item("stop"))
 
-    # ---- Zenoh callbacks: sort into the inbox, never raise ----
+    # ---- commands, as the run thread takes them from Zenoh's channel ----
 
-    def _on_command(self, sample) -> None:
-        try:
-            if sample.attachment is not None and self._replayed_here(sample):
-                return
-            name = str(sample.key_expr)[self._command_chunk:]
-            if name == self.arb.active:
-                item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
-                if self._wrong_step(item):
-                    return
-                if not self._handle_here(item):
-                    self.inbox.put_active(item)  # its lane holds no command known to be wrong
-            elif not self.inbox.other_full():
-                self.inbox.put_other(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
-        except Exception:  # a callback that raises would only be logged by Zenoh; keep it quiet
-            log.exception("command callback")
+    def _take_commands(self, sample, n: int = COMMANDS_PER_WAKE) -> bool:
+        """This command and up to n - 1 waiting behind it: the active controller's handled at
+        once, the rest refused from what is cheap to see or deferred. True when the clock thread's
+        wake-up was among them."""
+        commands, woken = self._commands, False
+        for i in range(n):
+            if i:
+                sample = commands.try_recv()
+            if sample is None or self._done or self._stop.is_set():  # the run's end comes first
+                break
+            try:
+                woken = self._take_command(sample) or woken
+            except Exception:  # one bad sample must not end the run
+                log.exception("taking a command")
+        return woken
+
+    def _take_command(self, sample) -> bool:
+        attachment = sample.attachment
+        if attachment is not None:
+            if attachment.to_bytes() == self._wake_token:
+                return True  # the clock thread's wake-up
+            if self._replayed_here(sample):
+                return False
+        name = str(sample.key_expr)[self._command_chunk:]
+        if name == self.arb.active:
+            item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
+            if not self._wrong_step(item):
+                self._dispatch(item)
+        else:  # foreign commands: refused when the run thread has time, at a bounded rate
+            self.inbox.defer(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
+        return False
 
     def _wrong_step(self, item: Item) -> bool:
-        """Lockstep: a command on the active key for another step than the current one, counted
-        in the callback without taking the run lock, so that a flood on the active key cannot
-        hold the run; the first of each second still go to the run thread to be recorded whole.
-        Safe against a race with the step: Command k+1 can only follow State k+1, which goes out
-        after the step counter moved."""
+        """Lockstep: a command on the active key for another step than the current one, refused
+        from its step alone, so that a flood on the active key costs the run little; the first of
+        each second are recorded whole (with the steps compared), the rest only counted."""
         if self.mode != "lockstep" or self.phase != RUNNING or self.run_core is None:
             return False
         step, current = peek_step(item.payload), self.run_core.step
         if step is None or step == current:
             return False  # not a number, or the current step: the full check decides
         if not self.run_core.count_rejection(reject_key(self.keys, "command", item.name)):
-            # to be recorded whole, beside the active lane: a flood of wrong steps must not push
-            # the current command out of it (its oldest entry gives way when it is full)
-            if not self.inbox.other_full():
-                self.inbox.put_other(Item("wrong_step", item.name, (item.payload, step, current), item.t))
+            self.inbox.defer(Item("wrong_step", item.name, (item.payload, step, current), item.t))
         return True
-
-    def _handle_here(self, item: Item) -> bool:
-        """The active controller's command, handled in the callback itself when the run thread is
-        idle: the step then costs no hand-over between threads. The run lock keeps one thread
-        at a time on the run's state; a busy run thread gets the command through the inbox."""
-        if not self._run_lock.acquire(blocking=False):
-            return False
-        try:
-            if self.phase != RUNNING or self._done or self._stop.is_set():
-                return False
-            self._dispatch(item)
-            if self._done:
-                self.inbox.put_control(Item("wake"))  # the run thread ends the run
-            else:  # the State is out: while the controller computes, take what waits beside
-                self._take_others(OTHERS_PER_STEP)
-            return True
-        finally:
-            self._run_lock.release()
 
     def _replayed_here(self, sample) -> bool:
         """A message `twin replay` put on this twin's keys: counted, never applied nor recorded as
@@ -231,16 +242,28 @@ class TwinService:
         self.replayed += 1
         return True
 
-    def _on_diagnostics(self, sample) -> None:
-        try:
-            if sample.attachment is not None and self._replayed_here(sample):
+    def _wake(self) -> None:
+        """Wake the run thread waiting on the command channel (from the clock thread only: the
+        channel may be full, and then this waits until the run thread made room)."""
+        import zenoh
+
+        self.session.put(self.keys.command_for("twin"), b"", attachment=self._wake_token,
+                         allowed_destination=zenoh.Locality.SESSION_LOCAL)  # fmt: skip
+
+    def _clock(self) -> None:
+        """The clock thread: wakes the run thread for what does not come on the command channel,
+        control items (stop, liveliness, selections) and its clocks (the realtime tick, the
+        lockstep watchdog, at least every IDLE_S for the recording and the diagnostics)."""
+        while self._clock_running:
+            self.inbox.wait(max(MIN_WAKE_S, self._wait_s()))
+            if not self._clock_running:
                 return
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            # the active controller's diagnostics come once a step; any other's are kept to a budget
-            if not self.inbox.diagnostics_full(name, len(sample.payload), name == self.arb.active):
-                self.inbox.put_other(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
-        except Exception:
-            log.exception("diagnostics callback")
+            try:
+                self._wake()
+            except Exception:  # the session is closing
+                if self._clock_running:
+                    log.exception("waking the run thread")
+                    time.sleep(IDLE_S)
 
     def _on_liveliness(self, sample) -> None:
         import zenoh
@@ -303,10 +326,11 @@ class TwinService:
                                 publish_applied=self.publish_applied)  # fmt: skip
             # Everything a controller may ask for exists before the token says the twin is here.
             declared = [
-                s.declare_subscriber(keys.commands, self._on_command),
+                # every controller's commands, in arrival order, for the run thread to take
+                s.declare_subscriber(keys.commands, zenoh.handlers.FifoChannel(COMMANDS_FIFO)),
                 # every controller's diagnostics into a ring that drops in Zenoh, not in Python: a
                 # standby flooding its own key costs the run no callbacks; the active controller's
-                # come through a callback subscriber of their own (_follow_active_diagnostics)
+                # come through a ring of their own (_follow_active_diagnostics)
                 s.declare_subscriber(keys.all_diagnostics, zenoh.handlers.RingChannel(DIAGNOSTICS_RING)),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
@@ -314,13 +338,13 @@ class TwinService:
             ]
             # Status stays answerable until the session closes, so "finished" can be seen.
             s.declare_queryable(keys.control, self._on_control_query)
-            self._diagnostics_ring = declared[1]
+            self._commands, self._diagnostics_ring = declared[0], declared[1]
             token = s.liveliness().declare_token(keys.alive_twin)
             try:
                 self._loop()
             finally:
-                self._follow_active_diagnostics(None)
-                with self._run_lock:  # no callback steps the plant from here on
+                with self._run_lock:
+                    self._follow_active_diagnostics(None)  # what is waiting of them is recorded
                     self.phase = FINISHED
                 token.undeclare()
                 for d in declared:
@@ -330,34 +354,67 @@ class TwinService:
 
     def _loop(self) -> None:
         self._start_deadline = time.monotonic() + self.start_timeout_s
-        while not self._stop.is_set():
-            with self._run_lock:
-                try:
-                    self._advance()
-                except TwinStartError:
-                    raise
-                except Exception as exc:  # a clock's step failed: said, and the run goes on
-                    log.exception("advancing the run")
-                    self.run_core.safe_event("error", item="clock", reason=f"{type(exc).__name__}: {exc}")
-                if self._done:
-                    return
-            item = self.inbox.get(self._wait_s())
-            with self._run_lock:
-                if item is not None:
-                    self._dispatch(item)
-                self._take_others(OTHERS_PER_WAKE)
-                self._housekeeping()
+        self._clock_running = True
+        clock = threading.Thread(target=self._clock, name="twin-clock", daemon=True)
+        clock.start()
+        try:
+            while not self._stop.is_set():
+                with self._run_lock:
+                    try:
+                        self._advance()
+                    except TwinStartError:
+                        raise
+                    except Exception as exc:  # a clock's step failed: said, and the run goes on
+                        log.exception("advancing the run")
+                        self.run_core.safe_event("error", item="clock", reason=f"{type(exc).__name__}: {exc}")
+                    if self._done:
+                        return
+                sample = self._commands.recv()  # a command, or the clock thread's wake-up
+                with self._run_lock:
+                    self._take_control()
+                    if self._stop.is_set():
+                        break
+                    woken = self._take_commands(sample)
+                    # refusals wait for time the active controller does not need: a few per
+                    # command taken, more when the clock woke the run thread
+                    for _ in range(OTHERS_PER_WAKE if woken else OTHERS_PER_STEP):
+                        item = self.inbox.take_deferred()
+                        if item is None:
+                            break
+                        self._dispatch(item)
+                    self._take_diagnostics()
+                    self._housekeeping()
+        finally:
+            self._clock_running = False
+            self.inbox.ring()
+            for _ in range(COMMANDS_FIFO):  # room for a wake-up the clock thread may be waiting to put
+                if self._commands.try_recv() is None:
+                    break
+            clock.join(1.0)
 
-    def _take_others(self, n: int) -> None:
-        """Up to n items of the other lane (foreign commands, diagnostics), which ring no bell, and
-        up to n diagnostics of other controllers from their ring."""
-        for _ in range(n):
-            item = self.inbox.take_other()
-            if item is None:
-                break
+    def _take_control(self) -> None:
+        # after a stop nothing more is carried out (a controller lost at the end of a run must not
+        # become a safe step of it)
+        while not self._stop.is_set() and (item := self.inbox.take_control()) is not None:
             self._dispatch(item)
-        ring, active = self._diagnostics_ring, self.arb.active
-        for _ in range(n if ring is not None else 0):
+
+    def _take_diagnostics(self) -> None:
+        """The active controller's diagnostics waiting in their ring, under their budget, and every
+        STANDBY_DRAIN_S the others' from the common ring, under theirs (a look more often would
+        only drop more of a flood in Python)."""
+        active, ring = self._diagnostics_of, self._active_diagnostics
+        for _ in range(ACTIVE_DIAGNOSTICS_RING if ring is not None else 0):
+            sample = ring.try_recv()
+            if sample is None:
+                break
+            if not (sample.attachment is not None and self._replayed_here(sample)) \
+                    and not self.inbox.diagnostics_full(active, len(sample.payload), True):  # fmt: skip
+                self._dispatch(Item("diagnostics", active, sample.payload.to_bytes(), time.time_ns()))
+        now, ring = time.monotonic(), self._diagnostics_ring
+        if ring is None or now < self._standby_next:
+            return
+        self._standby_next = now + STANDBY_DRAIN_S
+        for _ in range(DIAGNOSTICS_RING):
             sample = ring.try_recv()
             if sample is None:
                 return
@@ -367,16 +424,21 @@ class TwinService:
                 self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
 
     def _follow_active_diagnostics(self, name: str | None) -> None:
-        """A callback subscriber on the active controller's diagnostics alone (they come once a
-        step and must not wait in the ring with the others'), moved when the active one changes."""
+        """A ring of the active controller's diagnostics alone (they come once a step and must not
+        wait in the ring with the others'), moved when the active one changes; what waits in the
+        old one is taken first."""
+        import zenoh
+
         if name == self._diagnostics_of:
             return
         if self._active_diagnostics is not None:
+            self._take_diagnostics()
             self._active_diagnostics.undeclare()
             self._active_diagnostics = None
         self._diagnostics_of = name
         if name is not None:
-            self._active_diagnostics = self.session.declare_subscriber(self.keys.diagnostics(name), self._on_diagnostics)
+            self._active_diagnostics = self.session.declare_subscriber(
+                self.keys.diagnostics(name), zenoh.handlers.RingChannel(ACTIVE_DIAGNOSTICS_RING))
 
     def _dispatch(self, item: Item) -> None:
         try:
