@@ -39,6 +39,9 @@ def test_calibration_recovers_the_hidden_parameters_of_an_excitation_run(tmp_pat
             assert abs(r.estimate - r.nominal) > 0.03 * wire[key] or abs(wire[key] - r.nominal) < 0.03 * wire[key]
             assert abs(r.estimate - wire[key]) <= 3 * r.std, (name, w, r, wire[key])
         assert cal.row("zeta_perp", w).identifiable and cal.row("kappa", w).identifiable
+        # kappa out of the heading noise's bias: without it wire 0 was 2.7 % low, beyond two std errors
+        kappa = cal.row("kappa", w)
+        assert abs(kappa.estimate - wire["kappa"]) <= 2 * kappa.std, (w, kappa, wire["kappa"])
     assert cal.row("ac_power").identifiable
     written = Scenario.from_dict(calibrated_scenario(cal))
     assert written.nominal["zeta_par_V"] == tuple(round(cal.row("zeta_par", w).estimate, 6) for w in range(plan.n_wires))
