@@ -66,15 +66,18 @@ stage 1 is planned again from the observed poses, with the estimator's parameter
 one; stage 2 tracks the new plan with the same model. This is the paper's law with the
 measurement fed back at the rate of its plans. The plan's horizon (setting ``horizon``):
 
-- ``"receding"``: the shortest plan whose fields stage 2 can
+- ``"receding"`` (the default up to rows*cols / 2 wires): the shortest plan whose fields stage 2 can
   deliver within the voltage bound, never past the run's end (``two_stage_horizon``). It shrinks
   as the wires near their targets; with the horizon of k a plan arrives only at step k, and a
   late re-plan asks for the rest of the way in too few steps and saturates.
-- ``"k"`` (the default): the steps left of k but never fewer than k / 4.
+- ``"k"`` (the default with more wires): the steps left of k but never fewer than k / 4.
 
 Magnitudes (setting ``magnitudes``): ``"common"``, the paper's E0(j), or ``"per-wire"`` (up to
-rows*cols / 2 wires), a magnitude per wire of least squared voltage, the voltages per field taken
-at the re-plan's positions and held over the plan (``two_stage_wires``).
+rows*cols / 2 wires, the default in the closed loop there), a magnitude per wire of least squared
+voltage, the voltages per field taken at the re-plan's positions and held over the plan
+(``two_stage_wires``). With the common magnitude the receding horizon left one of six draws of the
+estimation tests' 2-wire family farther from its targets than the open loop; per wire, five of the
+six arrive and the sixth ends nearer than with the horizon of k.
 
 Passing apart (setting ``pass_apart_um``, closed loop with the receding horizon): two wires that
 share nearly one field cannot be given fields along two headings of their own but at a cost in
@@ -111,8 +114,10 @@ qp_solver           qpoases    CasADi conic plugin: qpoases, or osqp (run at 1e-
 estimator           none       a registered estimator (``rls``): re-plans use its parameters
 replan_every        0 / 50     steps between re-plans of stage 1 from the observed poses (closed
                                loop); 0: the paper's open loop; 50 when an estimator is set
-horizon             k          "k" or "receding" (closed loop), see above
-magnitudes          common     "common" (the paper's E0) or "per-wire", see above
+horizon             k / rec.   "k" or "receding" (closed loop), see above; "receding" with an
+                               estimator, re-plans and at most rows*cols / 2 wires
+magnitudes          common /   "common" (the paper's E0) or "per-wire", see above; "per-wire"
+                    per-wire   where the horizon defaults to "receding"
 pass_apart_um       0          um: re-plans route pairs that would pass closer apart (0: off)
 ==================  =========  =================================================================
 """
@@ -238,7 +243,12 @@ class Settings:
         estimator = c.get("estimator", "none")
         check_estimator(estimator)
         default_replan = 0 if estimator == "none" else REPLAN_EVERY
-        horizon = c.get("horizon", "k")
+        replan = integer("replan_every", default_replan, 0, float("inf"))
+        # the closed loop with an estimator plans per wire over the receding horizon where stage 2
+        # has the voltages for it (docs/controllers.md, two-stage: fresh families); the open loop,
+        # and more wires, keep the paper's plan
+        per_wire = estimator != "none" and replan > 0 and fits(scenario.n_wires, scenario.device.rows * scenario.device.cols)
+        horizon = c.get("horizon", "receding" if per_wire else "k")
         if horizon not in HORIZON_MODES:
             raise ValueError(
                 f"controller.horizon: must be one of {', '.join(HORIZON_MODES)}, got {horizon!r}"
@@ -253,9 +263,9 @@ class Settings:
             regularization=number("regularization", 1e-12, 0.0, 1.0),
             qp_solver=solver,
             estimator=estimator,
-            replan_every=integer("replan_every", default_replan, 0, float("inf")),
+            replan_every=replan,
             horizon=horizon,
-            magnitudes=_magnitudes(c, scenario),
+            magnitudes=_magnitudes(c, scenario, "per-wire" if per_wire else "common"),
             pass_apart_um=number("pass_apart_um", 0.0, 0.0, 1e4),
         )
 
@@ -589,11 +599,11 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return np.angle(np.exp(1j * np.asarray(a, dtype=float)))
 
 
-def _magnitudes(c: dict, scenario) -> str:
+def _magnitudes(c: dict, scenario, default: str) -> str:
     """The setting ``magnitudes``: the paper's common one, or one per wire where stage 2 has the
     voltages for it (``two_stage_wires.fits``)."""
     n, m = scenario.n_wires, scenario.device.rows * scenario.device.cols
-    mode = c.get("magnitudes", "common")
+    mode = c.get("magnitudes", default)
     if mode not in MAGNITUDE_MODES:
         raise ValueError(f"controller.magnitudes: must be one of {', '.join(MAGNITUDE_MODES)}, got {mode!r}")
     if mode == "per-wire" and not fits(n, m):

@@ -302,15 +302,22 @@ def test_receding_search_takes_the_shortest_accepted_horizon_within_its_budget()
     assert receding_plan(plan_of, at_least(0), 50, 100, 6000) == 100
 
 
-def test_horizon_is_k_unless_asked_for_receding():
+def test_closed_loop_defaults_to_receding_per_wire_where_it_fits():
     base = load_scenario("paper-two-stage-3-k2500")
     ctrl = TwoStageController()
-    ctrl.reset(base)
-    assert ctrl.settings.horizon == "k" and ctrl.plan.steps == base.controller["k"]
+    ctrl.reset(base)  # the open loop keeps the paper's plan
+    assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
+    assert ctrl.plan.steps == base.controller["k"]
     ctrl.reset(base.with_changes(controller={"estimator": "rls"}))
-    assert ctrl.settings.horizon == "k"
-    ctrl.reset(base.with_changes(controller={"estimator": "rls", "horizon": "receding"}))
-    assert ctrl.settings.horizon == "receding" and ctrl.settings.replan_every > 0
+    assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("receding", "per-wire")
+    assert ctrl.settings.replan_every > 0
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "replan_every": 0}))
+    assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "horizon": "k", "magnitudes": "common"}))
+    assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
+    four = load_scenario("paper-two-stage-4-k800")  # more wires than stage 2 has voltages for per wire
+    ctrl.reset(four.with_changes(controller={"estimator": "rls"}))
+    assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
     with pytest.raises(ValueError, match="controller.horizon"):
         TwoStageController.check_settings(base.with_changes(controller={"horizon": "short"}))
 
@@ -347,12 +354,12 @@ def test_per_wire_closed_loop_reaches_a_fresh_three_wire_case_in_few_steps():
     assert r.success, (r.steps, r.max_final_error_um)
 
 
-def test_per_wire_plan_reaches_the_targets_in_its_model_and_is_opt_in():
+def test_per_wire_plan_reaches_the_targets_in_its_model():
     base = load_scenario("paper-two-stage-3-k2500")
     ctrl = TwoStageController()
-    ctrl.reset(base.with_changes(controller={"estimator": "rls"}))
-    assert ctrl.settings.magnitudes == "common" and ctrl.plan.e0.ndim == 1
-    ctrl.reset(base.with_changes(controller={"estimator": "rls", "magnitudes": "per-wire"}))
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "magnitudes": "common"}))
+    assert ctrl.plan.e0.ndim == 1
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "magnitudes": "per-wire", "horizon": "k"}))
     plan = ctrl.plan
     assert plan.e0.shape == (plan.steps, base.n_wires)
     move = np.linalg.norm(base.targets_m() - start_positions(base), axis=1).max()
