@@ -1,7 +1,8 @@
 """The two-stage closed loop (estimator rls, re-planned from the observed poses) on fresh random
-cases, side by side in one run: today's fixed plan horizon (re-plans for the steps left of k),
-the receding horizon (setting ``horizon = "receding"``), and the receding horizon with a magnitude
-per wire (setting ``magnitudes``).
+cases, side by side in one run: the fixed plan horizon (re-plans for the steps left of k), the
+receding horizon (setting ``horizon = "receding"``), the receding horizon with a magnitude per wire
+(setting ``magnitudes``; the closed loop's default up to rows*cols / 2 wires), and that with pairs
+routed apart (setting ``pass_apart_um``). ``--only`` runs some of them.
 
     python bench/two_stage_closed_loop.py [--cases 20] [--seed 2027] [--base paper-two-stage-3-k2500]
         [--wires 2 3] [--mismatch 0.3] [--max-steps 6000] [--jobs 2] [--only SETTING ...] [--draws NAME]
@@ -29,8 +30,8 @@ from twin.inprocess import run_in_process
 from twin.sweep import Family, family_scenario, wilson
 
 SETTINGS = {
-    "fixed k (today)": {"name": "two-stage", "estimator": "rls", "horizon": "k"},
-    "receding": {"name": "two-stage", "estimator": "rls", "horizon": "receding"},
+    "fixed k": {"name": "two-stage", "estimator": "rls", "horizon": "k"},
+    "receding": {"name": "two-stage", "estimator": "rls", "horizon": "receding", "magnitudes": "common"},
     "receding per-wire": {"name": "two-stage", "estimator": "rls", "horizon": "receding", "magnitudes": "per-wire"},
     "per-wire passing apart": {"name": "two-stage", "estimator": "rls", "horizon": "receding", "magnitudes": "per-wire",
                                "pass_apart_um": 100.0},

@@ -117,7 +117,7 @@ replan_every        0 / 50     steps between re-plans of stage 1 from the observ
 horizon             k / rec.   "k" or "receding" (closed loop), see above; "receding" with an
                                estimator, re-plans and at most rows*cols / 2 wires
 magnitudes          common /   "common" (the paper's E0) or "per-wire", see above; "per-wire"
-                    per-wire   where the horizon defaults to "receding"
+                    per-wire   where "receding" is the default horizon and the horizon
 pass_apart_um       0          um: re-plans route pairs that would pass closer apart (0: off)
 ==================  =========  =================================================================
 """
@@ -265,7 +265,7 @@ class Settings:
             estimator=estimator,
             replan_every=replan,
             horizon=horizon,
-            magnitudes=_magnitudes(c, scenario, "per-wire" if per_wire else "common"),
+            magnitudes=_magnitudes(c, scenario, "per-wire" if per_wire and horizon == "receding" else "common"),
             pass_apart_um=number("pass_apart_um", 0.0, 0.0, 1e4),
         )
 

@@ -313,8 +313,10 @@ def test_closed_loop_defaults_to_receding_per_wire_where_it_fits():
     assert ctrl.settings.replan_every > 0
     ctrl.reset(base.with_changes(controller={"estimator": "rls", "replan_every": 0}))
     assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
-    ctrl.reset(base.with_changes(controller={"estimator": "rls", "horizon": "k", "magnitudes": "common"}))
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "horizon": "k"}))  # per wire goes with receding
     assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
+    ctrl.reset(base.with_changes(controller={"estimator": "rls", "magnitudes": "common"}))
+    assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("receding", "common")
     four = load_scenario("paper-two-stage-4-k800")  # more wires than stage 2 has voltages for per wire
     ctrl.reset(four.with_changes(controller={"estimator": "rls"}))
     assert (ctrl.settings.horizon, ctrl.settings.magnitudes) == ("k", "common")
