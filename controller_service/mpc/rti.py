@@ -52,6 +52,7 @@ class RTIProblem(MPCProblem):
         self.to_compile = (name, self.linearise) if s.compile else None
         self._qp = _dense_qp(self.N * self.m, self.N * self.P)
         self._curvature: np.ndarray | None = None  # the residuals' curvature learnt (_secant_update)
+        self._buffer: _Buffer | None = None
         if compile_now:
             compile_rti([self])
 
@@ -88,6 +89,7 @@ class RTIProblem(MPCProblem):
         else:
             self.linearise, self.compiled = result, "yes"
         self.to_compile = None
+        self._buffer = None
 
     def solve(self, w0, p, lam=None) -> dict:
         """Real-time iterations from the plan in w0, up to ``rti_iterations`` and none begun that
@@ -117,9 +119,10 @@ class RTIProblem(MPCProblem):
         return {"w": w, "lam": None, "cost": cost, "success": success, "status": status, "iterations": iterations}
 
     def _linearised(self, U: np.ndarray, p) -> tuple:
-        """(r, dr/dU, c, dc/dU, fields, states) of the plan U, as numpy values."""
-        r, J, c, C, E, X = (np.asarray(v, dtype=float) for v in self.linearise(U, p))
-        return r.ravel(), J, c.ravel(), C, E, X
+        """(r, dr/dU, c, dc/dU, fields, states) of the plan U, as numpy values (copies)."""
+        if self._buffer is None:
+            self._buffer = _Buffer(self.linearise)
+        return self._buffer(U, p)
 
     def _qp_step(self, U: np.ndarray, here: tuple, S: np.ndarray) -> tuple[np.ndarray, str, bool]:
         """The QP's step from U: Gauss-Newton J'J plus the learnt curvature S of the residuals,
@@ -160,6 +163,33 @@ class RTIProblem(MPCProblem):
         if self._curvature is not None:
             S[: nv - m, : nv - m] = self._curvature[m:, m:]
         return S
+
+
+class _Buffer:
+    """A CasADi function evaluated into numpy arrays it writes in place: called the usual way, its
+    DM results' conversion to numpy took 2 ms for six wires, the evaluation itself microseconds.
+    Every input and output must be dense (the linearisation's are)."""
+
+    def __init__(self, f: ca.Function) -> None:
+        self.buffer, self.evaluate = f.buffer()
+        # CasADi is column-major: a C-ordered (columns, rows) array holds the matrix transposed
+        self.args = [np.zeros((f.size2_in(i), f.size1_in(i))) for i in range(f.n_in())]
+        self.res = [np.zeros((f.size2_out(i), f.size1_out(i))) for i in range(f.n_out())]
+        for i, a in enumerate(self.args):
+            self.buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.res):
+            self.buffer.set_res(i, memoryview(a))
+        if not all(f.sparsity_in(i).is_dense() for i in range(f.n_in())) or not all(
+            f.sparsity_out(i).is_dense() for i in range(f.n_out())
+        ):
+            raise ValueError(f"{f.name()}: every input and output must be dense")
+
+    def __call__(self, *args) -> tuple:
+        for a, v in zip(self.args, args):
+            a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
+        self.evaluate()
+        out = [a.T.copy() for a in self.res]
+        return (out[0].ravel(), out[1], out[2].ravel(), out[3], out[4], out[5])
 
 
 def _secant_update(S: np.ndarray, s: np.ndarray, J: np.ndarray, r_new: np.ndarray, J_new: np.ndarray) -> np.ndarray:
