@@ -339,7 +339,7 @@ def held_out(wires: tuple[int, int], index: int, magnitudes: str, max_steps: int
 
 
 def test_closed_loop_with_rls_reaches_fresh_two_wire_cases():
-    """About half a minute: five fresh 2-wire cases at +-30 % mismatch, noise on, drawn with a seed
+    """Long (40-80 s, about 6,400 steps): five fresh 2-wire cases at +-30 % mismatch, noise on, drawn with a seed
     nobody looked at while designing; with a magnitude per wire the closed loop arrives in every one
     within 6,000 steps (measured: 518-1,834), and with the common magnitude in the two it reaches
     soonest (958 and 644; the other three took 2,626-5,813 steps)."""
