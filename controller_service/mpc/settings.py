@@ -27,10 +27,11 @@ _CHOICES = {
 class MPCSettings:
     """The MPC's keys of a scenario's [controller] table, every one optional."""
 
-    scheme: str = "full"  # "full": the NLP solved each step; "rti": one real-time iteration a step
+    scheme: str = "full"  # "full": the NLP solved each step; "rti": a few real-time iterations a step
     rti_step: float = 0.3  # "rti": the most a voltage moves in one iteration, in u_bound
     rti_iterations: int = 3  # "rti": the most SQP iterations in one control step
-    rti_time_s: float = 0.025  # "rti": no iteration begins that would end later in the step than this
+    # "rti": no iteration begins that would end later in the step (a fifth of a realtime budget at dt 0.1 s)
+    rti_time_s: float = 0.01
     horizon: int = 5  # prediction horizon N_h, steps
     q_position: float = 1.0  # per um^2, on every predicted stage 1..N
     q_terminal: float = 0.0  # per um^2, added on stage N
