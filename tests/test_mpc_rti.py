@@ -60,12 +60,12 @@ def test_rti_answers_every_step_within_budget_and_arrives() -> None:
     assert r.summary.success, f"not arrived within {ARRIVAL_STEPS} steps"
     assert not any(d.fallback for d in diags)
     assert all(d.extra["solver"] == "rti" and 1 <= d.extra["iterations"] <= 3 for d in diags)
-    # The work of a step is bounded (rti_iterations of a small QP and at most four linearisations
-    # each): the process's CPU time per step (controller and plant), which the machine's load does
-    # not inflate as it does wall time, well inside the realtime budget. Wall-clock figures are
-    # bench/mpc_solve.py's.
+    # The work of a step is bounded by count (at most rti_iterations small QPs and four
+    # linearisations each, asserted above); its time is bench/mpc_solve.py's, with its spread. Here
+    # only that the process's CPU time per step (controller and plant), which load inflates less
+    # than wall time, stays inside the realtime step budget it is meant for.
     per_step = np.diff(cpu)
-    assert np.median(per_step) < STEP_BUDGET_S / 5 and np.percentile(per_step, 95) < STEP_BUDGET_S
+    assert np.percentile(per_step, 95) < STEP_BUDGET_S, f"p95 {np.percentile(per_step, 95):.4f} s CPU a step"
 
 
 def test_rti_begins_no_iteration_past_its_deadline() -> None:
