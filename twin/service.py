@@ -49,7 +49,6 @@ OTHERS_PER_WAKE = 256  # deferred refusals the run thread handles when its clock
 OTHERS_PER_STEP = 4  # ... and after each command it took
 ACTIVE_DIAGNOSTICS_RING = 256  # the active controller's diagnostics waiting; beyond, Zenoh drops the oldest
 DIAGNOSTICS_RING = 64  # every controller's diagnostics waiting for the run thread; beyond, Zenoh drops
-STANDBY_DRAIN_S = 0.05  # how often the run thread looks at the ring: beyond 20 a second by name is dropped anyway
 MIN_WAKE_S = 0.001  # the clock thread's shortest wait, so that it never spins on a deadline being served
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
 
@@ -153,7 +152,6 @@ class TwinService:
         self._wake_token = secrets.token_bytes(16)
         self._clock_running = False
         self._diagnostics_ring = None  # every controller's diagnostics, dropped in Zenoh beyond the ring
-        self._standby_next = 0.0  # when the run thread looks at the ring again
         self._active_diagnostics = None
         self._diagnostics_of: str | None = None
         self._start_gate = start_gate
@@ -215,6 +213,9 @@ class TwinService:
         if name == self.arb.active:
             item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
             if not self._wrong_step(item):
+                # its diagnostics of the steps before first: several steps may be taken here in
+                # a row, and an answer to the final State must not be taken after the last
+                self._take_active_diagnostics()
                 self._dispatch(item)
         else:  # foreign commands: refused when the run thread has time, at a bounded rate
             self.inbox.defer(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
@@ -344,7 +345,7 @@ class TwinService:
                 self._loop()
             finally:
                 with self._run_lock:
-                    self._follow_active_diagnostics(None)  # what is waiting of them is recorded
+                    self._follow_active_diagnostics(None)
                     self.phase = FINISHED
                 token.undeclare()
                 for d in declared:
@@ -375,14 +376,17 @@ class TwinService:
                     if self._stop.is_set():
                         break
                     woken = self._take_commands(sample)
-                    # refusals wait for time the active controller does not need: a few per
-                    # command taken, more when the clock woke the run thread
-                    for _ in range(OTHERS_PER_WAKE if woken else OTHERS_PER_STEP):
+                    # refusals and other controllers' diagnostics wait for time the active
+                    # controller does not need: a few per command taken, more when the clock woke
+                    # the run thread
+                    n = OTHERS_PER_WAKE if woken else OTHERS_PER_STEP
+                    for _ in range(n):
                         item = self.inbox.take_deferred()
                         if item is None:
                             break
                         self._dispatch(item)
-                    self._take_diagnostics()
+                    if not self._done:  # an answer to the final State is no step of the run
+                        self._take_diagnostics(n)
                     self._housekeeping()
         finally:
             self._clock_running = False
@@ -398,23 +402,23 @@ class TwinService:
         while not self._stop.is_set() and (item := self.inbox.take_control()) is not None:
             self._dispatch(item)
 
-    def _take_diagnostics(self) -> None:
-        """The active controller's diagnostics waiting in their ring, under their budget, and every
-        STANDBY_DRAIN_S the others' from the common ring, under theirs (a look more often would
-        only drop more of a flood in Python)."""
+    def _take_active_diagnostics(self) -> None:
+        """The active controller's diagnostics waiting in their ring, under their budget."""
         active, ring = self._diagnostics_of, self._active_diagnostics
         for _ in range(ACTIVE_DIAGNOSTICS_RING if ring is not None else 0):
             sample = ring.try_recv()
             if sample is None:
-                break
+                return
             if not (sample.attachment is not None and self._replayed_here(sample)) \
                     and not self.inbox.diagnostics_full(active, len(sample.payload), True):  # fmt: skip
                 self._dispatch(Item("diagnostics", active, sample.payload.to_bytes(), time.time_ns()))
-        now, ring = time.monotonic(), self._diagnostics_ring
-        if ring is None or now < self._standby_next:
-            return
-        self._standby_next = now + STANDBY_DRAIN_S
-        for _ in range(DIAGNOSTICS_RING):
+
+    def _take_diagnostics(self, n: int = DIAGNOSTICS_RING) -> None:
+        """The active controller's diagnostics, and up to n of every controller's from the common
+        ring, the others' under their budgets."""
+        self._take_active_diagnostics()
+        active, ring = self._diagnostics_of, self._diagnostics_ring
+        for _ in range(min(n, DIAGNOSTICS_RING) if ring is not None else 0):
             sample = ring.try_recv()
             if sample is None:
                 return
@@ -426,13 +430,15 @@ class TwinService:
     def _follow_active_diagnostics(self, name: str | None) -> None:
         """A ring of the active controller's diagnostics alone (they come once a step and must not
         wait in the ring with the others'), moved when the active one changes; what waits in the
-        old one is taken first."""
+        old one is taken first, unless the run is over (an answer to the final State is no step
+        of the run)."""
         import zenoh
 
         if name == self._diagnostics_of:
             return
         if self._active_diagnostics is not None:
-            self._take_diagnostics()
+            if name is not None:
+                self._take_diagnostics()
             self._active_diagnostics.undeclare()
             self._active_diagnostics = None
         self._diagnostics_of = name
