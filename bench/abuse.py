@@ -16,10 +16,8 @@ Usage: python bench/abuse.py [--runs R] [--seconds S]
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import threading
@@ -31,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
-from busutil import StateWatcher, cli, client_session, start_controller, start_twin, stop_all  # noqa: E402
+from busutil import StateWatcher, client_session, start_controller, start_twin, stop_all  # noqa: E402
 from nanowire_core.messages import encode_command, encode_json  # noqa: E402
 
 
