@@ -6,7 +6,9 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,16 +120,33 @@ def _kill(pid: int) -> None:
     time.sleep(0.2)  # until it is gone and its end of the pipe closed
 
 
+IN_PROCESS_SOLVER_KILLED = """
+import os, signal, sys, time
+from controller_service.mpc import MPCController
+from nanowire_core.scenario import load_scenario
+sys.path.insert(0, "tests")
+from test_worker import first_observation
+s = load_scenario("one-wire")
+ctrl = MPCController()
+ctrl.reset(s)
+assert not ctrl.step(first_observation(s, 0)).diagnostics.fallback
+os.kill(ctrl.problem._child.pid, signal.SIGKILL)  # the forked process that runs the solver
+time.sleep(0.2)
+d = ctrl.step(first_observation(s, 1)).diagnostics
+assert d.fallback and d.status.startswith("fallback:") and "died" in d.status, d.status
+again = ctrl.step(first_observation(s, 2)).diagnostics
+assert not again.fallback and again.status == "ok", "a fresh solver process answers the next step"
+print("fallback, then a fresh solver")
+"""
+
+
 def test_a_dead_solver_process_is_a_fallback_in_process_and_through_the_worker(supervised):
+    # In process, in an interpreter of its own: a child forked from a test worker and killed from
+    # outside took the worker down with it in some runs of the parallel suite (as in test_worker_forked).
+    res = subprocess.run([sys.executable, "-c", IN_PROCESS_SOLVER_KILLED], capture_output=True, text=True,
+                         timeout=300, cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+    assert res.returncode == 0 and "fallback, then a fresh solver" in res.stdout, res.stdout + res.stderr
     s = load_scenario("one-wire")
-    ctrl = MPCController()
-    ctrl.reset(s)
-    assert not ctrl.step(first_observation(s, 0)).diagnostics.fallback
-    _kill(ctrl.problem._child.pid)  # the forked process that runs the solver
-    d = ctrl.step(first_observation(s, 1)).diagnostics
-    assert d.fallback and d.status.startswith("fallback:") and "died" in d.status, d.status
-    again = ctrl.step(first_observation(s, 2)).diagnostics
-    assert not again.fallback and again.status == "ok", "a fresh solver process answers the next step"
 
     w = supervised("mpc", s)
     assert not w.step(first_observation(s, 0), 30.0).fallback
