@@ -40,6 +40,7 @@ log = logging.getLogger("twin.service")
 
 LOCKSTEP_TIMEOUT_S = 10.0  # default lockstep watchdog
 IDLE_S = 0.1  # the run thread wakes at least this often: flushes the recording, checks its clocks
+RESEND_S = 1.0  # lockstep shows the current State again after this long without its command
 # Commands wait for the run thread in Zenoh, in arrival order, and none is ever pushed out by later
 # ones (a flood of wrong steps once pushed the current command out of a bounded lane, and lockstep
 # waited for its watchdog); when the channel is full, Zenoh holds the sender's link until there is room.
@@ -141,6 +142,7 @@ class TwinService:
         self._run_lock = threading.Lock()  # the run's state: the run thread, or a command callback
         self._start_deadline = 0.0
         self._waited_since = 0.0
+        self._resent_for, self._resent = 0.0, 0  # the wait a State was resent in, and how often
         self._next_tick = 0.0
         self._latest: _Held | None = None
         self._safe_announced = False
@@ -478,6 +480,19 @@ class TwinService:
                 self._realtime_tick(now)
         elif self.arb.active is not None and now >= self._waited_since + self.timeout_s:
             self._lockstep_timeout()
+        elif self.arb.active is not None:
+            self._resend_state(now)
+
+    def _resend_state(self, now: float) -> None:
+        """The current State again, every RESEND_S that lockstep waits: a State can be lost on its way
+        (in open mode a flood of forged States overruns the ring a controller keeps them in), and
+        the run would then wait for its watchdog and take a safe step. A controller answers a step
+        once, so a copy of a State it is answering, or has answered, changes nothing."""
+        if self._resent_for != self._waited_since:
+            self._resent_for, self._resent = self._waited_since, 0
+        if now >= self._waited_since + RESEND_S * (self._resent + 1):
+            self._resent += 1
+            self.run_core.republish_state()
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
