@@ -92,7 +92,8 @@ def test_one_library_per_structure(tmp_path, monkeypatch):
     them loads the same compiled libraries (the free problem's and the one that keeps wires apart);
     another wire count builds its own."""
     monkeypatch.setenv("NANOWIRE_TWIN_CACHE", str(tmp_path))
-    s = load_scenario("paper-mpc-4")
+    four = load_scenario("paper-mpc-4")  # two and three of its wires: the smallest structures that keep wires apart
+    s = four.with_changes(wires=[dataclasses.asdict(w) for w in four.wires[:2]])
     wires = [{"zeta_par_V": 1.3 * w.zeta_par_V, "epsilon": 0.9 * w.epsilon} for w in s.wires]
     other = s.with_changes(wires=[{**dataclasses.asdict(w), **c} for w, c in zip(s.wires, wires)])
     for scenario in (s, other):
@@ -103,7 +104,7 @@ def test_one_library_per_structure(tmp_path, monkeypatch):
     libraries = sorted((tmp_path / "nlp").glob("*.so"))
     assert len(libraries) == 2, libraries
     ctrl = MPCController()
-    ctrl.reset(load_scenario("paper-mpc-5"))
+    ctrl.reset(four.with_changes(wires=[dataclasses.asdict(w) for w in four.wires[:3]]))
     assert len(sorted((tmp_path / "nlp").glob("*.so"))) == 4
 
 
