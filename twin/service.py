@@ -142,7 +142,7 @@ class TwinService:
         self._run_lock = threading.Lock()  # the run's state: the run thread, or a command callback
         self._start_deadline = 0.0
         self._waited_since = 0.0
-        self._resent_for, self._resent = 0.0, 0  # the wait a State was resent in, and how often
+        self._resent_at = 0.0  # when lockstep last showed its State again
         self._next_tick = 0.0
         self._latest: _Held | None = None
         self._safe_announced = False
@@ -488,10 +488,8 @@ class TwinService:
         (in open mode a flood of forged States overruns the ring a controller keeps them in), and
         the run would then wait for its watchdog and take a safe step. A controller answers a step
         once, so a copy of a State it is answering, or has answered, changes nothing."""
-        if self._resent_for != self._waited_since:
-            self._resent_for, self._resent = self._waited_since, 0
-        if now >= self._waited_since + RESEND_S * (self._resent + 1):
-            self._resent += 1
+        if now >= max(self._waited_since, self._resent_at) + RESEND_S:
+            self._resent_at = now
             self.run_core.republish_state()
 
     def _housekeeping(self) -> None:
