@@ -247,10 +247,11 @@ class _OriginGate:
             await writer.drain()
             return
         offered = _offered_subprotocols(head)
-        legacy = not set(offered) & set(SDK_SUBPROTOCOLS) and LEGACY_SUBPROTOCOL in offered
+        speaks_sdk = not set(offered).isdisjoint(SDK_SUBPROTOCOLS)
+        legacy = not speaks_sdk and LEGACY_SUBPROTOCOL in offered
         if legacy:  # the same protocol under its older name: the SDK hears its own
             head = _with_subprotocol(head, SDK_SUBPROTOCOL)
-        elif not set(offered) & set(SDK_SUBPROTOCOLS):
+        elif not speaks_sdk:
             why = (f"the viewer offered the WebSocket subprotocols {', '.join(offered)[:200] or '(none)'}; the live "
                    f"view speaks {', '.join((*SDK_SUBPROTOCOLS, LEGACY_SUBPROTOCOL))} (Foxglove WebSocket: in "
                    "Foxglove, Open connection, Foxglove WebSocket)")  # fmt: skip
