@@ -44,7 +44,8 @@ def magnitude_voltages(a_par: np.ndarray, a_perp: np.ndarray) -> np.ndarray:
     across any, from the rows a_par, a_perp (K, n, m) of ``stage2_rows``."""
     n = a_par.shape[1]
     a = np.concatenate([a_par, a_perp], axis=1)  # (K, 2n, m), 2n <= m
-    # the pseudoinverse a' (a a')^-1 of rows of full rank, by a solve (a tenth of pinv's time);
+    # the pseudoinverse a' (a a')^-1 of rows of full rank, through the small 2n x 2n Gram matrix
+    # (a tenth of pinv's time);
     # a step whose rows are nearly dependent gets the huge voltages it needs
     aat = np.einsum("kim,kjm->kij", a, a)
     tiny = 1e-14 * np.maximum(np.trace(aat, axis1=1, axis2=2) / (2 * n), 1e-300)
