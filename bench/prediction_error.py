@@ -7,12 +7,16 @@ is run in process on the truth and calibrated from its recording; then a held-ou
 (``--held-out excitation``: the excitation controller with another seed, the wires moving at the
 voltage bound; ``mpc``: the MPC, told the nominal scenario, steering to the targets) is fed, as the
 bus carries it, to three shadows: told the nominal scenario (as the device tells it), the same one
-learning online (its "estimated" predictions), and told the calibrated scenario. Each one's
-10-step prediction of a measured State is compared with that State (what the shadow's residuals
+learning online (its "estimated" predictions), and told the calibrated scenario. The shadow starts
+its 10-step predictions from its estimate of the poses (``twin.pose_filter``); each shadow is also
+replayed with them started from the measured pose instead, as it did before it had the estimate.
+Each prediction of a measured State is compared with that State (what the shadow's residuals
 hold: the camera's noise at the end is in it) and with the plant's true pose the State depicts (the
-recording's ``truth``). The model's own error shows in a third figure: the 10-step prediction started
-from the true pose, against the true pose 10 steps on. Per wire the median distance over the run; the goal is a median of at
-most 2 um on every wire and at most a third of the uncalibrated shadow's.
+recording's ``truth``). The model's own error shows in another figure: the 10-step prediction
+started from the true pose, against the true pose 10 steps on; the estimate's own, in the distance
+of the estimate (and of the measurement) to the true pose. Per wire the median distance over the
+run; the goal is a median of at most 2 um on every wire and at most a third of the uncalibrated
+shadow's.
 
 Usage: python bench/prediction_error.py [--cases 6] [--seed 0] [--held-out excitation,mpc] [--steps 300]
 """
@@ -20,6 +24,7 @@ Usage: python bench/prediction_error.py [--cases 6] [--seed 0] [--held-out excit
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 import tempfile
@@ -79,11 +84,24 @@ def held_out_run(truth: dict, kind: str, steps: int) -> _Sink:
     return sink
 
 
-def follow(scenario: Scenario, sink: _Sink, estimator: str | None) -> dict[str, dict[int, np.ndarray]]:
-    """model ('nominal' or 'estimated') -> {State step: predicted poses (n, 3)} of the K-step predictions."""
-    shadow = Shadow(scenario, "shadow0", DEVICE, horizon=HORIZON, estimator=estimator)
+class MeasuredStart(Shadow):
+    """The shadow with its K-step predictions started from the measured pose instead of its
+    estimate: what it published before it had one."""
+
+    def _estimate(self, j, model, wires):
+        for k in (j, j + 1):
+            self.estimates[model][k] = self.poses[k].poses
+        return []
+
+
+def follow(scenario: Scenario, sink: _Sink, estimator: str | None,
+           shadow_type: type[Shadow] = Shadow) -> dict[tuple[str, int], dict[int, np.ndarray]]:  # fmt: skip
+    """(model 'nominal' or 'estimated', horizon 0 or K) -> {State step: poses (n, 3)}: the
+    shadow's estimates and its K-step predictions."""
+    shadow = shadow_type(scenario, "shadow0", DEVICE, horizon=HORIZON, estimator=estimator)
     keys = Keys(DEVICE)
-    out: dict[str, dict[int, np.ndarray]] = {"nominal": {}, "estimated": {}}
+    out: dict[tuple[str, int], dict[int, np.ndarray]] = {(m, h): {} for m in ("nominal", "estimated")
+                                                          for h in (0, HORIZON)}  # fmt: skip
     try:
         for topic, payload in sink.messages:
             if topic == keys.state:
@@ -96,16 +114,15 @@ def follow(scenario: Scenario, sink: _Sink, estimator: str | None) -> dict[str, 
             for k, p in published:
                 if k.endswith("/shadow/prediction"):
                     m = msgspec.json.decode(p, type=Prediction)
-                    if m.horizon == HORIZON:
-                        out[m.model][m.step] = np.column_stack([m.x_m, m.y_m, m.theta_rad])
+                    if m.horizon in (0, HORIZON):
+                        out[m.model, m.horizon][m.step] = np.column_stack([m.x_m, m.y_m, m.theta_rad])
     finally:
         shadow.close()
     return out
 
 
-def errors(pred: dict[int, np.ndarray], sink: _Sink, latency: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per wire, the median distance (um) of the predictions to the measured poses and to the true
-    ones, over the steps whose wire was detected at the prediction's start and end."""
+def _poses(sink: _Sink) -> tuple[dict, dict]:
+    """{step: (measured (n, 2), detected (n,))} of the States and {step: true (n, 2)}."""
     keys = Keys(DEVICE)
     measured, truth = {}, {}
     for topic, payload in sink.messages:
@@ -116,12 +133,19 @@ def errors(pred: dict[int, np.ndarray], sink: _Sink, latency: int) -> tuple[np.n
                 measured[s.step] = (pose, np.ones(len(pose), bool) if s.detected is None else np.asarray(s.detected))
             else:
                 truth[s.step] = pose
+    return measured, truth
+
+
+def errors(pred: dict[int, np.ndarray], sink: _Sink, latency: int, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
+    """Per wire, the median distance (um) of the predictions to the measured poses and to the true
+    ones, over the steps whose wire was detected at the prediction's start and end."""
+    measured, truth = _poses(sink)
     to_measured, to_truth = [], []
     for step, p in sorted(pred.items()):
-        if step not in measured or step - HORIZON not in measured or step - latency not in truth:
+        if step not in measured or step - horizon not in measured or step - latency not in truth:
             continue
         pose, seen = measured[step]
-        ok = seen & measured[step - HORIZON][1]
+        ok = seen & measured[step - horizon][1]
         d_m = np.where(ok, np.hypot(*(p[:, :2] - pose).T), np.nan)
         d_t = np.where(ok, np.hypot(*(p[:, :2] - truth[step - latency]).T), np.nan)
         to_measured.append(d_m)
@@ -170,18 +194,34 @@ def run_case(index: int, seed: int, folder: Path, held_out: list[str], steps: in
     rows = []
     for kind in held_out:
         sink = held_out_run(truth, kind, steps)
-        nominal = follow(told, sink, "rls")
-        cal = follow(calibrated, sink, None)["nominal"]
-        figures = {"uncalibrated": errors(nominal["nominal"], sink, latency),
-                   "online": errors(nominal["estimated"], sink, latency),
-                   "calibrated": errors(cal, sink, latency)}  # fmt: skip
+        figures = {}
+        for start, shadow_type in (("measured", MeasuredStart), ("estimate", Shadow)):
+            nominal = follow(told, sink, "rls", shadow_type)
+            cal = follow(calibrated, sink, None, shadow_type)
+            for m, pred in (("uncalibrated", nominal["nominal", HORIZON]), ("online", nominal["estimated", HORIZON]),
+                            ("calibrated", cal["nominal", HORIZON])):  # fmt: skip
+                figures[f"{m}_{start}_measured"], figures[f"{m}_{start}_truth"] = errors(pred, sink, latency)
+            if start == "estimate":
+                for m, est in (("uncalibrated", nominal["nominal", 0]), ("online", nominal["estimated", 0]),
+                               ("calibrated", cal["nominal", 0])):  # fmt: skip
+                    figures[f"{m}_filtered"] = errors(est, sink, latency, horizon=0)[1]
+                raw = {step: np.column_stack([p, np.zeros(len(p))]) for step, (p, _) in _poses(sink)[0].items()}
+                figures["camera"] = errors(raw, sink, latency, horizon=0)[1]
         exact = {"uncalibrated": from_truth(told, sink), "calibrated": from_truth(calibrated, sink)}
         for w in range(told.n_wires):
-            rows.append({"case": index, "wire": w, "run": kind,
-                         **{f"{m}_{against}": float(figures[m][j][w]) for m in figures
-                            for j, against in enumerate(("measured", "truth"))},
+            rows.append({"case": index, "wire": w, "run": kind, **{k: float(v[w]) for k, v in figures.items()},
                          **{f"{m}_exact": float(v[w]) for m, v in exact.items()}})  # fmt: skip
     return rows
+
+
+AGAINST = {  # row: what the prediction starts from, against what
+    "measured_measured": "the measured State, started from the measured pose",
+    "measured_truth": "the true pose, started from the measured pose",
+    "estimate_measured": "the measured State, started from the shadow's estimate (what the residuals hold)",
+    "estimate_truth": "the true pose, started from the shadow's estimate",
+    "exact": "the true pose, started from the true pose",
+    "filtered": "the estimate itself (horizon 0), against the true pose",
+}
 
 
 def main() -> None:
@@ -196,20 +236,23 @@ def main() -> None:
         rows = [r for i in range(a.cases) for r in run_case(i, a.seed, Path(tmp), kinds, a.steps)]
     models = ("uncalibrated", "online", "calibrated")
     print(f"{platform.node()} {platform.machine()}: {a.cases} cases, seed {a.seed}; median {HORIZON}-step "
-          "prediction error per wire (um), against the measured State / the true pose")  # fmt: skip
-    print("(against: the measured State / the true pose it depicts / the true pose, started from the true pose)")
+          "prediction error per wire (um), load average " + " ".join(f"{x:.1f}" for x in os.getloadavg()))  # fmt: skip
+    print("(started from the measured pose, against the true pose / started from the estimate, against the true pose"
+          " / the model's own: started from the true pose)")  # fmt: skip
     print(f"{'run':>10} {'case':>4} {'wire':>4} " + " ".join(f"{m:>26}" for m in models))
     for r in rows:
         print(f"{r['run']:>10} {r['case']:>4} {r['wire']:>4} " + " ".join(
-            f"{r[m + '_measured']:>8.2f} /{r[m + '_truth']:>6.2f} /{r.get(m + '_exact', float('nan')):>6.2f}"
+            f"{r[m + '_measured_truth']:>8.2f} /{r[m + '_estimate_truth']:>6.2f} /{r.get(m + '_exact', float('nan')):>6.2f}"
             for m in models))  # fmt: skip
     for kind in kinds:
         mine = [r for r in rows if r["run"] == kind]
-        for against in ("measured", "truth", "exact"):
+        print(f"{kind}: the camera's own error against the true pose, median over wires "
+              f"{np.median([r['camera'] for r in mine]):.2f} um")  # fmt: skip
+        for against, what in AGAINST.items():
             ms = models if against != "exact" else ("uncalibrated", "calibrated")
             med = {m: np.array([r[f"{m}_{against}"] for r in mine]) for m in ms}
             ratio = med["calibrated"] / med["uncalibrated"]
-            print(f"{kind} against the {against}: median over wires " + ", ".join(
+            print(f"{kind}, {what}: median over wires " + ", ".join(
                 f"{m} {np.median(med[m]):.2f} um (max {np.max(med[m]):.2f})" for m in ms)
                 + f"; calibrated / uncalibrated per wire: median {np.median(ratio):.2f}, max {np.max(ratio):.2f}, "
                 f"at most 1/3 on {np.mean(ratio <= 1 / 3):.0%} of {len(mine)} wires")  # fmt: skip

@@ -140,9 +140,10 @@ class Diagnostics(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class Prediction(msgspec.Struct, forbid_unknown_fields=True):
-    """A shadow's prediction of the device's measured poses at ``step``, from the poses measured
+    """A shadow's prediction of the device's measured poses at ``step``, from the poses
     ``horizon`` steps before through the commands the device applied since, with the parameters
-    of ``model`` ("nominal": the scenario's; "estimated": the shadow's online estimates)."""
+    of ``model`` ("nominal": the scenario's; "estimated": the shadow's online estimates): for one
+    step the measured poses, for more the shadow's estimate of them; horizon 0 is that estimate."""
 
     shadow: Name
     step: Int53

@@ -3,17 +3,22 @@
 The shadow is fed the device's States (measured poses, which wires were detected) and the commands
 the device applied, in any order, and answers with the messages it publishes under its own id:
 
+- each measured step j + 1 updates its estimate of the wires' poses (``twin.pose_filter``: the
+  camera's measurement fused with the FMU's prediction from the estimate at j), published as a
+  prediction of horizon 0; with an estimator, a second estimate over its online estimates.
 - before each measured step j + 1 it predicts it twice with the scenario's parameters: from the
-  poses measured at j through the command applied then (one step), and from those measured K
-  steps before through the K commands applied since (K steps); with an estimator, once more each
+  poses measured at j through the command applied then (one step), and from its estimate of the
+  poses K steps before through the K commands applied since (K steps: the camera's noise at the
+  start is most of what a good model gets wrong in a second); with an estimator, once more each
   with its online estimates. A camera's latency L is taken into account: the poses measured at j
   are the device's at j - L, so the step from j to j + 1 is the command of j - L.
 - once j + 1 is measured, the residuals (measured minus predicted) of each prediction; the
-  one-step residuals of the scenario's model go into the drift test (``twin.drift``), whose alarm
-  is a ``drift`` event naming the wire, and into the estimator (``rls``, the controllers' own,
+  one-step residuals of the scenario's model, from the measured pose, go into the drift test
+  (``twin.drift``: its noise model is the camera's at both ends), whose alarm is a ``drift``
+  event naming the wire, and into the estimator (``rls``, the controllers' own,
   ``controller_service.estimation``), whose estimate goes out after every measured step.
 
-Every prediction starts the FMU afresh from measured poses the FMI way (``SyncedPlant``): reset,
+Every prediction starts the FMU afresh from a pose the FMI way (``SyncedPlant``): reset,
 the start pose set as the parameters x0, y0, theta0 in initialisation mode (with the estimated
 wire parameters, when predicting with them), initialisation left again. The FMU's Brownian noise
 is off: a prediction is the model's expected motion; the noise is the drift test's noise model.
@@ -41,6 +46,7 @@ from nanowire_core.messages import (
 )
 from twin.drift import ALPHA, WINDOW, DriftTest
 from twin.plant import PlantRunner, fmu_parameters
+from twin.pose_filter import PoseFilter
 
 DEFAULT_HORIZON = 10  # one second at 10 steps/s
 STALL_STEPS = 3  # a step still unpredicted this many measured steps later is skipped (a State or command lost)
@@ -130,7 +136,8 @@ class Shadow:
         self.model = NominalModel(scenario)
         self.camera_var = camera_noise(sensing)
         self.heading_sd = math.sqrt(self.camera_var[2])
-        self.drift = DriftTest(self.camera_var, step_noise(self.model, scenario), window, alpha)
+        self.step_var = step_noise(self.model, scenario)
+        self.drift = DriftTest(self.camera_var, self.step_var, window, alpha)
         self.estimator_name = estimator
         self.stats = ShadowStats()
         self._start()
@@ -142,6 +149,8 @@ class Shadow:
         self.poses: dict[int, Measured] = {}
         self.commands: dict[int, tuple[np.ndarray, float]] = {}
         self.next: int | None = None  # the step j whose prediction of j + 1 is next
+        self.filters: dict[str, PoseFilter] = {}  # model -> its estimate of the poses
+        self.estimates: dict[str, dict[int, np.ndarray]] = {"nominal": {}, "estimated": {}}  # model -> step -> (n, 3)
         self.observer = (Observer(self.model, self.scenario, create_estimator(self.estimator_name))
                          if self.estimator_name else None)  # fmt: skip
         for test in self.drift.wires:
@@ -193,7 +202,7 @@ class Shadow:
         if self.next is None:
             return
         keep = self.next - self.horizon - self.latency - 2
-        for table in (self.poses, self.commands):
+        for table in (self.poses, self.commands, *self.estimates.values()):
             for k in [k for k in table if k < keep]:
                 del table[k]
 
@@ -213,12 +222,17 @@ class Shadow:
             values = self.observer.parameters()
             models.append(("estimated", {name: values[k] for k, name in enumerate(ESTIMATED_FMU)}))
         for model, wires in models:
+            out += self._estimate(j, model, wires)
             for h in sorted({1, self.horizon}):
                 start = self.poses.get(j + 1 - h)
                 commands = self._commands(j + 1 - h, j + 1)
                 if start is None or commands is None:
                     continue
-                pred = self.plant.predict(start.poses, commands, wires)
+                # one step from the measured pose (the drift test's noise model); K from the estimate
+                pose = start.poses if h == 1 else self.estimates[model].get(j + 1 - h)
+                if pose is None:
+                    continue
+                pred = self.plant.predict(pose, commands, wires)
                 r = after.poses - pred
                 r[:, 2] = wrap(r[:, 2])
                 valid = start.detected & after.detected
@@ -231,6 +245,23 @@ class Shadow:
                     out += self._test(j, r, valid, pred[:, :2] - start.poses[:, :2], after)
         out += self._learn(j, after)
         return out
+
+    def _estimate(self, j: int, model: str, wires: dict | None) -> list[tuple[str, bytes]]:
+        """The model's estimate of the poses measured at j + 1, from its estimate before through
+        the commands applied since; started afresh on the poses measured at j when there is none
+        to go on from (the first step, or a gap longer than the commands kept)."""
+        f = self.filters.get(model)
+        if f is None:
+            f = self.filters[model] = PoseFilter(self.camera_var, self.step_var)
+        commands = self._commands(f.step, j + 1) if f.step is not None and f.step <= j else None
+        if commands is None:
+            self.estimates[model][j] = f.start(j, self.poses[j].poses).copy()
+            commands = self._commands(j, j + 1)
+        after = self.poses[j + 1]
+        pose = f.update(j + 1, self.plant.predict(f.pose, commands, wires), after.poses, after.detected)
+        self.estimates[model][j + 1] = pose.copy()
+        return [self._put(self.keys.shadow_prediction, Prediction(
+            self.shadow_id, j + 1, 0, model, pose[:, 0].tolist(), pose[:, 1].tolist(), pose[:, 2].tolist()))]
 
     def _test(self, j: int, r: np.ndarray, valid: np.ndarray, motion: np.ndarray, after: Measured):
         """The drift test of the one-step residuals, given the displacements (n, 2) predicted: a
