@@ -1,12 +1,15 @@
 """Steps per second and recording growth of a lockstep run, quiet and under a flood, side by side
-in one run: a standby controller flooding 52 KB Diagnostics on its own key (an estimate of 360
-wires: well formed, over the 32 KiB limit, so the few its budget lets through are refused and
-recorded bounded), and wrong-step Commands on the active controller's key. Open mode (the run thread's budgets are the same in
-secure mode; access control only decides who may put where).
+in one run: a standby controller (alive: its liveliness token is declared before the quiet rate is
+measured) flooding 52 KB Diagnostics on its own key (an estimate of 360 wires: well formed, over
+the 32 KiB limit, so the few its budget lets through are refused and recorded bounded), the same
+under a name no liveliness token announces ("invented-name"), and wrong-step Commands on the
+active controller's key. Open mode (the run thread's budgets are the same in secure mode; access
+control only decides who may put where).
 
 Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
 Prints, per attack, the median over --runs of the quiet rate, the rate under attack, their ratio,
-and the recording's growth per second during the attack. The same flood on a key nobody
+and the recording's growth per second during the attack, and how often the twin muted a
+subscriber (`diagnostics_muted` events in the run). The same flood on a key nobody
 subscribes to ("unheard-key") measures what the attacker's own work costs a run it shares two
 cores with: no defence in the twin can do better than that ratio. Goals (issue: abuse by peers with
 credentials): >= 0.8 x the quiet rate, recording growth <= 1 MB/s.
@@ -31,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from busutil import StateWatcher, client_session, start_controller, start_twin, stop_all  # noqa: E402
 from nanowire_core.messages import encode_command, encode_json  # noqa: E402
+from twin.recording import read_recording  # noqa: E402
 
 
 def _diagnostics(name: str, n: int) -> bytes:
@@ -62,7 +66,7 @@ def _rate(watcher: StateWatcher, seconds: float) -> float:
     return (watcher.last_step - a) / seconds
 
 
-def one(attack: str, seconds: float) -> tuple[float, float, float]:
+def one(attack: str, seconds: float) -> tuple[float, float, float, int]:
     tmp = Path(tempfile.mkdtemp())
     rec = tmp / "run.mcap"
     twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero", record=rec)
@@ -70,6 +74,8 @@ def one(attack: str, seconds: float) -> tuple[float, float, float]:
     stop = threading.Event()
     try:
         with client_session(endpoint) as s:
+            if attack == "standby-diagnostics":  # a standby that is alive, as a controller is
+                token = s.liveliness().declare_token("nanowire/twin0/alive/controller/other")
             w = StateWatcher(s, n_wires=1)
             w.wait_step(200, timeout_s=120)
             quiet = _rate(w, seconds)
@@ -77,6 +83,8 @@ def one(attack: str, seconds: float) -> tuple[float, float, float]:
             blob = _diagnostics("other", 360)
             if attack == "standby-diagnostics":
                 target = (s, "nanowire/twin0/diagnostics/other", lambda i: blob, 6000.0, stop)
+            elif attack == "invented-name":
+                target = (s, "nanowire/twin0/diagnostics/intruder", lambda i: _diagnostics("intruder", 360), 6000.0, stop)
             elif attack == "unheard-key":  # the same flood on a key nobody subscribes to: the
                 # attacker's own cost on a machine it shares with the run, the floor of every ratio
                 target = (s, "nanowire/elsewhere/diagnostics/other", lambda i: blob, 6000.0, stop)
@@ -92,24 +100,30 @@ def one(attack: str, seconds: float) -> tuple[float, float, float]:
             stop.set()
             th.join(5)
             w.close()
+            if attack == "standby-diagnostics":
+                token.undeclare()
     finally:
         stop_all(twin, ctrl)
-    return quiet, attacked, growth
+    muted = sum(e["kind"] == "diagnostics_muted" for e in read_recording(rec).events())
+    return quiet, attacked, growth, muted
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--attack", choices=["standby-diagnostics", "active-key-commands", "unheard-key"], action="append")
+    ap.add_argument("--attack", choices=["standby-diagnostics", "invented-name", "active-key-commands", "unheard-key"],
+                    action="append")  # fmt: skip
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
-    for attack in args.attack or ["unheard-key", "standby-diagnostics", "active-key-commands"]:
+    print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    for attack in args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "active-key-commands"]:
         rows = np.array([one(attack, args.seconds) for _ in range(args.runs)])
-        q, a, g = np.median(rows, axis=0)
+        q, a, g, m = np.median(rows, axis=0)
         ratio = np.median(rows[:, 1] / rows[:, 0])
         print(f"{attack:22s} quiet {q:7.0f} steps/s  attacked {a:7.0f} steps/s  ratio {ratio:4.2f} "
-              f"(runs {', '.join(f'{r:.2f}' for r in rows[:, 1] / rows[:, 0])})  recording +{g:.2f} MB/s")
+              f"(runs {', '.join(f'{r:.2f}' for r in rows[:, 1] / rows[:, 0])})  recording +{g:.2f} MB/s  "
+              f"muted {m:.0f} times  (load {os.getloadavg()[0]:.1f})", flush=True)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,9 @@ contending with the run for the interpreter. What comes here is few and small:
   controller 20 a second per name and 256 KiB a second together, so that a standby with valid
   credentials that floods its own key can neither slow the run nor fill the disk; bursts of 256.
   Beyond, what arrives is dropped and counted (per controller for diagnostics).
+- what is heard at all (``Hearing``): a controller other than the active one that sends more than
+  twice its diagnostics budget in a second is muted, its subscriber undeclared for a hold-off,
+  since a budget that drops in the twin still lets the flood cost its transport and delivery.
 """
 
 from __future__ import annotations
@@ -138,10 +141,18 @@ class Inbox:
                     bucket = self._standby_buckets[name] = _Bucket(self._standby_rate, self._standby_rate)
                 if bucket is not None and bucket.take() and self._standby_bytes.take(size):
                     return False
-            self.dropped["other"] += 1
-            counted = name if name in self.dropped_diagnostics or len(self.dropped_diagnostics) < COUNTED_NAMES else "*"
-            self.dropped_diagnostics[counted] = self.dropped_diagnostics.get(counted, 0) + 1
+            self._count_dropped(name, 1)
             return True
+
+    def drop_diagnostics(self, name: str, n: int = 1) -> None:
+        """Diagnostics that reached the twin and are not taken (their subscriber is being muted)."""
+        with self._lock:
+            self._count_dropped(name, n)
+
+    def _count_dropped(self, name: str, n: int) -> None:
+        self.dropped["other"] += n
+        counted = name if name in self.dropped_diagnostics or len(self.dropped_diagnostics) < COUNTED_NAMES else "*"
+        self.dropped_diagnostics[counted] = self.dropped_diagnostics.get(counted, 0) + n
 
     def take_dropped_diagnostics(self) -> dict[str, int]:
         with self._lock:
@@ -152,3 +163,103 @@ class Inbox:
     def total_dropped(self) -> int:
         with self._lock:
             return sum(self.dropped.values())
+
+
+# Muting (the service undeclares the subscriber, so that Zenoh stops sending the flood to the twin)
+MUTE_MESSAGES = 40  # in one window: twice the per-name rate budget
+MUTE_BYTES = 512 * 1024  # in one window: twice the bytes budget of all standbys together
+MUTE_WINDOW_S = 1.0
+MUTE_FIRST_S = 1.0  # the first hold-off; doubled at each mute that follows a short hearing
+MUTE_MAX_S = 16.0
+MUTED_NAMES = 256  # hold-offs remembered: a peer dropping its token and coming back stays muted
+
+
+class _Heard:
+    __slots__ = ("messages", "bytes", "since", "hold_s", "until", "heard_again")
+
+    def __init__(self, now: float) -> None:
+        self.messages = self.bytes = 0
+        self.since = now
+        self.hold_s = 0.0  # the last hold-off; 0 before the first
+        self.until = 0.0  # muted until then
+        self.heard_again = now
+
+
+class Muted(NamedTuple):
+    """One mute: for how long, and what was counted before it (at least: a ring full of the flood
+    drops the oldest in Zenoh, uncounted)."""
+
+    who: str
+    seconds: float
+    messages: int
+    bytes: int
+    window_s: float
+
+
+class Hearing:
+    """The windows and hold-offs of the diagnostics subscribers that may be muted: one per
+    controller name (announced by its liveliness token) and "*" for the wildcard that hears
+    names without one. The run thread's alone. A subscriber is muted when what it brought in one
+    window passes MUTE_MESSAGES or MUTE_BYTES; the hold-off starts at MUTE_FIRST_S and doubles up
+    to MUTE_MAX_S while each hearing again ends in another mute within as long as the hold-off
+    before it, and starts over once a hearing lasted that long."""
+
+    def __init__(self) -> None:
+        self._heard: dict[str, _Heard] = {}
+        self.next_due = float("inf")  # the end of the earliest hold-off: nothing is due before
+
+    def count(self, who: str, size: int, now: float) -> bool:
+        """One message of size bytes taken from who's subscriber; True when who is over its
+        budget (to be muted)."""
+        h = self._heard.get(who)
+        if h is None:
+            if len(self._heard) >= MUTED_NAMES:
+                self._forget_one(now)
+            h = self._heard[who] = _Heard(now)
+        if now - h.since >= MUTE_WINDOW_S:
+            h.messages = h.bytes = 0
+            h.since = now
+        h.messages += 1
+        h.bytes += size
+        return h.messages > MUTE_MESSAGES or h.bytes > MUTE_BYTES
+
+    def also(self, who: str, messages: int, size: int) -> None:
+        """What waited in who's subscriber when it was muted, counted with its window."""
+        h = self._heard[who]
+        h.messages += messages
+        h.bytes += size
+
+    def mute(self, who: str, now: float) -> Muted:
+        h = self._heard[who]
+        behaved = h.hold_s == 0.0 or now - h.heard_again >= h.hold_s
+        h.hold_s = MUTE_FIRST_S if behaved else min(MUTE_MAX_S, 2 * h.hold_s)
+        h.until = now + h.hold_s
+        self.next_due = min(self.next_due, h.until)
+        return Muted(who, h.hold_s, h.messages, h.bytes, max(0.0, now - h.since))
+
+    def muted(self, who: str, now: float) -> bool:
+        h = self._heard.get(who)
+        return h is not None and now < h.until
+
+    def due(self, now: float) -> list[str]:
+        """Those whose hold-off is over and who are not heard again yet (heard_again marks it)."""
+        if now < self.next_due:
+            return []
+        waiting = [h.until for h in self._heard.values() if now < h.until]
+        self.next_due = min(waiting, default=float("inf"))
+        return [w for w, h in self._heard.items() if h.until and now >= h.until]
+
+    def heard_again(self, who: str, now: float) -> None:
+        h = self._heard[who]
+        h.until, h.heard_again = 0.0, now
+        h.messages = h.bytes = 0
+        h.since = now
+
+    def forget(self, who: str) -> None:
+        """who became active: never muted while it is, and its history starts over."""
+        self._heard.pop(who, None)
+
+    def _forget_one(self, now: float) -> None:
+        # the one heard the longest ago that is not muted now (else the oldest)
+        idle = [w for w, h in self._heard.items() if now >= h.until]
+        del self._heard[min(idle or self._heard, key=lambda w: self._heard[w].since)]

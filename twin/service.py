@@ -31,7 +31,7 @@ from nanowire_core.messages import (
     encode_json,
 )  # fmt: skip
 from twin.arbitration import Arbiter, Decision
-from twin.inbox import Inbox, Item
+from twin.inbox import MUTE_BYTES, MUTE_MESSAGES, MUTE_WINDOW_S, Hearing, Inbox, Item
 from twin.plant import open_plant
 from twin.run import SAFE, Run, bounded_name, peek_step, reject_key
 from twin.summary import RunSummary
@@ -49,7 +49,9 @@ COMMANDS_PER_WAKE = 1024  # commands taken in a row before the run thread looks 
 OTHERS_PER_WAKE = 256  # deferred refusals the run thread handles when its clock wakes it
 OTHERS_PER_STEP = 4  # ... and after each command it took
 ACTIVE_DIAGNOSTICS_RING = 256  # the active controller's diagnostics waiting; beyond, Zenoh drops the oldest
+STANDBY_DIAGNOSTICS_RING = 8  # another controller's, by name (a standby sends none but the tail of a switch)
 DIAGNOSTICS_RING = 64  # every controller's diagnostics waiting for the run thread; beyond, Zenoh drops
+HEARD_NAMES = 16  # standbys heard by name; the diagnostics of any more only through the wildcard
 MIN_WAKE_S = 0.001  # the clock thread's shortest wait, so that it never spins on a deadline being served
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
 
@@ -156,6 +158,8 @@ class TwinService:
         self._diagnostics_ring = None  # every controller's diagnostics, dropped in Zenoh beyond the ring
         self._active_diagnostics = None
         self._diagnostics_of: str | None = None
+        self._standby: dict[str, object] = {}  # a subscriber per live controller other than the active
+        self.hearing = Hearing()  # which of those, and the wildcard ("*"), are muted
         self._start_gate = start_gate
 
     # ---- what the run core and the status see ----
@@ -331,23 +335,28 @@ class TwinService:
             declared = [
                 # every controller's commands, in arrival order, for the run thread to take
                 s.declare_subscriber(keys.commands, zenoh.handlers.FifoChannel(COMMANDS_FIFO)),
-                # every controller's diagnostics into a ring that drops in Zenoh, not in Python: a
-                # standby flooding its own key costs the run no callbacks; the active controller's
-                # come through a ring of their own (_follow_active_diagnostics)
-                s.declare_subscriber(keys.all_diagnostics, zenoh.handlers.RingChannel(DIAGNOSTICS_RING)),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
                 s.declare_queryable(keys.select, self._on_select_query),
             ]
             # Status stays answerable until the session closes, so "finished" can be seen.
             s.declare_queryable(keys.control, self._on_control_query)
-            self._commands, self._diagnostics_ring = declared[0], declared[1]
+            self._commands = declared[0]
+            # the diagnostics of names without a liveliness token (a controller's own come through
+            # a subscriber by its name: _hear, _follow_active_diagnostics), into a ring that drops
+            # in Zenoh, not in Python
+            self._declare_wildcard()
             token = s.liveliness().declare_token(keys.alive_twin)
             try:
                 self._loop()
             finally:
                 with self._run_lock:
                     self._follow_active_diagnostics(None)
+                    for name in list(self._standby):
+                        self._standby.pop(name).undeclare()
+                    if self._diagnostics_ring is not None:
+                        self._diagnostics_ring.undeclare()
+                        self._diagnostics_ring = None
                     self.phase = FINISHED
                 token.undeclare()
                 for d in declared:
@@ -416,34 +425,125 @@ class TwinService:
                 self._dispatch(Item("diagnostics", active, sample.payload.to_bytes(), time.time_ns()))
 
     def _take_diagnostics(self, n: int = DIAGNOSTICS_RING) -> None:
-        """The active controller's diagnostics, and up to n of every controller's from the common
-        ring, the others' under their budgets."""
+        """The active controller's diagnostics, and up to n from each other subscriber, under
+        their budgets."""
         self._take_active_diagnostics()
-        active, ring = self._diagnostics_of, self._diagnostics_ring
-        for _ in range(min(n, DIAGNOSTICS_RING) if ring is not None else 0):
-            sample = ring.try_recv()
+        now = time.monotonic()
+        for name, sub in list(self._standby.items()):
+            self._take_others(name, sub, n, now)
+        if self._diagnostics_ring is not None:
+            self._take_others("*", self._diagnostics_ring, n, now)
+
+    def _take_others(self, who: str, sub, n: int, now: float) -> None:
+        """Up to n diagnostics from the subscriber of a controller other than the active one (who:
+        its name) or from the wildcard ("*"); muted at once when they pass their budget."""
+        active = self._diagnostics_of
+        for _ in range(min(n, DIAGNOSTICS_RING)):
+            sample = sub.try_recv()
             if sample is None:
                 return
-            name = str(sample.key_expr).rsplit("/", 1)[-1]
-            if name != active and not (sample.attachment is not None and self._replayed_here(sample)) \
-                    and not self.inbox.diagnostics_full(name, len(sample.payload), False):  # fmt: skip
+            name = who if who != "*" else str(sample.key_expr).rsplit("/", 1)[-1]
+            if who == "*" and (name == active or name in self._standby):
+                continue  # taken from its own subscriber
+            size = len(sample.payload)
+            if self.hearing.count(who, size, now):
+                self.inbox.drop_diagnostics(name)
+                self._mute(who, sub, now)
+                return
+            if not (sample.attachment is not None and self._replayed_here(sample)) \
+                    and not self.inbox.diagnostics_full(name, size, False):  # fmt: skip
                 self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
+
+    def _mute(self, who: str, sub, now: float) -> None:
+        """Stop hearing who (a controller other than the active one, or "*", the wildcard) for a
+        hold-off: its subscriber undeclared, Zenoh no longer sends what it puts to the twin (a
+        flood dropped here would still cost its transport and delivery), and it cannot be counted
+        meanwhile. What still waits in the ring is counted as dropped first."""
+        active, messages, size = self._diagnostics_of, 0, 0
+        for _ in range(ACTIVE_DIAGNOSTICS_RING):  # never more than a ring holds, while the flood goes on
+            sample = sub.try_recv()
+            if sample is None:
+                break
+            name = who if who != "*" else str(sample.key_expr).rsplit("/", 1)[-1]
+            if who == "*" and (name == active or name in self._standby):
+                continue
+            self.inbox.drop_diagnostics(name)
+            messages, size = messages + 1, size + len(sample.payload)
+        self.hearing.also(who, messages, size)
+        sub.undeclare()
+        if who == "*":
+            self._diagnostics_ring = None
+        else:
+            del self._standby[who]
+        m = self.hearing.mute(who, now)
+        heard = f"diagnostics of {who}" if who != "*" else "diagnostics of names without a liveliness token"
+        self.event("diagnostics_muted", controller=None if who == "*" else who, key=self.keys.diagnostics(who),
+                   muted_s=m.seconds, messages_at_least=m.messages, bytes_at_least=m.bytes, window_s=round(m.window_s, 3),
+                   budget={"messages": MUTE_MESSAGES, "bytes": MUTE_BYTES, "per_s": MUTE_WINDOW_S},
+                   reason=f"{heard} muted for {m.seconds:g} s: at least {m.messages} messages / {m.bytes} bytes "
+                          f"in the last {m.window_s:.2f} s, over the budget of {MUTE_MESSAGES} messages or "
+                          f"{MUTE_BYTES // 1024} KiB in {MUTE_WINDOW_S:g} s; while muted, what it sends does not "
+                          f"reach the twin and is not counted")  # fmt: skip
+
+    def _hear_again(self, now: float) -> None:
+        """Subscribers whose hold-off is over, declared again."""
+        for who in self.hearing.due(now):
+            self.hearing.heard_again(who, now)
+            if who == "*":
+                self._declare_wildcard()
+            else:
+                self._hear(who)
+
+    def _declare_wildcard(self) -> None:
+        import zenoh
+
+        if self._diagnostics_ring is None:
+            self._diagnostics_ring = self.session.declare_subscriber(
+                self.keys.all_diagnostics, zenoh.handlers.RingChannel(DIAGNOSTICS_RING))
+
+    def _hear(self, name: str) -> None:
+        """A subscriber of its own for a live controller other than the active one, unless it is
+        muted or HEARD_NAMES are heard already (then only the wildcard hears it)."""
+        import zenoh
+
+        if (name == self._diagnostics_of or name in self._standby or len(self._standby) >= HEARD_NAMES
+                or not NAME_PATTERN.fullmatch(name) or self.hearing.muted(name, time.monotonic())
+                or not self.arb.is_alive(name)):  # fmt: skip
+            return
+        self._standby[name] = self.session.declare_subscriber(
+            self.keys.diagnostics(name), zenoh.handlers.RingChannel(STANDBY_DIAGNOSTICS_RING))
+
+    def _unhear(self, name: str) -> None:
+        """A controller that is gone: what it sent taken, its subscriber undeclared."""
+        sub = self._standby.get(name)
+        if sub is not None:
+            self._take_others(name, sub, STANDBY_DIAGNOSTICS_RING, time.monotonic())
+            sub = self._standby.pop(name, None)  # (unless that muted it)
+            if sub is not None:
+                sub.undeclare()
 
     def _follow_active_diagnostics(self, name: str | None) -> None:
         """A ring of the active controller's diagnostics alone (they come once a step and must not
-        wait in the ring with the others'), moved when the active one changes; what waits in the
-        old one is taken first, unless the run is over (an answer to the final State is no step
-        of the run)."""
+        wait in the ring with the others', nor ever be muted), moved when the active one changes;
+        what waits is taken first, unless the run is over (an answer to the final State is no step
+        of the run). The one that was active is heard on as a standby in the ring it had."""
         import zenoh
 
         if name == self._diagnostics_of:
             return
-        if self._active_diagnostics is not None:
-            if name is not None:
-                self._take_diagnostics()
-            self._active_diagnostics.undeclare()
-            self._active_diagnostics = None
-        self._diagnostics_of = name
+        old, ring = self._diagnostics_of, self._active_diagnostics
+        if name is not None:
+            self._take_diagnostics()
+            own = self._standby.pop(name, None)
+            if own is not None:
+                own.undeclare()
+            self.hearing.forget(name)
+        self._active_diagnostics, self._diagnostics_of = None, name
+        if ring is not None:
+            if name is not None and self.arb.is_alive(old) and len(self._standby) < HEARD_NAMES:
+                self._standby[old] = ring
+            else:
+                ring.undeclare()
         if name is not None:
             self._active_diagnostics = self.session.declare_subscriber(
                 self.keys.diagnostics(name), zenoh.handlers.RingChannel(ACTIVE_DIAGNOSTICS_RING))
@@ -494,6 +594,8 @@ class TwinService:
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
+        if now >= self.hearing.next_due:
+            self._hear_again(now)
         if self.run_core.housekeeping(now):
             self._report_overload()
         if self.recorder is not None:
@@ -583,10 +685,13 @@ class TwinService:
 
     def _handle_alive(self, item: Item) -> None:
         self._carry_out(self.arb.came_alive(item.name, self.phase == RUNNING))
+        self._hear(item.name)
 
     def _handle_lost(self, item: Item) -> None:
         if self.phase == RUNNING and item.name == self.arb.active:
             self._lose_active("liveliness lost")
+        elif not self.arb.is_alive(item.name):  # (a token may come back before this is handled)
+            self._unhear(item.name)
 
     def _handle_select(self, item: Item) -> None:
         sel: _Selection = item.payload
@@ -652,6 +757,8 @@ class TwinService:
         """Safe voltages at once; then fail over or wait for a selection."""
         lost, decision = self.arb.lose()
         self._follow_active_diagnostics(decision.active)
+        if lost is not None:
+            self._hear(lost)  # still alive (only slow): heard on as a standby
         self.event("controller_lost", controller=lost, reason=why)
         self._latest = None
         if self.mode != "realtime":  # in realtime the clock takes the next step, with safe voltages
