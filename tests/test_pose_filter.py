@@ -110,7 +110,8 @@ def test_the_published_k_step_predictions_start_from_the_estimate(matched):
 def test_on_a_model_30_percent_off_the_estimate_follows_the_measurements():
     """The device's wires 30 % more mobile than the shadow's model says: a filter that trusted the
     model would lag behind them by more than the camera's noise; the one that matches its model's
-    error to its innovations stays closer to the truth than the measurements are."""
+    error to its innovations stays closer to the truth than the measurements are (one that took
+    the measurements as they are would be no closer)."""
     told = _scenario()
     wires = [dict(w) for w in told.to_dict()["wires"]]
     for w in wires:
@@ -118,4 +119,4 @@ def test_on_a_model_30_percent_off_the_estimate_follows_the_measurements():
         w["zeta_perp_V"] *= 1.3
     got = _follow(told.with_changes(wires=wires), told)
     estimates = {s: p for (s, h), p in got["predictions"].items() if h == 0}
-    assert _rms_to_truth(got, estimates) < _rms_to_truth(got, got["measured"])
+    assert _rms_to_truth(got, estimates) < 0.8 * _rms_to_truth(got, got["measured"])
