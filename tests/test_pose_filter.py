@@ -34,18 +34,25 @@ class _Sink:
         self.messages.append((topic, payload))
 
 
-def _follow(device, told) -> dict:
-    """The device run in process, its States and applied commands fed to a shadow told ``told``:
-    the measured, true and estimated positions and the published predictions, by step."""
+def _run(device) -> list[tuple[str, bytes]]:
+    """The device run in process: what it put on the bus and recorded, in order."""
     sink = _Sink()
     run_in_process(device, record=sink, stop_on_success=False)
+    return sink.messages
+
+
+def _follow(messages: list[tuple[str, bytes]], told, lost: tuple[int, ...] = ()) -> dict:
+    """The device's States (but those of the steps lost) and applied commands fed to a shadow
+    told ``told``: the measured, true and estimated positions and the published predictions, by step."""
     shadow = Shadow(told, "shadow0", DEVICE, estimator=None)
     got: dict = {"measured": {}, "truth": {}, "commands": {}, "predictions": {}}
     try:
-        for topic, payload in sink.messages:
+        for topic, payload in messages:
             kind = topic.rsplit("/", 1)[1]
             if kind in ("state", "truth"):
                 s = decode_state(payload)
+                if s.step in lost:
+                    continue
                 got["measured" if kind == "state" else "truth"][s.step] = np.column_stack([s.x_m, s.y_m, s.theta_rad])
             if kind == "state":
                 out = shadow.state(decode_state(payload))
@@ -73,9 +80,13 @@ def _rms_to_truth(got: dict, poses: dict) -> float:
 
 
 @pytest.fixture(scope="module")
-def matched():
-    sc = _scenario()
-    return _follow(sc, sc)
+def run():
+    return _run(_scenario())
+
+
+@pytest.fixture(scope="module")
+def matched(run):
+    return _follow(run, _scenario())
 
 
 def test_on_a_matched_model_the_estimate_is_well_inside_the_cameras_noise(matched):
@@ -117,6 +128,17 @@ def test_on_a_model_30_percent_off_the_estimate_follows_the_measurements():
     for w in wires:
         w["zeta_par_V"] *= 1.3
         w["zeta_perp_V"] *= 1.3
-    got = _follow(told.with_changes(wires=wires), told)
+    got = _follow(_run(told.with_changes(wires=wires)), told)
     estimates = {s: p for (s, h), p in got["predictions"].items() if h == 0}
     assert _rms_to_truth(got, estimates) < 0.8 * _rms_to_truth(got, got["measured"])
+
+
+def test_lost_states_are_bridged_by_the_model_not_a_fresh_start(run):
+    """Two States lost: the estimate goes on from the one before them through the commands applied
+    meanwhile, so the next is not the measurement taken as it is (a fresh start would be), and
+    it stays as close to the truth as without the loss."""
+    got = _follow(run, _scenario(), lost=(40, 41))
+    estimates = {s: p for (s, h), p in got["predictions"].items() if h == 0}
+    assert 40 not in estimates and 41 not in estimates and {39, 42, 43} <= set(estimates)
+    assert np.all(np.abs(estimates[42] - got["measured"][42])[:, :2] > 0)
+    assert _rms_to_truth(got, estimates) < 0.5 * CAMERA_SD

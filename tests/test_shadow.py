@@ -105,7 +105,8 @@ def test_a_matched_device_is_predicted_within_the_cameras_noise_and_raises_no_al
     # measured minus predicted: the camera's noise at both ends, 0.5 um each per coordinate
     assert 0.6e-6 < rms < 0.85e-6
     preds = _of(out, "shadow/prediction", Prediction)
-    assert preds[0].step == 2 and {p.horizon for p in preds} == {0, 1, 10}  # latency 1: step 1 to 2 is command 0
+    assert {p.horizon for p in preds} == {0, 1, 10}  # 0: the shadow's estimate of the poses
+    assert min(p.step for p in preds if p.horizon == 1) == 2  # latency 1: step 1 to 2 is command 0
 
 
 def test_a_wire_20_percent_faster_is_named_and_learnt():

@@ -247,21 +247,27 @@ class Shadow:
         return out
 
     def _estimate(self, j: int, model: str, wires: dict | None) -> list[tuple[str, bytes]]:
-        """The model's estimate of the poses measured at j + 1, from its estimate before through
-        the commands applied since; started afresh on the poses measured at j when there is none
-        to go on from (the first step, or a gap longer than the commands kept)."""
+        """The model's estimates of the poses measured at j and j + 1 that it does not have yet,
+        each from the estimate before through the commands applied since (a State lost before j
+        bridged by a longer prediction); started afresh on a measurement when there is none to
+        go on from (the first step, or a gap longer than the commands kept)."""
         f = self.filters.get(model)
         if f is None:
             f = self.filters[model] = PoseFilter(self.camera_var, self.step_var)
-        commands = self._commands(f.step, j + 1) if f.step is not None and f.step <= j else None
-        if commands is None:
-            self.estimates[model][j] = f.start(j, self.poses[j].poses).copy()
-            commands = self._commands(j, j + 1)
-        after = self.poses[j + 1]
-        pose = f.update(j + 1, self.plant.predict(f.pose, commands, wires), after.poses, after.detected)
-        self.estimates[model][j + 1] = pose.copy()
-        return [self._put(self.keys.shadow_prediction, Prediction(
-            self.shadow_id, j + 1, 0, model, pose[:, 0].tolist(), pose[:, 1].tolist(), pose[:, 2].tolist()))]
+        out = []
+        for k in (j, j + 1):
+            if f.step is not None and f.step >= k:
+                continue
+            measured = self.poses[k]
+            commands = self._commands(f.step, k) if f.step is not None else None
+            if commands is None:
+                f.start(k, measured.poses)
+            else:
+                f.update(k, self.plant.predict(f.pose, commands, wires), measured.poses, measured.detected)
+            pose = self.estimates[model][k] = f.pose.copy()
+            out.append(self._put(self.keys.shadow_prediction, Prediction(
+                self.shadow_id, k, 0, model, pose[:, 0].tolist(), pose[:, 1].tolist(), pose[:, 2].tolist())))
+        return out
 
     def _test(self, j: int, r: np.ndarray, valid: np.ndarray, motion: np.ndarray, after: Measured):
         """The drift test of the one-step residuals, given the displacements (n, 2) predicted: a
