@@ -10,8 +10,9 @@ Twin and the `zero` controller are real processes on loopback; the flood comes f
 Prints, per attack, the median over --runs of the quiet rate, the rate under attack, their ratio,
 and the recording's growth per second during the attack, and how often the twin muted a
 subscriber (`diagnostics_muted` events in the run). The same flood on a key nobody
-subscribes to ("unheard-key") measures what the attacker's own work costs a run it shares two
-cores with: no defence in the twin can do better than that ratio. Goals (issue: abuse by peers with
+subscribes to ("unheard-key", and "unheard-commands" for the commands' flood) measures what the
+attacker's own work costs a run it shares two cores with: no defence in the twin can do better
+than that ratio. Goals (issue: abuse by peers with
 credentials): >= 0.8 x the quiet rate, recording growth <= 1 MB/s.
 Usage: python bench/abuse.py [--runs R] [--seconds S]
 """
@@ -88,6 +89,9 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int]:
             elif attack == "unheard-key":  # the same flood on a key nobody subscribes to: the
                 # attacker's own cost on a machine it shares with the run, the floor of every ratio
                 target = (s, "nanowire/elsewhere/diagnostics/other", lambda i: blob, 6000.0, stop)
+            elif attack == "unheard-commands":  # the same for the active key's flood
+                target = (s, "nanowire/elsewhere/command/zero",
+                          lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
             else:
                 target = (s, "nanowire/twin0/command/zero",
                           lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
@@ -112,12 +116,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--attack", choices=["standby-diagnostics", "invented-name", "active-key-commands", "unheard-key"],
+    ap.add_argument("--attack", choices=["standby-diagnostics", "invented-name", "active-key-commands", "unheard-key",
+                                         "unheard-commands"],
                     action="append")  # fmt: skip
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    for attack in args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "active-key-commands"]:
+    for attack in args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "unheard-commands",
+                                  "active-key-commands"]:  # fmt: skip
         rows = np.array([one(attack, args.seconds) for _ in range(args.runs)])
         q, a, g, m = np.median(rows, axis=0)
         ratio = np.median(rows[:, 1] / rows[:, 0])

@@ -131,6 +131,9 @@ class TwinService:
         self._stop = threading.Event()
         self._pubs: dict[str, object] = {}
         self._command_chunk = len(keys.command) + 1  # where the controller's name starts in its key
+        self._keyed_for: str | None = None  # the active controller whose command key is _active_key
+        self._active_key: str | None = None
+        self._active_rejected_as: str | None = None  # its key as a refusal records it
         self._handlers = {
             "command": self._handle_command,
             "wrong_step": self._handle_wrong_step,
@@ -195,20 +198,34 @@ class TwinService:
     def _take_commands(self, sample, n: int = COMMANDS_PER_WAKE) -> bool:
         """This command and up to n - 1 waiting behind it: the active controller's handled at
         once, the rest refused from what is cheap to see or deferred. True when the clock thread's
-        wake-up was among them."""
-        commands, woken = self._commands, False
+        wake-up was among them. A command on the active key is told from the rest by its key
+        alone, and in lockstep refused from its step alone (a flood on that key is taken here, one
+        message at a time, and each costs the run what this loop spends on it)."""
+        commands, woken, run, stop = self._commands, False, self.run_core, self._stop
+        active = self.arb.active
+        if active != self._keyed_for:
+            self._keyed_for = active
+            self._active_key = None if active is None else self.keys.command_for(active)
+            self._active_rejected_as = None if active is None else reject_key(self.keys, "command", active)
+        active_key, lockstep = self._active_key, self.mode == "lockstep" and self.phase == RUNNING
         for i in range(n):
             if i:
                 sample = commands.try_recv()
-            if sample is None or self._done or self._stop.is_set():  # the run's end comes first
+            if sample is None or run.done or stop.is_set():  # the run's end comes first
                 break
             try:
-                woken = self._take_command(sample) or woken
+                if sample.attachment is None and str(sample.key_expr) == active_key:
+                    payload = sample.payload.to_bytes()
+                    if not (lockstep and self._refused_step(payload)):
+                        self._take_active(Item("command", active, payload, time.monotonic()))
+                else:
+                    woken = self._take_command(sample) or woken
             except Exception:  # one bad sample must not end the run
                 log.exception("taking a command")
         return woken
 
     def _take_command(self, sample) -> bool:
+        """A command not plainly the active controller's (another key, or an attachment)."""
         attachment = sample.attachment
         if attachment is not None:
             if attachment.to_bytes() == self._wake_token:
@@ -219,25 +236,31 @@ class TwinService:
         if name == self.arb.active:
             item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
             if not self._wrong_step(item):
-                # its diagnostics of the steps before first: several steps may be taken here in
-                # a row, and an answer to the final State must not be taken after the last
-                self._take_active_diagnostics()
-                self._dispatch(item)
+                self._take_active(item)
         else:  # foreign commands: refused when the run thread has time, at a bounded rate
             self.inbox.defer(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
         return False
 
+    def _take_active(self, item: Item) -> None:
+        # its diagnostics of the steps before first: several steps may be taken in one drain of
+        # the channel, and an answer to the final State must not be taken after the last
+        self._take_active_diagnostics()
+        self._dispatch(item)
+
     def _wrong_step(self, item: Item) -> bool:
+        if self.mode != "lockstep" or self.phase != RUNNING or self.run_core is None:
+            return False
+        return self._refused_step(item.payload)
+
+    def _refused_step(self, payload: bytes) -> bool:
         """Lockstep: a command on the active key for another step than the current one, refused
         from its step alone, so that a flood on the active key costs the run little; the first of
         each second are recorded whole (with the steps compared), the rest only counted."""
-        if self.mode != "lockstep" or self.phase != RUNNING or self.run_core is None:
-            return False
-        step, current = peek_step(item.payload), self.run_core.step
+        step, current = peek_step(payload), self.run_core.step
         if step is None or step == current:
             return False  # not a number, or the current step: the full check decides
-        if not self.run_core.count_rejection(reject_key(self.keys, "command", item.name)):
-            self.inbox.defer(Item("wrong_step", item.name, (item.payload, step, current), item.t))
+        if not self.run_core.count_rejection(self._active_rejected_as):
+            self.inbox.defer(Item("wrong_step", self._keyed_for, (payload, step, current), time.monotonic()))
         return True
 
     def _replayed_here(self, sample) -> bool:
