@@ -98,3 +98,25 @@ def test_a_flooding_standby_is_muted_heard_again_and_followed_when_active(tmp_pa
     recorded = {m["step"] for _, m in r.messages[KEY]}
     assert len(driven) >= 50 and len(driven - recorded) <= 1, (len(driven), len(driven - recorded))
     assert not [e for e in r.events() if e["kind"] in ("timeout", "safe", "controller_lost")]
+
+
+def test_the_hold_off_doubles_while_the_flood_goes_on_and_starts_over_once_it_behaved():
+    from twin.inbox import MUTE_FIRST_S, MUTE_MAX_S, Hearing
+
+    h, now, holds = Hearing(), 100.0, []
+    for _ in range(7):  # heard again, and at once over the budget again
+        assert not any(h.count("x", 10, now) for _ in range(MUTE_MESSAGES)), "within the budget"
+        assert h.count("x", 10, now), "one more is over it"
+        m = h.mute("x", now)
+        holds.append(m.seconds)
+        assert h.muted("x", now + m.seconds / 2) and h.due(now + m.seconds / 2) == []
+        now += m.seconds
+        assert h.due(now) == ["x"]
+        h.heard_again("x", now)
+    assert holds == [min(MUTE_FIRST_S * 2**k, MUTE_MAX_S) for k in range(7)]
+    assert m.messages == MUTE_MESSAGES + 1 and m.bytes == 10 * (MUTE_MESSAGES + 1)
+    now += MUTE_MAX_S  # it behaved for as long as its last hold-off
+    assert not h.muted("x", now)
+    while not h.count("x", 1, now):
+        pass
+    assert h.mute("x", now).seconds == MUTE_FIRST_S

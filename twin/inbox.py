@@ -18,7 +18,7 @@ contending with the run for the interpreter. What comes here is few and small:
   credentials that floods its own key can neither slow the run nor fill the disk; bursts of 256.
   Beyond, what arrives is dropped and counted (per controller for diagnostics).
 - what is heard at all (``Hearing``): a controller other than the active one that sends more than
-  twice its diagnostics budget in a second is muted, its subscriber undeclared for a hold-off,
+  several times its diagnostics budget in a second is muted, its subscriber undeclared for a hold-off,
   since a budget that drops in the twin still lets the flood cost its transport and delivery.
 """
 
@@ -166,7 +166,9 @@ class Inbox:
 
 
 # Muting (the service undeclares the subscriber, so that Zenoh stops sending the flood to the twin)
-MUTE_MESSAGES = 40  # in one window: twice the per-name rate budget
+# in one window: five times the per-name rate budget (a few stray messages beyond the budget, as
+# a hostile peer's odd burst or the tail of a switch, are dropped and counted, not muted)
+MUTE_MESSAGES = 100
 MUTE_BYTES = 512 * 1024  # in one window: twice the bytes budget of all standbys together
 MUTE_WINDOW_S = 1.0
 MUTE_FIRST_S = 1.0  # the first hold-off; doubled at each mute that follows a short hearing
