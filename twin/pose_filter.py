@@ -17,9 +17,9 @@ keeps its prior.
 The model's error is what keeps the filter on the measurements when the model is wrong (an
 uncalibrated twin is up to 30 % off the device). A filter that trusted a wrong model would lag
 behind a wire by many times the camera's noise; so s is not assumed but matched, per wire and for
-positions and heading apart, to the innovations: over the last 1 / ADAPT_RATE measured steps (moving
-averages) the mean squared innovation is what the noise explains (m q + P + c) plus s^2 times the
-mean squared predicted displacement, which gives s^2. It stays within [MODEL_ERROR, MODEL_ERROR_MAX]:
+positions and heading apart, to the innovations: over the last 1 / ADAPT_RATE measured steps
+(moving averages over the drift test's window) the mean squared innovation is what the noise
+explains (m q + P + c) plus s^2 times the mean squared predicted displacement, which gives s^2. It stays within [MODEL_ERROR, MODEL_ERROR_MAX]:
 at least the relative error of a model with the right parameters. A matched model thus gets a small
 gain and an estimate well inside the camera's noise; a wrong one a larger gain, and an estimate
 that follows the measurements. An innovation beyond RESTART_SIGMA standard deviations (a wire the
@@ -32,8 +32,11 @@ from __future__ import annotations
 import numpy as np
 
 from controller_service.estimation import MODEL_ERROR, RESTART_SIGMA
+from twin.drift import WINDOW
 
-ADAPT_RATE = 0.05  # the innovations' moments are averaged over about 20 measured steps (2 s at 10 steps/s)
+# the innovations' moments are averaged over the drift test's window (50 measured steps, 5 s): the
+# time the shadow takes to judge its model either way (over 20 steps the calibrated estimate was noisier)
+ADAPT_RATE = 1 / WINDOW
 MODEL_ERROR_MAX = 1.0  # a model error of the motion itself: the prior is then little more than a guess
 
 
