@@ -7,9 +7,9 @@ active controller's key. Open mode (the run thread's budgets are the same in sec
 control only decides who may put where).
 
 Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
-Prints, per attack, the median over --runs of the quiet rate, the rate under attack, their ratio,
-and the recording's growth per second during the attack, and how often the twin muted a
-subscriber (`diagnostics_muted` events in the run). The same flood on a key nobody
+Prints, per attack, the median over --runs (every attack once a round) of the quiet rate, the
+rate under attack, their ratio, and the recording's growth per second during the attack, and how
+often the twin muted a subscriber (`diagnostics_muted` events in the run). The same flood on a key nobody
 subscribes to ("unheard-key", and "unheard-commands" for the commands' flood) measures what the
 attacker's own work costs a run it shares two cores with: no defence in the twin can do better
 than that ratio. Goals (issue: abuse by peers with
@@ -122,14 +122,21 @@ def main() -> None:
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    for attack in args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "unheard-commands",
-                                  "active-key-commands"]:  # fmt: skip
-        rows = np.array([one(attack, args.seconds) for _ in range(args.runs)])
+    attacks = args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "unheard-commands",
+                              "active-key-commands"]  # fmt: skip
+    # every attack once a round, so that a load that changes meanwhile falls on all of them alike
+    results: dict[str, list] = {attack: [] for attack in attacks}
+    for _ in range(args.runs):
+        for attack in attacks:
+            results[attack].append(one(attack, args.seconds))
+    for attack in attacks:
+        rows = np.array(results[attack])
         q, a, g, m = np.median(rows, axis=0)
         ratio = np.median(rows[:, 1] / rows[:, 0])
         print(f"{attack:22s} quiet {q:7.0f} steps/s  attacked {a:7.0f} steps/s  ratio {ratio:4.2f} "
               f"(runs {', '.join(f'{r:.2f}' for r in rows[:, 1] / rows[:, 0])})  recording +{g:.2f} MB/s  "
-              f"muted {m:.0f} times  (load {os.getloadavg()[0]:.1f})", flush=True)
+              f"muted {m:.0f} times")
+    print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":
