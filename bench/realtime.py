@@ -1,11 +1,12 @@
 """MPC in realtime over the bus: the share of steps answered with a fallback (the worker's budget
-overrun or a failed solve), the solve median and whether every wire arrived, for random family
-cases (drawn with --seed), each scheme on the same cases in the same run.
+overrun or a failed solve), the solve median and p95, the median of the real-time iteration's
+iterations a step, and whether every wire arrived, for random family cases (drawn with --seed),
+each variant on the same cases in the same run.
 
 Each case is written as a scenario file with [run] mode = "realtime" and run by ``twin run`` (twin,
 FMU and controller worker as separate processes on Zenoh); the figures are read back from its
-recording (``diagnostics()``'s "fallback"). Usage:
-  python bench/realtime.py [--sizes 2x3:12,3x3:18,5x5:25] [--schemes full,rti] [--seed 7]
+recording (``diagnostics()``'s "fallback"). Variants as bench/mpc_solve.py's. Usage:
+  python bench/realtime.py [--sizes 2x3:12,3x3:18,5x5:25] [--variants "full=scheme:full;rti=scheme:rti"] [--seed 7]
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
+from mpc_solve import DEFAULT_VARIANTS, parse_variants  # noqa: E402
 
 from nanowire_core.scenario import Scenario  # noqa: E402
 from twin.recording import read_recording  # noqa: E402
@@ -31,12 +33,16 @@ DEFAULT_SIZES = "2x3:12,3x3:18"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default=DEFAULT_SIZES, help=f"rowsxcols:wires (default {DEFAULT_SIZES}; 5x5:25 too if time allows)")
-    ap.add_argument("--schemes", default="full,rti")
+    ap.add_argument("--variants", default=DEFAULT_VARIANTS, help="name=setting:value+...;... (MPC settings)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--max-steps", type=int, default=3000)
     args = ap.parse_args()
-    print("| array | wires | scheme | steps | fallback steps | share | solve median (ms) | arrived |")
-    print("|---|---|---|---|---|---|---|---|")
+    variants = parse_variants(args.variants)
+    for name, settings in variants:
+        print(f"  {name}: {settings or 'defaults'}")
+    print("| array | wires | variant | steps | fallback steps | share | solve median (ms) | p95 (ms) | iterations "
+          "(median) | arrived |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(prefix="realtime-") as tmp:
         for item in args.sizes.split(","):
             shape, wires = item.split(":")
@@ -44,17 +50,18 @@ def main() -> None:
             fam = Family(name=f"rt-{rows}x{cols}-{wires}", base="paper-mpc-4", rows=rows, cols=cols,
                          wires=(int(wires), int(wires)), max_steps=args.max_steps)  # fmt: skip
             case = family_scenario(fam, 0, args.seed)
-            for scheme in args.schemes.split(","):
-                row = run_realtime(case, scheme, Path(tmp) / f"{rows}x{cols}-{wires}-{scheme}")
-                print(f"| {rows} x {cols} | {wires} | {scheme} | {row['steps']} | {row['fallbacks']} | "
+            for name, settings in variants:
+                row = run_realtime(case, settings, Path(tmp) / f"{rows}x{cols}-{wires}-{name}")
+                print(f"| {rows} x {cols} | {wires} | {name} | {row['steps']} | {row['fallbacks']} | "
                       f"{100 * row['fallbacks'] / max(row['steps'], 1):.1f} % | {row['median_ms']:.1f} | "
-                      f"{row['arrived']} |", flush=True)
+                      f"{row['p95_ms']:.1f} | {row['iterations']} | {row['arrived']} |", flush=True)
 
 
-def run_realtime(case: dict, scheme: str, stem: Path) -> dict:
-    """One realtime bus run of the case with the MPC's scheme: its steps, fallbacks, median solve."""
+def run_realtime(case: dict, settings: dict, stem: Path) -> dict:
+    """One realtime bus run of the case with the MPC's settings: its steps, fallbacks, solve
+    median and p95, median iterations."""
     scenario = {**case, "run": {**case.get("run", {}), "mode": "realtime"},
-                "controller": {**case.get("controller", {}), "name": "mpc", "scheme": scheme}}  # fmt: skip
+                "controller": {**case.get("controller", {}), "name": "mpc", **settings}}  # fmt: skip
     path, record = stem.with_suffix(".toml"), stem.with_suffix(".mcap")
     path.write_text(Scenario.from_dict(scenario).to_toml())
     out = subprocess.run(["twin", "run", str(path), "--record", str(record), "--force", "--json"],
@@ -63,8 +70,11 @@ def run_realtime(case: dict, scheme: str, stem: Path) -> dict:
     diags = read_recording(record).diagnostics() if record.exists() else []
     fallbacks = sum(bool(d.get("fallback")) for d in diags)
     times = [d["solve_time_s"] for d in diags if d.get("solve_time_s") is not None]
+    iterations = [d["extra"]["iterations"] for d in diags if isinstance(d.get("extra"), dict) and "iterations" in d["extra"]]
     return {"steps": len(diags), "fallbacks": fallbacks, "arrived": bool(summary.get("success")),
-            "median_ms": 1e3 * float(np.median(times)) if times else float("nan")}
+            "median_ms": 1e3 * float(np.median(times)) if times else float("nan"),
+            "p95_ms": 1e3 * float(np.percentile(times, 95)) if times else float("nan"),
+            "iterations": f"{np.median(iterations):g}" if iterations else "-"}
 
 
 if __name__ == "__main__":

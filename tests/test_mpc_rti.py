@@ -1,5 +1,6 @@
-"""The MPC's real-time iteration (scheme = "rti"): checked settings, the curvature it learns, and
-on six wires an answer every step within the step budget, no fallback, arriving."""
+"""The MPC's real-time iteration (scheme = "rti"): checked settings, its exact Hessian against
+finite differences, and on six wires an answer every step within the step budget, no fallback,
+arriving."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from controller_service.mpc import MPCSettings
-from controller_service.mpc.rti import _secant_update
+from controller_service.mpc import MPCSettings, RTIProblem, separation_parameters
+from controller_service.mpc.problem import UM
+from controller_service.nominal import NominalModel
 from nanowire_core.scenario import load_scenario
 from twin.inprocess import run_in_process
 
@@ -30,20 +32,46 @@ def test_scheme_is_validated() -> None:
         MPCSettings.from_controller({"scheme": "rti", "rti_time_s": 0})
     with pytest.raises(ValueError, match="controller.rti_iterations"):
         MPCSettings.from_controller({"scheme": "rti", "rti_iterations": 0})
+    with pytest.raises(ValueError, match="controller.rti_tol"):
+        MPCSettings.from_controller({"scheme": "rti", "rti_tol": 0})
     s = MPCSettings.from_controller({"scheme": "rti", "heading_model": "ac"})
     with pytest.raises(ValueError, match="controller.scheme"):
         s.check_structure(4, 6)
 
 
-def test_secant_update_meets_the_secant_condition() -> None:
-    rng = np.random.default_rng(3)
-    J, J_new, r_new = rng.normal(size=(8, 4)), rng.normal(size=(8, 4)), rng.normal(size=8)
-    s = rng.normal(size=4)
-    S = _secant_update(np.zeros((4, 4)), s, J, r_new, J_new)
-    np.testing.assert_allclose(S @ s, (J_new - J).T @ r_new, rtol=1e-10)
-    np.testing.assert_allclose(S, S.T)
-    # a zero step teaches nothing
-    assert np.array_equal(_secant_update(S, np.zeros(4), J, r_new, J_new), S)
+@pytest.mark.parametrize("heading_model", ["full", "ac"])
+def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> None:
+    """J'J plus the curvature put together from the wires' small Hessians is the Hessian of half
+    the cost plus the pair rows' multipliers times the rows (alignment weighed, pairs kept apart),
+    by central differences of its gradient; Gauss-Newton's J'J alone is far from it."""
+    sc = load_scenario("paper-mpc-4")
+    settings = {"scheme": "rti", "compile": False, "heading_model": heading_model, "w_alignment": 10.0,
+                "alignment": "soft", "rti_iterations": 1}  # fmt: skip
+    sc = sc.with_changes(controller={**sc.controller, **settings})
+    seen = []
+    solve = RTIProblem.solve
+    monkeypatch.setattr(RTIProblem, "solve", lambda pr, w0, p, lam=None: seen.append(np.array(p)) or solve(pr, w0, p, lam))
+    run_in_process(sc, "mpc", max_steps=3)
+    pr = RTIProblem(NominalModel(sc), MPCSettings.from_controller(settings), separation=True)
+    p = seen[-1]
+    x0 = p[: 2 * pr.n].reshape(2, pr.n).T  # the observed positions, um
+    Ax, Ay, R = separation_parameters(x0, sc.targets_m() / UM, np.array([w.length_um for w in sc.wires]), 1.5, pr.P)
+    p = np.concatenate([p, Ax.ravel(order="F"), Ay.ravel(order="F"), R])
+    rng = np.random.default_rng(5)
+    U = rng.uniform(-0.8, 0.8, pr.N * pr.m)
+    pr._nu = -rng.uniform(0.0, 50.0, pr.N * pr.P)  # CasADi's sign for rows at their lower bound
+
+    def gradient(V: np.ndarray) -> np.ndarray:
+        r, J, c, C = pr._linearised(V, p)[:4]
+        return J.T @ r + C.T @ pr._nu
+
+    h = 1e-6
+    fd = np.array([(gradient(U + h * e) - gradient(U - h * e)) / (2 * h) for e in np.eye(U.size)])
+    fd = 0.5 * (fd + fd.T)
+    here = pr._linearised(U, p)
+    J = here[1]
+    assert np.linalg.norm(J.T @ J + pr._exact_curvature(*here[6:]) - fd) <= 1e-5 * np.linalg.norm(fd)
+    assert np.linalg.norm(J.T @ J - fd) >= 0.1 * np.linalg.norm(fd)
 
 
 def test_rti_answers_every_step_within_budget_and_arrives() -> None:
@@ -59,9 +87,10 @@ def test_rti_answers_every_step_within_budget_and_arrives() -> None:
     r = run_in_process(sc, "mpc", max_steps=ARRIVAL_STEPS, on_command=seen)
     assert r.summary.success, f"not arrived within {ARRIVAL_STEPS} steps"
     assert not any(d.fallback for d in diags)
-    assert all(d.extra["solver"] == "rti" and 1 <= d.extra["iterations"] <= 3 for d in diags)
-    # The work of a step is bounded by count (at most rti_iterations small QPs and four
-    # linearisations each, asserted above); its time is bench/mpc_solve.py's, with its spread. Here
+    limit = MPCSettings().rti_iterations
+    assert all(d.extra["solver"] == "rti" and 1 <= d.extra["iterations"] <= limit for d in diags)
+    # The work of a step is bounded by count (at most rti_iterations small QPs, a linearisation
+    # and a Hessian each, asserted above); its time is bench/mpc_solve.py's, with its spread. Here
     # only that the process's CPU time per step (controller and plant), which load inflates less
     # than wall time, stays inside the realtime step budget it is meant for.
     per_step = np.diff(cpu)

@@ -11,7 +11,7 @@ Every step the controller solves, from the observed poses,
 
 and applies u(0). Distances in um and voltages in V, so q is per um^2 and r per V^2. The package
 by idea: ``settings`` (the [controller] keys, checked), ``problem`` (the NLP, built in named
-stages, solved in a killable child), ``rti`` (the same prediction by one real-time iteration a
+stages, solved in a killable child), ``rti`` (the same prediction by a few real-time iterations a
 step, ``scheme = "rti"``), ``separation`` (keeping wires apart), ``controller`` (the step). Each setting, and the tuning behind it: docs/controllers.md.
 """
 

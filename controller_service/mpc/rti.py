@@ -1,13 +1,14 @@
-"""The MPC's real-time iteration (``scheme = "rti"``): one Gauss-Newton SQP step per control step,
-in the manner of acados' RTI, over the same prediction as the full solve.
+"""The MPC's real-time iteration (``scheme = "rti"``): a few SQP iterations per control step,
+in the manner of acados' RTI, over the same prediction as the full solve, none begun past a deadline.
 
-Each step the shifted last plan is simulated from the observed poses (so the linearisation has no
-shooting gaps), the cost's residuals and the kept-apart rows are linearised in the voltages along
-that trajectory (condensed: the voltages are the only unknowns), and one dense convex QP, the voltage
-bounds and the pair rows its constraints, gives the step to the new plan. Its work is fixed: one
-evaluation of the compiled linearisation and one small QP, no iterations to converge, so it answers
-within its budget every step. The receding horizon iterates it: each control step refines the plan
-the last one left. Why this and not CasADi's sqpmethod: docs/controllers.md.
+Each step the shifted last plan is simulated from the observed poses (single shooting: no gaps),
+the cost's residuals and the kept-apart rows are linearised in the voltages along that trajectory
+(condensed: the voltages are the only unknowns), and the exact Hessian of the Lagrangian in the
+voltages is put together from every wire's and stage's own small Hessian (the multipliers of the
+steps are the simulation's adjoints, those of the pair rows the last QP's). A dense convex QP
+(that Hessian, each eigenvalue by its magnitude; the voltage bounds within a trust region; the
+pair rows) gives a step, taken where the true cost falls; the trust region follows how well the
+QP predicted it. Why this and not CasADi's sqpmethod, and why a trust region: docs/controllers.md.
 """
 
 from __future__ import annotations
@@ -19,22 +20,27 @@ import casadi as ca
 import numpy as np
 
 from controller_service.compiled import CompileError, compiled_functions
-from controller_service.mpc.problem import GAINS_PER_FIELD_MODEL, MPCProblem, _Dynamics, _Symbols
+from controller_service.mpc.problem import E_REF, GAINS_PER_FIELD_MODEL, MPCProblem, _Dynamics, _Symbols, _wire_step
 from controller_service.mpc.settings import MPCSettings
-from controller_service.nominal import NominalModel
+from controller_service.nominal import WIRE_PARAMETERS, NominalModel
+from plant_fmu import physics
 
 __all__ = ["RTIProblem", "compile_rti"]
 
-QP_MAX_ITER = 200  # active-set changes of one QP: a bound on its work, never reached in the benches
-LINE_SEARCH_HALVINGS = 3  # each trial is one evaluation of the linearisation, reused when accepted
+QP_TOL = 1e-6  # how far the QP's answer may lie outside its bounds and rows and still be taken
 MIN_CURVATURE = 1e-3  # the QP's Hessian eigenvalues are raised to this (the cost per (u / u_bound)^2)
+# The trust region (in u_bound, on every voltage of the plan): quartered where the true cost fell by
+# less than a quarter of the QP's prediction, doubled (up to the whole range, 2) where by more than
+# three quarters at its edge; each control step begins at rti_step.
+TR_SHRINK_BELOW, TR_GROW_ABOVE, TR_MIN, TR_MAX = 0.25, 0.75, 1e-4, 2.0
 
 
 class RTIProblem(MPCProblem):
-    """The prediction of ``MPCProblem`` solved by one real-time iteration a step.
+    """The prediction of ``MPCProblem`` solved by a few real-time iterations a step.
 
     It takes the same parameter vector and gives its plan in the same decision layout, so the
-    controller steps it as it steps the full solve; ``solve`` ignores the multipliers."""
+    controller steps it as it steps the full solve; ``solve`` ignores the multipliers passed (the
+    steps' are the adjoints, computed; the pair rows' it keeps itself)."""
 
     def __init__(self, model: NominalModel, s: MPCSettings, separation: bool = False,
                  compile_now: bool = True) -> None:  # fmt: skip
@@ -47,128 +53,199 @@ class RTIProblem(MPCProblem):
         self.wires = model.wire_parameter_matrix().ravel(order="F")
         self.simulate = self._simulator(sym, dyn, gains)
         self.linearise = self._linearisation(sym, dyn, sym.parameters(gains))
+        self.trial = self._trial_cost(sym, dyn, sym.parameters(gains))
         self.solver_name, self.compiled, self._child = "rti", "no (compile = false)", None
         name = f"mpc_rti_{self.n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
-        self.to_compile = (name, self.linearise) if s.compile else None
+        self.to_compile = [(f"{name}_{f.name()}", f) for f in (self.linearise, self.trial)] if s.compile else None
         self._qp = _dense_qp(self.N * self.m, self.N * self.P)
-        self._curvature: np.ndarray | None = None  # the residuals' curvature learnt (_secant_update)
-        self._buffer: _Buffer | None = None
+        self._nu = np.zeros(self.N * self.P)  # the pair rows' multipliers of the last QP
+        self._buffers: dict = {}  # a _Buffer per function, by name
         if compile_now:
             compile_rti([self])
 
-    def _linearisation(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
-        """(U stacked by stage, parameters) -> the cost residuals r (cost = |r|^2), dr/dU, the pair
-        rows c >= 0 of stages 1..N, dc/dU, and the simulated fields and states (N columns)."""
-        s, n, N, m, ub = self.s, self.n, self.N, self.m, self.model.u_bound
-        Uv = ca.MX.sym("U", N * m)
+    def _prediction(self, sym: _Symbols, dyn: _Dynamics, Uv: ca.MX, nu: ca.MX | None = None) -> dict:
+        """The plan Uv simulated from X_0, stage by stage: the cost residuals r (cost = |r|^2), the
+        pair rows c >= 0 of stages 1..N, each stage's starting state and field, the states after
+        it; with the pair multipliers nu, also the gaps (symbols, zero when evaluated) added to the
+        states, the Lagrangian (the cost plus twice nu' c, so that its Hessian is twice the QP's), and
+        each stage's alignment multipliers and (the AC model's) headings."""
+        s, n, N, m, ub, P = self.s, self.n, self.N, self.m, self.model.u_bound, self.P
         wq = ca.vertcat(sym.Wq, sym.Wq)
-        res, rows, es, xs = [], [], [], []
-        xk = sym.X0
+        out = {k: [] for k in ("res", "rows", "starts", "es", "xs", "gaps", "mus", "ths")}
+        lagrangian, xk = 0, sym.X0
         for j in range(N):
             uj = Uv[j * m : (j + 1) * m]
             ek = dyn.field(xk, uj)
+            out["starts"].append(xk)
+            out["es"].append(ek)
             xk, align = dyn.stage(xk, ek, j)
+            if nu is not None:
+                out["gaps"].append(ca.MX.sym(f"gap{j + 1}", self.nx))
+                xk = xk + out["gaps"][-1]
+                out["mus"].append(2 * s.w_alignment * align.T if align is not None else ca.MX.zeros(1, n))
+                if self.full:
+                    out["ths"].append(ca.MX.zeros(1, n))
+                else:
+                    rate = physics.ac_rotation_rate(dyn.wire("epsilon"), dyn.wire("omega_ac"), dyn.wire("ac_scale"))
+                    out["ths"].append((sym.th0 + rate * (j * self.model.dt)).T)
             q = s.q_position + (s.q_terminal if j == N - 1 else 0.0)
-            res.append(math.sqrt(q) * wq * (xk[: 2 * n] - sym.T))
-            res.append(math.sqrt(s.r_voltage) * ub * uj)
+            out["res"].append(math.sqrt(q) * wq * (xk[: 2 * n] - sym.T))
+            out["res"].append(math.sqrt(s.r_voltage) * ub * uj)
             if align is not None:  # soft alignment (hard is refused with this scheme)
-                res.append(math.sqrt(s.w_alignment) * align)
-            if self.P:
-                rows.append(dyn.apart(xk))
-            es.append(ek if self.lift else ca.MX(0, 1))
-            xs.append(xk)
-        r, c = ca.vertcat(*res), ca.vertcat(*rows) if rows else ca.MX(0, 1)
-        return ca.Function(
-            "rti_linearisation", [Uv, p],
-            [r, ca.densify(ca.jacobian(r, Uv)), c, ca.densify(ca.jacobian(c, Uv)), ca.horzcat(*es), ca.horzcat(*xs)],
-        )  # fmt: skip: per-wire functions mapped, as the full NLP's, so its C stays small
+                out["res"].append(math.sqrt(s.w_alignment) * align)
+            if P:
+                out["rows"].append(dyn.apart(xk))
+                if nu is not None:  # the QP's rows C d >= -c carry multipliers <= 0 in f + nu' c (CasADi's sign)
+                    lagrangian += 2 * ca.dot(nu[j * P : (j + 1) * P], out["rows"][-1])
+            out["xs"].append(xk)
+        out["r"] = ca.vertcat(*out["res"])
+        out["c"] = ca.vertcat(*out["rows"]) if out["rows"] else ca.MX(0, 1)
+        out["lagrangian"] = lagrangian + ca.sumsqr(out["r"])
+        return out
 
-    def use_compiled(self, result) -> None:
-        if isinstance(result, CompileError):
-            self.compiled = f"no: {result}"
+    def _trial_cost(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
+        """(U, parameters) -> the cost residuals: all a trial plan needs, at a fraction of the rest."""
+        Uv = ca.MX.sym("U", self.N * self.m)
+        return ca.Function("rti_trial", [Uv, p], [self._prediction(sym, dyn, Uv)["r"]])
+
+    def _linearisation(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
+        """(U stacked by stage, pair multipliers, parameters) -> the cost residuals r, dr/dU, the
+        pair rows c, dc/dU, the simulated fields and states (N columns), and the parts of the exact
+        Hessian of the Lagrangian in U: for every wire and stage (columns stage by stage, wire by
+        wire) the Hessian of that wire's step and alignment term weighted by their multipliers, in
+        the wire's (state, field), and the stages' starting states' and fields' derivatives in U.
+
+        The multipliers of the steps are the adjoints of the simulation, the Lagrangian's gradient
+        in a gap added to each state (zero: the plan is simulated), so none is carried. One
+        Jacobian of everything the derivatives in U are wanted of, so its sweeps are shared."""
+        n, N, m = self.n, self.N, self.m
+        k = self.nx // n  # state rows per wire
+        Uv, nu = ca.MX.sym("U", N * m), ca.MX.sym("nu", N * self.P)
+        pr = self._prediction(sym, dyn, Uv, nu)
+        gap = ca.vertcat(*pr["gaps"])
+        lam = ca.gradient(pr["lagrangian"], gap)
+        cols = lambda vs, rows: ca.horzcat(*[dyn.per_wire(v, rows) for v in vs])  # noqa: E731
+        lams = [lam[j * self.nx : (j + 1) * self.nx] for j in range(N)]
+        hess = _wire_hessian(self).map(n * N)(
+            ca.vertcat(cols(pr["starts"], k), cols(pr["es"], 2)), cols(lams, k), ca.horzcat(*pr["mus"]),
+            ca.repmat(sym.Wp, 1, N), ca.horzcat(*pr["ths"]),
+        )  # fmt: skip
+        r, c, X, E = pr["r"], pr["c"], ca.vertcat(*pr["starts"]), ca.vertcat(*pr["es"])
+        sizes = np.cumsum([0, r.shape[0], c.shape[0], X.shape[0], E.shape[0]])
+        jac = ca.densify(ca.jacobian(ca.vertcat(r, c, X, E), Uv))
+        J, C, dX, dE = (jac[sizes[i] : sizes[i + 1], :] for i in range(4))
+        fields = ca.horzcat(*pr["es"]) if self.lift else ca.MX(0, N)
+        inner = ca.Function("with_gaps", [Uv, nu, p, gap],
+                            [r, J, c, C, fields, ca.horzcat(*pr["xs"]), ca.densify(hess), dX, dE])  # fmt: skip
+        return ca.Function("rti_linearisation", [Uv, nu, p], inner(Uv, nu, p, ca.DM.zeros(gap.shape)))
+
+    def use_compiled(self, results) -> None:
+        failed = [r for r in results if isinstance(r, CompileError)]
+        if failed:
+            self.compiled = f"no: {failed[0]}"
         else:
-            self.linearise, self.compiled = result, "yes"
+            self.linearise, self.trial = results
+            self.compiled = "yes"
         self.to_compile = None
-        self._buffer = None
+        self._buffers = {}
 
     def solve(self, w0, p, lam=None) -> dict:
-        """Real-time iterations from the plan in w0, up to ``rti_iterations`` and none begun that
-        would end past ``rti_time_s``: the best plan found, in w0's layout."""
+        """Real-time iterations from the plan in w0: up to ``rti_iterations`` QPs, none begun
+        that would end past ``rti_time_s`` by the last one's time, until the QP, inside the trust
+        region, predicts less than ``rti_tol`` of decrease; the best plan found, in w0's layout."""
         t0 = time.perf_counter()
         s = self.s
         U = self.split(w0)[0].ravel()
-        S = self._shifted_curvature()
+        self._nu = _shifted(self._nu, self.P)
         here = self._linearised(U, p)
         cost = float(here[0] @ here[0])
+        H = self._model_hessian(here)
+        radius = s.rti_step  # each step's problem anew: a radius carried over took 10-30 % more steps
         iterations, last, status, success = 0, 0.0, "no iteration", True
         while iterations < s.rti_iterations:
             if iterations and time.perf_counter() - t0 + last > s.rti_time_s:
                 break
             t_it = time.perf_counter()
-            d, status, success = self._qp_step(U, here, S)
-            trial, there, trial_cost = self._line_search(U, d, cost, p)
-            S = _secant_update(S, trial - U, here[1], there[0], there[1])
+            d, nu, status, success = self._qp_solve(U, here, H, radius)
+            g = here[1].T @ here[0]
+            predicted = 2.0 * float(g @ d + 0.5 * d @ H @ d)  # in the cost's scale (the QP's is half)
             iterations += 1
+            limited = np.abs(d).max() > 0.99 * radius
+            if not predicted < 0 or (-predicted < s.rti_tol and not limited):
+                last = time.perf_counter() - t_it
+                break  # converged: a small step the trust region did not cut
+            trial = np.clip(U + d, -1.0, 1.0)
+            r_trial = self._evaluate(self.trial, trial, p)[0].ravel()
+            trial_cost = float(r_trial @ r_trial)
+            rho = (trial_cost - cost) / predicted
+            if trial_cost < cost:
+                U, cost, self._nu = trial, trial_cost, nu
+                here = self._linearised(U, p)
+                H = self._model_hessian(here)
+            if rho < TR_SHRINK_BELOW:
+                radius = max(radius / 4.0, TR_MIN)
+            elif rho > TR_GROW_ABOVE and limited:
+                radius = min(radius * 2.0, TR_MAX)
             last = time.perf_counter() - t_it
-            if trial_cost >= cost:  # no descent along this step: the plan stays as it was
-                break
-            U, here, cost = trial, there, trial_cost
-        self._curvature = S
         E, X = here[4], here[5]
         w = np.hstack([U.reshape(self.N, self.m), E.T.reshape(self.N, self.ne), X.T]).ravel()
         return {"w": w, "lam": None, "cost": cost, "success": success, "status": status, "iterations": iterations}
 
-    def _linearised(self, U: np.ndarray, p) -> tuple:
-        """(r, dr/dU, c, dc/dU, fields, states) of the plan U, as numpy values (copies)."""
-        if self._buffer is None:
-            self._buffer = _Buffer(self.linearise)
-        return self._buffer(U, p)
+    def _model_hessian(self, here: tuple) -> np.ndarray:
+        """The QP's Hessian: the exact one, each eigenvalue by its magnitude (at least MIN_CURVATURE)."""
+        J = here[1]
+        w, V = np.linalg.eigh(J.T @ J + self._exact_curvature(*here[6:]))
+        return (V * np.maximum(np.abs(w), MIN_CURVATURE)) @ V.T
 
-    def _qp_step(self, U: np.ndarray, here: tuple, S: np.ndarray) -> tuple[np.ndarray, str, bool]:
-        """The QP's step from U: Gauss-Newton J'J plus the learnt curvature S of the residuals,
-        made positive definite; box bounds within the trust region ``rti_step``; pair rows."""
+    def _qp_solve(self, U: np.ndarray, here: tuple, H: np.ndarray, radius: float) -> tuple:
+        """(step, pair multipliers, status, success) of the QP from U within the trust region."""
         r, J, c, C = here[:4]
-        w, V = np.linalg.eigh(J.T @ J + S)
-        H = (V * np.maximum(w, MIN_CURVATURE)) @ V.T
-        step = self.s.rti_step
-        kw = dict(h=H, g=J.T @ r, lbx=np.maximum(-1.0 - U, -step), ubx=np.minimum(1.0 - U, step))
-        if self.P:
-            kw.update(a=C, lba=-c, uba=np.inf)
-        d = np.asarray(self._qp(**kw)["x"], dtype=float).ravel()
-        stats = self._qp.stats()
-        if not np.all(np.isfinite(d)):
-            d = np.zeros_like(U)
-        return d, str(stats.get("return_status", "unknown")), bool(stats.get("success", False))
+        nc, nv = C.shape[0] if self.P else 0, U.size
+        lb, ub = np.maximum(-1.0 - U, -radius), np.minimum(1.0 - U, radius)
+        # the conic's inputs in order: h, g, a, lba, uba, lbx, ubx, x0, lam_x0, lam_a0, q, p
+        out = self._evaluate(self._qp, H, J.T @ r, C if self.P else np.zeros((0, nv)), -c if self.P else np.zeros(0),
+                             np.full(nc, np.inf), lb, ub, np.zeros(nv), np.zeros(nv), np.zeros(nc),
+                             np.zeros(0), np.zeros(0))  # fmt: skip
+        names = self._qp.name_out()
+        d = out[names.index("x")].ravel()
+        nu = out[names.index("lam_a")].ravel() if self.P else self._nu
+        # a buffer's call leaves no statistics: whether the answer is one is checked here
+        ok = bool(np.all(np.isfinite(d)) and np.all(d >= lb - QP_TOL) and np.all(d <= ub + QP_TOL)
+                  and (not self.P or np.all(C @ d >= -c - QP_TOL)))  # fmt: skip
+        if not ok:
+            return np.zeros_like(U), self._nu, "qp failed", False
+        return d, nu, "ok", True
 
-    def _line_search(self, U: np.ndarray, d: np.ndarray, cost: float, p) -> tuple[np.ndarray, tuple, float]:
-        """(plan, its linearisation, its cost): the first of d, d/2, d/4, d/8 that lowers
-        the true cost, else the last tried. The QP's model can be far off (docs/controllers.md), so
-        a step is taken only where the prediction itself says it is better; a shorter step keeps the
-        linearised pair rows (zero satisfies them)."""
-        a = 1.0
-        for _ in range(LINE_SEARCH_HALVINGS + 1):
-            trial = np.clip(U + a * d, -1.0, 1.0)
-            there = self._linearised(trial, p)
-            trial_cost = float(there[0] @ there[0])
-            if trial_cost < cost:
-                break
-            a *= 0.5
-        return trial, there, trial_cost
+    def _linearised(self, U: np.ndarray, p) -> tuple:
+        """(r, dr/dU, c, dc/dU, fields, states, and the Hessian's parts) of the plan U, as numpy
+        values (copies), the pair rows' multipliers those of the last QP taken."""
+        r, J, c, C, E, X, hess, dX, dE = self._evaluate(self.linearise, U, self._nu, p)
+        return r.ravel(), J, c.ravel(), C, E, X, hess, dX, dE
 
-    def _shifted_curvature(self) -> np.ndarray:
-        """The curvature learnt so far, shifted one stage on as the plan is (the new last stage's
-        unknown): the iterations of one control step continue those of the last."""
-        nv, m = self.N * self.m, self.m
-        S = np.zeros((nv, nv))
-        if self._curvature is not None:
-            S[: nv - m, : nv - m] = self._curvature[m:, m:]
-        return S
+    def _evaluate(self, f: ca.Function, *args) -> list[np.ndarray]:
+        """f's results at args, as numpy arrays, through f's buffer."""
+        if f.name() not in self._buffers:
+            self._buffers[f.name()] = _Buffer(f)
+        return self._buffers[f.name()](*args)
+
+    def _exact_curvature(self, hess: np.ndarray, dX: np.ndarray, dE: np.ndarray) -> np.ndarray:
+        """The exact Hessian of the Lagrangian in U less Gauss-Newton's J'J, in the QP's scale (half
+        the cost's): every wire's and stage's small Hessian taken through the derivatives of its
+        state and field in U."""
+        n, N, nv = self.n, self.N, self.N * self.m
+        k = self.nx // n
+        z = k + 2
+        # rows of dX: stage, then state row (x_1..x_n, y_1..y_n[, theta_1..theta_n]); of dE: stage, ex, ey
+        Z = np.concatenate([dX.reshape(N, k, n, nv), dE.reshape(N, 2, n, nv)], axis=1)
+        Z = Z.transpose(0, 2, 1, 3).reshape(N * n, z, nv)
+        Hw = hess.T.reshape(N * n, z, z)  # symmetric blocks, so the transpose of the layout is harmless
+        return 0.5 * Z.reshape(N * n * z, nv).T @ (Hw @ Z).reshape(N * n * z, nv)
 
 
 class _Buffer:
     """A CasADi function evaluated into numpy arrays it writes in place: called the usual way, its
     DM results' conversion to numpy took 2 ms for six wires, the evaluation itself microseconds.
-    Every input and output must be dense (the linearisation's are)."""
+    Every input and output must be dense (the linearisation's, the trial's and the QP's are)."""
 
     def __init__(self, f: ca.Function) -> None:
         self.buffer, self.evaluate = f.buffer()
@@ -184,33 +261,47 @@ class _Buffer:
         ):
             raise ValueError(f"{f.name()}: every input and output must be dense")
 
-    def __call__(self, *args) -> tuple:
+    def __call__(self, *args) -> list[np.ndarray]:
         for a, v in zip(self.args, args):
             a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
         self.evaluate()
-        out = [a.T.copy() for a in self.res]
-        return (out[0].ravel(), out[1], out[2].ravel(), out[3], out[4], out[5])
+        return [a.T.copy() for a in self.res]
 
 
-def _secant_update(S: np.ndarray, s: np.ndarray, J: np.ndarray, r_new: np.ndarray, J_new: np.ndarray) -> np.ndarray:
-    """S after a symmetric rank-one update toward the residuals' curvature along the step s taken:
-    S s = (J_new - J)' r_new, the structured secant condition of large-residual least squares
-    (Dennis, Gay and Welsch's NL2SOL), for what Gauss-Newton's J'J leaves out."""
-    v = (J_new - J).T @ r_new - S @ s
-    den = float(v @ s)
-    if not (np.all(np.isfinite(v)) and abs(den) > 1e-8 * np.linalg.norm(v) * np.linalg.norm(s) > 0):
-        return S
-    return S + np.outer(v, v) / den
+def _shifted(v: np.ndarray, per_stage: int) -> np.ndarray:
+    """Stage-wise values one stage on, as the plan is; the last stage's repeated."""
+    if not per_stage or v.size <= per_stage:
+        return v.copy()
+    return np.concatenate([v[per_stage:], v[-per_stage:]])
+
+
+def _wire_hessian(pr: RTIProblem) -> ca.Function:
+    """(z = one wire's state and field, its step's multipliers, its alignment term's, its
+    parameters, its heading (the AC model's, else unused)) -> the Hessian in z of
+    lambda' step(z) + mu a(z): a few entries, where the horizon's own Hessian in U did not build."""
+    model, k = pr.model, pr.nx // pr.n
+    z, lam, mu = ca.SX.sym("z", k + 2), ca.SX.sym("lam", k), ca.SX.sym("mu")
+    wp, th_ac = ca.SX.sym("wire", len(WIRE_PARAMETERS)), ca.SX.sym("theta")
+    step = _wire_step(model, pr.full, pr.substeps)
+    x, e = z[:k], z[k:]
+    nxt, th = (step(x, e, wp), x[2]) if pr.full else (step(x, th_ac, e, wp), th_ac)
+    par = {name: wp[i] for i, name in enumerate(WIRE_PARAMETERS)}
+    a = physics.alignment_rate(th, e[0] * E_REF, e[1] * E_REF, par["kappa"], par["eps_fluid"], par["viscosity"])
+    ell = ca.dot(lam, nxt) + mu * a * model.dt
+    return ca.Function("wire_hessian", [z, lam, mu, wp, th_ac], [ca.densify(ca.hessian(ell, z)[0])])
 
 
 def _dense_qp(nv: int, nc: int) -> ca.Function:
-    """min 1/2 d'Hd + g'd over box bounds and nc general rows, H dense and positive definite."""
-    opts = {"printLevel": "none", "error_on_fail": False, "nWSR": QP_MAX_ITER, "sparse": False}
-    return ca.conic("rti_qp", "qpoases", {"h": ca.Sparsity.dense(nv, nv), "a": ca.Sparsity.dense(nc, nv)}, opts)
+    """min 1/2 d'Hd + g'd over box bounds and nc general rows, H dense and positive definite, by
+    DAQP's dual active set: called through a buffer it took 0.2 ms for 30 voltages where qpOASES
+    took 1.3 ms, most of that the call itself (its answers the same to 1e-11)."""
+    return ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(nv, nv), "a": ca.Sparsity.dense(nc, nv)},
+                    {"error_on_fail": False})  # fmt: skip
 
 
 def compile_rti(problems: list[RTIProblem]) -> None:
     """Compile the problems' linearisations together, their C compiled side by side."""
     pending = [pr for pr in problems if pr.to_compile is not None]
-    for pr, result in zip(pending, compiled_functions([pr.to_compile for pr in pending])):
-        pr.use_compiled(result)
+    results = iter(compiled_functions([item for pr in pending for item in pr.to_compile]))
+    for pr in pending:
+        pr.use_compiled([next(results) for _ in pr.to_compile])

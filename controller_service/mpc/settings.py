@@ -28,8 +28,9 @@ class MPCSettings:
     """The MPC's keys of a scenario's [controller] table, every one optional."""
 
     scheme: str = "full"  # "full": the NLP solved each step; "rti": a few real-time iterations a step
-    rti_step: float = 0.3  # "rti": the most a voltage moves in one iteration, in u_bound
-    rti_iterations: int = 3  # "rti": the most SQP iterations in one control step
+    rti_step: float = 0.3  # "rti": the trust region each step begins with, in u_bound on every voltage
+    rti_iterations: int = 15  # "rti": the most QPs (SQP iterations) in one control step
+    rti_tol: float = 1.0  # "rti": the iterations stop once a QP predicts less decrease of the cost than this
     # "rti": no iteration begins that would end later in the step (a fifth of a realtime budget at dt 0.1 s)
     rti_time_s: float = 0.01
     horizon: int = 5  # prediction horizon N_h, steps
@@ -78,6 +79,8 @@ class MPCSettings:
             raise ValueError("controller.cost_scale and controller.bound_push: must be > 0")
         if self.rti_step <= 0:
             raise ValueError("controller.rti_step: must be > 0")
+        if self.rti_tol <= 0:
+            raise ValueError("controller.rti_tol: must be > 0")
         if self.rti_time_s <= 0:
             raise ValueError("controller.rti_time_s: must be > 0")
         if self.max_solve_time_s <= 0:
