@@ -9,7 +9,9 @@ control only decides who may put where).
 Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
 Prints, per attack, the median over --runs (every attack once a round) of the quiet rate, the
 rate under attack, their ratio, and the recording's growth per second during the attack, and how
-often the twin muted a subscriber (`diagnostics_muted` events in the run). The same flood on a key nobody
+often the twin muted a subscriber (`diagnostics_muted` events in the run), and the twin's CPU
+time per step quiet and attacked: the share of the twin's own work, which the load of a shared
+machine does not inflate as it does the rates. The same flood on a key nobody
 subscribes to ("unheard-key", and "unheard-commands" for the commands' flood) measures what the
 attacker's own work costs a run it shares two cores with: no defence in the twin can do better
 than that ratio. Goals (issue: abuse by peers with
@@ -61,13 +63,26 @@ def _flood(session, key: str, payloads, rate: float, stop: threading.Event) -> N
             t_next = time.perf_counter()
 
 
-def _rate(watcher: StateWatcher, seconds: float) -> float:
-    a = watcher.last_step
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds a process used so far (Linux): what a flood costs it, which a loaded machine
+    does not inflate as it does the rates."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def _rate(watcher: StateWatcher, seconds: float, pid: int) -> tuple[float, float]:
+    """Steps per second over seconds, and the twin's CPU seconds per step meanwhile."""
+    a, c = watcher.last_step, _cpu_s(pid)
     time.sleep(seconds)
-    return (watcher.last_step - a) / seconds
+    steps = watcher.last_step - a
+    return steps / seconds, (_cpu_s(pid) - c) / max(steps, 1)
 
 
-def one(attack: str, seconds: float) -> tuple[float, float, float, int]:
+def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, float]:
     tmp = Path(tempfile.mkdtemp())
     rec = tmp / "run.mcap"
     twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero", record=rec)
@@ -79,7 +94,7 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int]:
                 token = s.liveliness().declare_token("nanowire/twin0/alive/controller/other")
             w = StateWatcher(s, n_wires=1)
             w.wait_step(200, timeout_s=120)
-            quiet = _rate(w, seconds)
+            quiet, quiet_cpu = _rate(w, seconds, twin.pid)
             part = rec.with_name(rec.name + ".part")
             blob = _diagnostics("other", 360)
             if attack == "standby-diagnostics":
@@ -99,7 +114,7 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int]:
             th.start()
             time.sleep(0.5)
             t0, s0 = time.monotonic(), part.stat().st_size
-            attacked = _rate(w, seconds)
+            attacked, attacked_cpu = _rate(w, seconds, twin.pid)
             growth = (part.stat().st_size - s0) / (time.monotonic() - t0) / 1e6
             stop.set()
             th.join(5)
@@ -109,7 +124,7 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int]:
     finally:
         stop_all(twin, ctrl)
     muted = sum(e["kind"] == "diagnostics_muted" for e in read_recording(rec).events())
-    return quiet, attacked, growth, muted
+    return quiet, attacked, growth, muted, quiet_cpu * 1e6, attacked_cpu * 1e6
 
 
 def main() -> None:
@@ -131,11 +146,11 @@ def main() -> None:
             results[attack].append(one(attack, args.seconds))
     for attack in attacks:
         rows = np.array(results[attack])
-        q, a, g, m = np.median(rows, axis=0)
+        q, a, g, m, qc, ac = np.median(rows, axis=0)
         ratio = np.median(rows[:, 1] / rows[:, 0])
         print(f"{attack:22s} quiet {q:7.0f} steps/s  attacked {a:7.0f} steps/s  ratio {ratio:4.2f} "
               f"(runs {', '.join(f'{r:.2f}' for r in rows[:, 1] / rows[:, 0])})  recording +{g:.2f} MB/s  "
-              f"muted {m:.0f} times")
+              f"muted {m:.0f} times  twin CPU a step {qc:.0f} us quiet, {ac:.0f} us attacked")
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
