@@ -100,7 +100,8 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, f
             if attack == "standby-diagnostics":
                 target = (s, "nanowire/twin0/diagnostics/other", lambda i: blob, 6000.0, stop)
             elif attack == "invented-name":
-                target = (s, "nanowire/twin0/diagnostics/intruder", lambda i: _diagnostics("intruder", 360), 6000.0, stop)
+                invented = _diagnostics("intruder", 360)
+                target = (s, "nanowire/twin0/diagnostics/intruder", lambda i: invented, 6000.0, stop)
             elif attack == "unheard-key":  # the same flood on a key nobody subscribes to: the
                 # attacker's own cost on a machine it shares with the run, the floor of every ratio
                 target = (s, "nanowire/elsewhere/diagnostics/other", lambda i: blob, 6000.0, stop)
