@@ -198,8 +198,24 @@ class RTIProblem(MPCProblem):
         return (V * np.maximum(np.abs(w), MIN_CURVATURE)) @ V.T
 
     def _qp_solve(self, U: np.ndarray, here: tuple, H: np.ndarray, radius: float) -> tuple:
-        """(step, pair multipliers, status, success) of the QP from U within the trust region."""
-        r, J, c, C = here[:4]
+        """(step, pair multipliers, status, success) of the QP from U within the trust region.
+
+        Where the plan's predicted pairs are already nearer than they keep (c < 0) and the region
+        is too small to mend them, the QP has no answer; it is then asked again only not to bring
+        them nearer, which the zero step satisfies: a plan is improved where it can be, never
+        left as it was for want of a step."""
+        d, nu, ok = self._qp_once(U, here, H, radius, here[2])
+        if not ok and self.P:
+            d, nu, ok = self._qp_once(U, here, H, radius, np.maximum(here[2], 0.0))
+            if ok:
+                return d, nu, "ok, pair rows relaxed", True
+        if not ok:
+            return np.zeros_like(U), self._nu, "qp failed", False
+        return d, nu, "ok", True
+
+    def _qp_once(self, U: np.ndarray, here: tuple, H: np.ndarray, radius: float, c: np.ndarray) -> tuple:
+        """(step, pair multipliers, whether it is one) of the QP with the pair rows C d >= -c."""
+        r, J, _, C = here[:4]
         nc, nv = C.shape[0] if self.P else 0, U.size
         lb, ub = np.maximum(-1.0 - U, -radius), np.minimum(1.0 - U, radius)
         # the conic's inputs in order: h, g, a, lba, uba, lbx, ubx, x0, lam_x0, lam_a0, q, p
@@ -212,9 +228,7 @@ class RTIProblem(MPCProblem):
         # a buffer's call leaves no statistics: whether the answer is one is checked here
         ok = bool(np.all(np.isfinite(d)) and np.all(d >= lb - QP_TOL) and np.all(d <= ub + QP_TOL)
                   and (not self.P or np.all(C @ d >= -c - QP_TOL)))  # fmt: skip
-        if not ok:
-            return np.zeros_like(U), self._nu, "qp failed", False
-        return d, nu, "ok", True
+        return d, nu, ok
 
     def _linearised(self, U: np.ndarray, p) -> tuple:
         """(r, dr/dU, c, dc/dU, fields, states, and the Hessian's parts) of the plan U, as numpy
