@@ -460,14 +460,13 @@ class TwinService:
     def _take_others(self, who: str, sub, n: int, now: float) -> None:
         """Up to n diagnostics from the subscriber of a controller other than the active one (who:
         its name) or from the wildcard ("*"); muted at once when they pass their budget."""
-        active = self._diagnostics_of
         for _ in range(min(n, DIAGNOSTICS_RING)):
             sample = sub.try_recv()
             if sample is None:
                 return
-            name = who if who != "*" else str(sample.key_expr).rsplit("/", 1)[-1]
-            if who == "*" and (name == active or name in self._standby):
-                continue  # taken from its own subscriber
+            name = self._heard_as(who, sample)
+            if name is None:
+                continue
             size = len(sample.payload)
             if self.hearing.count(who, size, now):
                 self.inbox.drop_diagnostics(name)
@@ -477,18 +476,26 @@ class TwinService:
                     and not self.inbox.diagnostics_full(name, size, False):  # fmt: skip
                 self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
 
+    def _heard_as(self, who: str, sample) -> str | None:
+        """The controller a sample from who's subscriber is of; None when the wildcard brought
+        what a subscriber of its own takes (the active controller's, or a heard standby's)."""
+        if who != "*":
+            return who
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        return None if name == self._diagnostics_of or name in self._standby else name
+
     def _mute(self, who: str, sub, now: float) -> None:
         """Stop hearing who (a controller other than the active one, or "*", the wildcard) for a
         hold-off: its subscriber undeclared, Zenoh no longer sends what it puts to the twin (a
         flood dropped here would still cost its transport and delivery), and it cannot be counted
         meanwhile. What still waits in the ring is counted as dropped first."""
-        active, messages, size = self._diagnostics_of, 0, 0
+        messages = size = 0
         for _ in range(ACTIVE_DIAGNOSTICS_RING):  # never more than a ring holds, while the flood goes on
             sample = sub.try_recv()
             if sample is None:
                 break
-            name = who if who != "*" else str(sample.key_expr).rsplit("/", 1)[-1]
-            if who == "*" and (name == active or name in self._standby):
+            name = self._heard_as(who, sample)
+            if name is None:
                 continue
             self.inbox.drop_diagnostics(name)
             messages, size = messages + 1, size + len(sample.payload)
