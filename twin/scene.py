@@ -46,7 +46,7 @@ FIELD_COLOUR = (0.15, 0.15, 0.15, 0.8)
 # foxglove.LogLevel
 INFO, WARNING, ERROR = 2, 3, 4
 WARNING_EVENTS = frozenset({"timeout", "safe", "rejection", "rejections_suppressed", "collision",
-                            "controller_lost", "overload", "waiting"})  # fmt: skip
+                            "controller_lost", "overload", "waiting", "diagnostics_muted"})  # fmt: skip
 
 
 # The channels' JSON Schemas, made from their messages' structs (twin.recording.foxglove).
