@@ -39,14 +39,10 @@ def test_scheme_is_validated() -> None:
         s.check_structure(4, 6)
 
 
-@pytest.mark.parametrize("heading_model", ["full", "ac"])
-def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> None:
-    """J'J plus the curvature put together from the wires' small Hessians is the Hessian of half
-    the cost plus the pair rows' multipliers times the rows (alignment weighed, pairs kept apart),
-    by central differences of its gradient; Gauss-Newton's J'J alone is far from it."""
+def _kept_apart_problem(settings: dict, monkeypatch) -> tuple[RTIProblem, np.ndarray]:
+    """paper-mpc-4's RTI problem with its pairs kept apart (interpreted) and its parameters at the
+    third step of a run with these settings."""
     sc = load_scenario("paper-mpc-4")
-    settings = {"scheme": "rti", "compile": False, "heading_model": heading_model, "w_alignment": 10.0,
-                "alignment": "soft", "rti_iterations": 1}  # fmt: skip
     sc = sc.with_changes(controller={**sc.controller, **settings})
     seen = []
     solve = RTIProblem.solve
@@ -56,7 +52,17 @@ def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> No
     p = seen[-1]
     x0 = p[: 2 * pr.n].reshape(2, pr.n).T  # the observed positions, um
     Ax, Ay, R = separation_parameters(x0, sc.targets_m() / UM, np.array([w.length_um for w in sc.wires]), 1.5, pr.P)
-    p = np.concatenate([p, Ax.ravel(order="F"), Ay.ravel(order="F"), R])
+    return pr, np.concatenate([p, Ax.ravel(order="F"), Ay.ravel(order="F"), R])
+
+
+@pytest.mark.parametrize("heading_model", ["full", "ac"])
+def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> None:
+    """J'J plus the curvature put together from the wires' small Hessians is the Hessian of half
+    the cost plus the pair rows' multipliers times the rows (alignment weighed, pairs kept apart),
+    by central differences of its gradient; Gauss-Newton's J'J alone is far from it."""
+    settings = {"scheme": "rti", "compile": False, "heading_model": heading_model, "w_alignment": 10.0,
+                "alignment": "soft", "rti_iterations": 1}  # fmt: skip
+    pr, p = _kept_apart_problem(settings, monkeypatch)
     rng = np.random.default_rng(5)
     U = rng.uniform(-0.8, 0.8, pr.N * pr.m)
     pr._nu = -rng.uniform(0.0, 50.0, pr.N * pr.P)  # CasADi's sign for rows at their lower bound
@@ -72,6 +78,21 @@ def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> No
     J = here[1]
     assert np.linalg.norm(J.T @ J + pr._exact_curvature(*here[6:]) - fd) <= 1e-5 * np.linalg.norm(fd)
     assert np.linalg.norm(J.T @ J - fd) >= 0.1 * np.linalg.norm(fd)
+
+
+def test_pairs_out_of_reach_relax_the_qp_instead_of_stopping_it(monkeypatch) -> None:
+    """Pairs the plan already brings nearer than they keep, by more than the trust region can
+    mend: the QP is asked only not to bring them nearer, and still gives a step."""
+    pr, p = _kept_apart_problem({"scheme": "rti", "compile": False}, monkeypatch)
+    U = np.zeros(pr.N * pr.m)
+    here = list(pr._linearised(U, p))
+    here[2] = here[2] - 100.0  # every pair row far violated along the plan
+    here = tuple(here)
+    H = pr._model_hessian(here)
+    assert not pr._qp_once(U, here, H, 1e-3, here[2])[2]  # as asked, it has no answer
+    d, _, status, ok = pr._qp_solve(U, here, H, 1e-3)
+    assert ok and status == "ok, pair rows relaxed"
+    assert np.all(here[3] @ d >= -1e-6) and np.abs(d).max() > 0
 
 
 def test_rti_answers_every_step_within_budget_and_arrives() -> None:
