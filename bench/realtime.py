@@ -1,7 +1,7 @@
 """MPC in realtime over the bus: the share of steps answered with a fallback (the worker's budget
-overrun or a failed solve), the solve median and p95, the median of the real-time iteration's
-iterations a step, and whether every wire arrived, for random family cases (drawn with --seed),
-each variant on the same cases in the same run.
+overrun or a failed solve), the solve median and p95 and whether every wire arrived, for random
+family cases (drawn with --seed), each variant on the same cases in the same run (the bus's
+diagnostics carry no iteration counts: bench/mpc_solve.py's in-process runs have them).
 
 Each case is written as a scenario file with [run] mode = "realtime" and run by ``twin run`` (twin,
 FMU and controller worker as separate processes on Zenoh); the figures are read back from its
@@ -40,9 +40,8 @@ def main() -> None:
     variants = parse_variants(args.variants)
     for name, settings in variants:
         print(f"  {name}: {settings or 'defaults'}")
-    print("| array | wires | variant | steps | fallback steps | share | solve median (ms) | p95 (ms) | iterations "
-          "(median) | arrived |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| array | wires | variant | steps | fallback steps | share | solve median (ms) | p95 (ms) | arrived |")
+    print("|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(prefix="realtime-") as tmp:
         for item in args.sizes.split(","):
             shape, wires = item.split(":")
@@ -54,12 +53,12 @@ def main() -> None:
                 row = run_realtime(case, settings, Path(tmp) / f"{rows}x{cols}-{wires}-{name}")
                 print(f"| {rows} x {cols} | {wires} | {name} | {row['steps']} | {row['fallbacks']} | "
                       f"{100 * row['fallbacks'] / max(row['steps'], 1):.1f} % | {row['median_ms']:.1f} | "
-                      f"{row['p95_ms']:.1f} | {row['iterations']} | {row['arrived']} |", flush=True)
+                      f"{row['p95_ms']:.1f} | {row['arrived']} |", flush=True)
 
 
 def run_realtime(case: dict, settings: dict, stem: Path) -> dict:
     """One realtime bus run of the case with the MPC's settings: its steps, fallbacks, solve
-    median and p95, median iterations."""
+    median and p95."""
     scenario = {**case, "run": {**case.get("run", {}), "mode": "realtime"},
                 "controller": {**case.get("controller", {}), "name": "mpc", **settings}}  # fmt: skip
     path, record = stem.with_suffix(".toml"), stem.with_suffix(".mcap")
@@ -70,11 +69,9 @@ def run_realtime(case: dict, settings: dict, stem: Path) -> dict:
     diags = read_recording(record).diagnostics() if record.exists() else []
     fallbacks = sum(bool(d.get("fallback")) for d in diags)
     times = [d["solve_time_s"] for d in diags if d.get("solve_time_s") is not None]
-    iterations = [d["extra"]["iterations"] for d in diags if isinstance(d.get("extra"), dict) and "iterations" in d["extra"]]
     return {"steps": len(diags), "fallbacks": fallbacks, "arrived": bool(summary.get("success")),
             "median_ms": 1e3 * float(np.median(times)) if times else float("nan"),
-            "p95_ms": 1e3 * float(np.percentile(times, 95)) if times else float("nan"),
-            "iterations": f"{np.median(iterations):g}" if iterations else "-"}
+            "p95_ms": 1e3 * float(np.percentile(times, 95)) if times else float("nan")}
 
 
 if __name__ == "__main__":
