@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
 import sys
+import threading
 import time
+import traceback
 from pathlib import Path
 
 from nanowire_core.bus import ConfigError, add_bus_arguments
@@ -849,5 +852,36 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def entry() -> None:
+    """The ``twin`` command (and ``python -m twin.cli``): main, then an exit that skips the
+    interpreter's finalisation. Zenoh's threads may still reach into Python while it finalises (a
+    handler dropped as their runtime stops); Python 3.11 ends such a thread with pthread_exit, which
+    Rust's unwinding cannot pass, and the process aborts ("FATAL: exception not rethrown") after its
+    work is done: a controller whose run had ended was once reported as crashed that way. What the
+    finalisation would do first still happens: other threads joined, exit handlers run, output
+    flushed."""
+    try:
+        code = main()
+    except SystemExit as exc:  # argparse's --help and usage errors
+        code = exc.code
+    except BaseException:  # noqa: BLE001 - as the interpreter would: the traceback and exit code 1
+        traceback.print_exc()
+        code = 1
+    if not isinstance(code, int):
+        if code is not None:
+            print(code, file=sys.stderr)
+        code = 0 if code is None else 1
+    for t in threading.enumerate():
+        if t is not threading.main_thread() and not t.daemon:
+            t.join()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed, or a pipe whose reader has gone
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
