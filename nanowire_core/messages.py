@@ -244,6 +244,10 @@ class Status(msgspec.Struct):
     rejected: Int53
     dropped: Int53
     replayed: Int53 = 0  # commands and diagnostics put by `twin replay`, neither applied nor recorded
+    # diagnostics subscribers muted so far, and those muted now ("*": names without a liveliness
+    # token): what a muted peer sends never reaches the twin, so `rejected` and `dropped` leave it out
+    mutes: Int53 = 0
+    muted: list[str] = []
 
 
 class Switched(msgspec.Struct):

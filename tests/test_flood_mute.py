@@ -45,6 +45,8 @@ def _muted_quietly(pub, watcher: StateWatcher, obs, within_s: float = 30.0) -> t
             i, sent_unheard = i + 1, sent_unheard + 1
         after = _status(obs)
         if not pub.matching_status.matching and sent_unheard > 100:  # (else the hold-off ended meanwhile)
+            # the status says so: the counts leave out what a muted peer sends
+            assert after["mutes"] >= 1 and "independent" in after["muted"], after
             return _counted(before), _counted(after), watcher.last_step - step
     raise AssertionError(f"the twin kept hearing the flood: {i} diagnostics sent, still matched")
 

@@ -333,18 +333,29 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
                         pub.put(payload)
                     time.sleep(0.002)
                 n = ROUNDS * sum(1 for k, _ in batch if _reaches_twin(k))
+                n_diag = ROUNDS * sum(1 for k, _ in batch if k.startswith("diagnostics/"))
                 expected = before["rejected"] + before["dropped"] + n
                 sent_to_twin[0] += n
                 step = watcher.last_step
                 deadline = time.monotonic() + 30
+
+                def muted(st: dict) -> bool:  # diagnostics sent while muted never reach the twin
+                    return st["mutes"] > before["mutes"] or bool(before["muted"]) or bool(st["muted"])
+
                 while True:  # every payload that reached the twin is counted: rejected, or dropped
                     after = _status(session)
                     assert after is not None, "the twin answers status"
-                    if after["rejected"] + after["dropped"] >= expected:
+                    counted = after["rejected"] + after["dropped"]
+                    if counted >= expected:
+                        break
+                    if muted(after) and counted >= expected - n_diag and watcher.last_step >= step + 3:
                         break
                     assert time.monotonic() < deadline, f"counted {after}, expected {expected}"
                     time.sleep(0.02)
-                assert after["rejected"] + after["dropped"] == expected
+                if muted(after):  # every payload but the diagnostics is counted still
+                    assert expected - n_diag <= counted <= expected, after
+                else:
+                    assert counted == expected, after
                 # only what a standby may send beyond its own rate (diagnostics by name) is dropped
                 assert after["dropped"] == before["dropped"] or any(k == "diagnostics/intruder" for k, _ in batch)
                 assert twin.poll() is None and ctrl.poll() is None, "no process ended"

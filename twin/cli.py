@@ -369,6 +369,9 @@ def cmd_status(args) -> int:
         print(f"active controller: {st['active'] or 'none'}; failover {'on' if st['failover'] else 'off'}")
         print(f"live controllers: {', '.join(st['alive']) or 'none'}")
         print(f"rejected messages: {st['rejected']}; dropped in overload: {st['dropped']}")
+        if st.get("mutes"):
+            now = ", ".join("names without a token" if n == "*" else n for n in st.get("muted", [])) or "none"
+            print(f"diagnostics muted for flooding: {st['mutes']} times; now: {now} (what a muted peer sends is not counted)")
     except (KeyError, TypeError):
         print(f"error: the status reply is not a twin's status: {json.dumps(st)[:200]}", file=sys.stderr)
         return EXIT_ERROR

@@ -209,6 +209,7 @@ class Hearing:
     def __init__(self) -> None:
         self._heard: dict[str, _Heard] = {}
         self.next_due = float("inf")  # the end of the earliest hold-off: nothing is due before
+        self.mutes = 0  # subscribers muted so far: `twin status` shows it beside the counts it leaves out
 
     def count(self, who: str, size: int, now: float) -> bool:
         """One message of size bytes taken from who's subscriber; True when who is over its
@@ -237,11 +238,16 @@ class Hearing:
         h.hold_s = MUTE_FIRST_S if behaved else min(MUTE_MAX_S, 2 * h.hold_s)
         h.until = now + h.hold_s
         self.next_due = min(self.next_due, h.until)
+        self.mutes += 1
         return Muted(who, h.hold_s, h.messages, h.bytes, max(0.0, now - h.since))
 
     def muted(self, who: str, now: float) -> bool:
         h = self._heard.get(who)
         return h is not None and now < h.until
+
+    def not_heard(self) -> list[str]:
+        """Those muted now: their hold-off not over, or over and not yet heard again."""
+        return sorted(w for w, h in self._heard.items() if h.until)
 
     def due(self, now: float) -> list[str]:
         """Those whose hold-off is over and who are not heard again yet (heard_again marks it)."""

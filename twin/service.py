@@ -323,7 +323,7 @@ class TwinService:
         alive, active = self.arb.snapshot()
         return Status(self.keys.twin, self.published_scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
                       self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped,
-                      self.replayed)  # fmt: skip
+                      self.replayed, self.hearing.mutes, self.hearing.not_heard())  # fmt: skip
 
     def _select_request(self, raw: bytes) -> Switched | Refused:
         try:
