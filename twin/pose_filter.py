@@ -40,7 +40,8 @@ ADAPT_RATE = 1 / WINDOW
 MODEL_ERROR_MAX = 1.0  # a model error of the motion itself: the prior is then little more than a guess
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
+def wrap(a: np.ndarray) -> np.ndarray:
+    """Angles to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -88,12 +89,12 @@ class PoseFilter:
         if self.step is None or step <= self.step:
             raise ValueError(f"the filter is at step {self.step}; it cannot be updated at {step}")
         moved = prior - self.pose
-        moved[:, 2] = _wrap(moved[:, 2])
+        moved[:, 2] = wrap(moved[:, 2])
         explained = self.var + (step - self.step) * self.noise
         s = self.model_error[:, [0, 0, 1]]
         var_prior = explained + (s * moved) ** 2
         r = measured - prior
-        r[:, 2] = _wrap(r[:, 2])
+        r[:, 2] = wrap(r[:, 2])
         seen = detected & np.all(np.isfinite(r), axis=1)
         r = np.where(seen[:, None], r, 0.0)
         self._match(seen, r, explained + self.camera, moved)
@@ -104,7 +105,7 @@ class PoseFilter:
         lost = seen & np.any(r**2 > RESTART_SIGMA**2 * var_innovation, axis=1)
         pose[lost], var[lost] = measured[lost], self.camera
         self.restarts += int(lost.sum())
-        pose[:, 2] = _wrap(pose[:, 2])
+        pose[:, 2] = wrap(pose[:, 2])
         self.step, self.pose, self.var = int(step), pose, var
         return pose
 

@@ -46,7 +46,7 @@ from nanowire_core.messages import (
 )
 from twin.drift import ALPHA, WINDOW, DriftTest
 from twin.plant import PlantRunner, fmu_parameters
-from twin.pose_filter import PoseFilter
+from twin.pose_filter import PoseFilter, wrap
 
 DEFAULT_HORIZON = 10  # one second at 10 steps/s
 STALL_STEPS = 3  # a step still unpredicted this many measured steps later is skipped (a State or command lost)
@@ -83,9 +83,6 @@ class SyncedPlant:
     def close(self) -> None:
         self.runner.close()
 
-
-def wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass
