@@ -443,9 +443,7 @@ class TwinService:
             sample = ring.try_recv()
             if sample is None:
                 return
-            if not (sample.attachment is not None and self._replayed_here(sample)) \
-                    and not self.inbox.diagnostics_full(active, len(sample.payload), True):  # fmt: skip
-                self._dispatch(Item("diagnostics", active, sample.payload.to_bytes(), time.time_ns()))
+            self._admit_diagnostics(active, sample, len(sample.payload), True)
 
     def _take_diagnostics(self, n: int = DIAGNOSTICS_RING) -> None:
         """The active controller's diagnostics, and up to n from each other subscriber, under
@@ -472,9 +470,13 @@ class TwinService:
                 self.inbox.drop_diagnostics(name)
                 self._mute(who, sub, now)
                 return
-            if not (sample.attachment is not None and self._replayed_here(sample)) \
-                    and not self.inbox.diagnostics_full(name, size, False):  # fmt: skip
-                self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
+            self._admit_diagnostics(name, sample, size, False)
+
+    def _admit_diagnostics(self, name: str, sample, size: int, active: bool) -> None:
+        """One of name's diagnostics into the run, unless a replay put it or it is over its budget."""
+        if not (sample.attachment is not None and self._replayed_here(sample)) \
+                and not self.inbox.diagnostics_full(name, size, active):  # fmt: skip
+            self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
 
     def _heard_as(self, who: str, sample) -> str | None:
         """The controller a sample from who's subscriber is of; None when the wildcard brought
