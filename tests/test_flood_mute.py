@@ -10,7 +10,7 @@ import time
 
 from busutil import ENV, StateWatcher, cli, stop_all, stop_twin, wait_listening
 from test_bus import write_scenario
-from test_secure import _controller, _secure_dir, _session, _status
+from test_secure import _controller, _secure_dir, _session, _status, _wait_alive
 
 from nanowire_core.messages import encode_json
 from twin.inbox import MUTE_MESSAGES
@@ -63,10 +63,7 @@ def test_a_flooding_standby_is_muted_heard_again_and_followed_when_active(tmp_pa
     try:
         with _session(d, "observer") as obs:
             watcher = StateWatcher(obs, n_wires=1)
-            deadline = time.monotonic() + 120
-            while "independent" not in (_status(obs) or {}).get("alive", []):
-                assert time.monotonic() < deadline
-                time.sleep(0.2)
+            _wait_alive(obs, "independent")
             watcher.wait_step(20, timeout_s=120)
             # the standby's own credentials and rules, unchanged: it may put on this key
             with _session(d, "controller", "independent") as standby:

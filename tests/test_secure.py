@@ -49,6 +49,14 @@ def _status(session):
     return None
 
 
+def _wait_alive(session, name: str, timeout_s: float = 120.0) -> None:
+    """Until the twin's status counts the controller name among the live ones."""
+    deadline = time.monotonic() + timeout_s
+    while name not in (_status(session) or {}).get("alive", []):
+        assert time.monotonic() < deadline, f"{name} never came alive"
+        time.sleep(0.2)
+
+
 def _answer(session, key: str, payload: str | None = None, within_s: float = 5.0) -> dict | None:
     """The first answer to a query asked again until one comes or within_s has passed."""
     deadline = time.monotonic() + within_s
@@ -175,10 +183,7 @@ def test_secure_switch_by_an_operator(tmp_path):
     try:
         with _session(d, "observer") as obs:
             watcher = StateWatcher(obs, n_wires=1)
-            deadline = time.monotonic() + 120
-            while "independent" not in (_status(obs) or {}).get("alive", []):
-                assert time.monotonic() < deadline
-                time.sleep(0.2)
+            _wait_alive(obs, "independent")
             watcher.wait_step(20, timeout_s=120)
             res = subprocess.run(cli("switch", "independent", "--secure", str(d), "--json"), capture_output=True,
                                  text=True, env=ENV, timeout=120)  # fmt: skip
