@@ -458,13 +458,7 @@ class TwinService:
     def _take_others(self, who: str, sub, n: int, now: float) -> None:
         """Up to n diagnostics from the subscriber of a controller other than the active one (who:
         its name) or from the wildcard ("*"); muted at once when they pass their budget."""
-        for _ in range(min(n, DIAGNOSTICS_RING)):
-            sample = sub.try_recv()
-            if sample is None:
-                return
-            name = self._heard_as(who, sample)
-            if name is None:
-                continue
+        for name, sample in self._waiting(who, sub, min(n, DIAGNOSTICS_RING)):
             size = len(sample.payload)
             if self.hearing.count(who, size, now):
                 self.inbox.drop_diagnostics(name)
@@ -477,6 +471,17 @@ class TwinService:
         if not (sample.attachment is not None and self._replayed_here(sample)) \
                 and not self.inbox.diagnostics_full(name, size, active):  # fmt: skip
             self._dispatch(Item("diagnostics", name, sample.payload.to_bytes(), time.time_ns()))
+
+    def _waiting(self, who: str, sub, n: int):
+        """Up to n samples waiting in who's subscriber, each with the controller it is of (the
+        wildcard's that a subscriber of its own takes passed over)."""
+        for _ in range(n):
+            sample = sub.try_recv()
+            if sample is None:
+                return
+            name = self._heard_as(who, sample)
+            if name is not None:
+                yield name, sample
 
     def _heard_as(self, who: str, sample) -> str | None:
         """The controller a sample from who's subscriber is of; None when the wildcard brought
@@ -492,13 +497,8 @@ class TwinService:
         flood dropped here would still cost its transport and delivery), and it cannot be counted
         meanwhile. What still waits in the ring is counted as dropped first."""
         messages = size = 0
-        for _ in range(ACTIVE_DIAGNOSTICS_RING):  # never more than a ring holds, while the flood goes on
-            sample = sub.try_recv()
-            if sample is None:
-                break
-            name = self._heard_as(who, sample)
-            if name is None:
-                continue
+        # never more than a ring holds, while the flood goes on
+        for name, sample in self._waiting(who, sub, ACTIVE_DIAGNOSTICS_RING):
             self.inbox.drop_diagnostics(name)
             messages, size = messages + 1, size + len(sample.payload)
         self.hearing.also(who, messages, size)
