@@ -207,7 +207,7 @@ class TwinService:
             self._keyed_for = active
             self._active_key = None if active is None else self.keys.command_for(active)
             self._active_rejected_as = None if active is None else reject_key(self.keys, "command", active)
-        active_key, lockstep = self._active_key, self.mode == "lockstep" and self.phase == RUNNING
+        active_key, lockstep = self._active_key, self._checking_steps()
         for i in range(n):
             if i:
                 sample = commands.try_recv()
@@ -247,10 +247,12 @@ class TwinService:
         self._take_active_diagnostics()
         self._dispatch(item)
 
+    def _checking_steps(self) -> bool:
+        """Lockstep, running: a command for another step than the current one is refused from its step."""
+        return self.mode == "lockstep" and self.phase == RUNNING and self.run_core is not None
+
     def _wrong_step(self, item: Item) -> bool:
-        if self.mode != "lockstep" or self.phase != RUNNING or self.run_core is None:
-            return False
-        return self._refused_step(item.payload)
+        return self._checking_steps() and self._refused_step(item.payload)
 
     def _refused_step(self, payload: bytes) -> bool:
         """Lockstep: a command on the active key for another step than the current one, refused
