@@ -88,9 +88,9 @@ def test_pairs_out_of_reach_relax_the_qp_instead_of_stopping_it(monkeypatch) -> 
     here = list(pr._linearised(U, p))
     here[2] = here[2] - 100.0  # every pair row far violated along the plan
     here = tuple(here)
-    H = pr._model_hessian(here)
-    assert not pr._qp_once(U, here, H, 1e-3, here[2])[2]  # as asked, it has no answer
-    d, _, status, ok = pr._qp_solve(U, here, H, 1e-3)
+    H, g = pr._model_hessian(here), here[1].T @ here[0]
+    assert not pr._qp_once(U, here, H, g, 1e-3, here[2])[2]  # as asked, it has no answer
+    d, _, status, ok = pr._qp_solve(U, here, H, g, 1e-3)
     assert ok and status == "ok, pair rows relaxed"
     assert np.all(here[3] @ d >= -1e-6) and np.abs(d).max() > 0
 

@@ -149,6 +149,13 @@ class RTIProblem(MPCProblem):
         self.to_compile = None
         self._buffers = {}
 
+    def initial_guess(self, U, x0, theta0, gains, wires=None) -> np.ndarray:
+        """The plan U (N, m) in the decision layout, its fields and states left zero: ``solve``
+        simulates the plan itself, and the full solve's simulation here took 0.3 ms a step."""
+        w = np.zeros((self.N, self.nu + self.nx))
+        w[:, : self.m] = U
+        return w.ravel()
+
     def solve(self, w0, p, lam=None) -> dict:
         """Real-time iterations from the plan in w0: up to ``rti_iterations`` QPs, none begun
         that would end past ``rti_time_s`` by the last one's time, until the QP, inside the trust
@@ -160,14 +167,14 @@ class RTIProblem(MPCProblem):
         here = self._linearised(U, p)
         cost = float(here[0] @ here[0])
         H = self._model_hessian(here)
+        g = here[1].T @ here[0]
         radius = s.rti_step  # each step's problem anew: a radius carried over took 10-30 % more steps
         iterations, last, status, success = 0, 0.0, "no iteration", True
         while iterations < s.rti_iterations:
             if iterations and time.perf_counter() - t0 + last > s.rti_time_s:
                 break
             t_it = time.perf_counter()
-            d, nu, status, success = self._qp_solve(U, here, H, radius)
-            g = here[1].T @ here[0]
+            d, nu, status, success = self._qp_solve(U, here, H, g, radius)
             predicted = 2.0 * float(g @ d + 0.5 * d @ H @ d)  # in the cost's scale (the QP's is half)
             iterations += 1
             limited = np.abs(d).max() > 0.99 * radius
@@ -175,13 +182,14 @@ class RTIProblem(MPCProblem):
                 last = time.perf_counter() - t_it
                 break  # converged: a small step the trust region did not cut
             trial = np.clip(U + d, -1.0, 1.0)
-            r_trial = self._evaluate(self.trial, trial, p)[0].ravel()
+            r_trial = self._trial_buffer(trial, p)[0]
             trial_cost = float(r_trial @ r_trial)
             rho = (trial_cost - cost) / predicted
             if trial_cost < cost:
                 U, cost, self._nu = trial, trial_cost, nu
                 here = self._linearised(U, p)
                 H = self._model_hessian(here)
+                g = here[1].T @ here[0]
             if rho < TR_SHRINK_BELOW:
                 radius = max(radius / 4.0, TR_MIN)
             elif rho > TR_GROW_ABOVE and limited:
@@ -197,37 +205,36 @@ class RTIProblem(MPCProblem):
         w, V = np.linalg.eigh(J.T @ J + self._exact_curvature(*here[6:]))
         return (V * np.maximum(np.abs(w), MIN_CURVATURE)) @ V.T
 
-    def _qp_solve(self, U: np.ndarray, here: tuple, H: np.ndarray, radius: float) -> tuple:
+    def _qp_solve(self, U: np.ndarray, here: tuple, H: np.ndarray, g: np.ndarray, radius: float) -> tuple:
         """(step, pair multipliers, status, success) of the QP from U within the trust region.
 
         Where the plan's predicted pairs are already nearer than they keep (c < 0) and the region
         is too small to mend them, the QP has no answer; it is then asked again only not to bring
         them nearer, which the zero step satisfies: a plan is improved where it can be, never
         left as it was for want of a step."""
-        d, nu, ok = self._qp_once(U, here, H, radius, here[2])
+        d, nu, ok = self._qp_once(U, here, H, g, radius, here[2])
         if not ok and self.P:
-            d, nu, ok = self._qp_once(U, here, H, radius, np.maximum(here[2], 0.0))
+            d, nu, ok = self._qp_once(U, here, H, g, radius, np.maximum(here[2], 0.0))
             if ok:
                 return d, nu, "ok, pair rows relaxed", True
         if not ok:
             return np.zeros_like(U), self._nu, "qp failed", False
         return d, nu, "ok", True
 
-    def _qp_once(self, U: np.ndarray, here: tuple, H: np.ndarray, radius: float, c: np.ndarray) -> tuple:
-        """(step, pair multipliers, whether it is one) of the QP with the pair rows C d >= -c."""
-        r, J, _, C = here[:4]
-        nc, nv = C.shape[0] if self.P else 0, U.size
+    def _qp_once(self, U: np.ndarray, here: tuple, H: np.ndarray, g: np.ndarray, radius: float,
+                 c: np.ndarray) -> tuple:  # fmt: skip
+        """(step, pair multipliers, whether it is one) of the QP min 1/2 d'Hd + g'd with the pair
+        rows C d >= -c."""
+        C = here[3]
         lb, ub = np.maximum(-1.0 - U, -radius), np.minimum(1.0 - U, radius)
-        # the conic's inputs in order: h, g, a, lba, uba, lbx, ubx, x0, lam_x0, lam_a0, q, p
-        out = self._evaluate(self._qp, H, J.T @ r, C if self.P else np.zeros((0, nv)), -c if self.P else np.zeros(0),
-                             np.full(nc, np.inf), lb, ub, np.zeros(nv), np.zeros(nv), np.zeros(nc),
-                             np.zeros(0), np.zeros(0))  # fmt: skip
-        names = self._qp.name_out()
-        d = out[names.index("x")].ravel()
-        nu = out[names.index("lam_a")].ravel() if self.P else self._nu
+        qp = self._qp_buffer.put("h", H).put("g", g).put("lbx", lb).put("ubx", ub)
+        if self.P:
+            qp.put("a", C).put("lba", -c)
+        d, lam_a = qp.run("x", "lam_a")
+        nu = lam_a if self.P else self._nu
         # a buffer's call leaves no statistics: whether the answer is one is checked here
-        ok = bool(np.all(np.isfinite(d)) and np.all(d >= lb - QP_TOL) and np.all(d <= ub + QP_TOL)
-                  and (not self.P or np.all(C @ d >= -c - QP_TOL)))  # fmt: skip
+        ok = bool(np.isfinite(d).all() and (d >= lb - QP_TOL).all() and (d <= ub + QP_TOL).all()
+                  and (not self.P or (C @ d >= -c - QP_TOL).all()))  # fmt: skip
         return d, nu, ok
 
     def _linearised(self, U: np.ndarray, p) -> tuple:
@@ -241,6 +248,21 @@ class RTIProblem(MPCProblem):
         if f.name() not in self._buffers:
             self._buffers[f.name()] = _Buffer(f)
         return self._buffers[f.name()](*args)
+
+    def _trial_buffer(self, U: np.ndarray, p) -> list[np.ndarray]:
+        """The trial's residuals at U (flat), through its buffer."""
+        b = self._buffers.get("trial")
+        if b is None:
+            b = self._buffers["trial"] = _Buffer(self.trial)
+        return [v.ravel() for v in b(U, p)]
+
+    @property
+    def _qp_buffer(self) -> "_Buffer":
+        b = self._buffers.get("qp")
+        if b is None:  # the inputs the QP is never given stay zero: no warm start, no linear term q, p
+            b = self._buffers["qp"] = _Buffer(self._qp)
+            b.put("uba", np.full(self.N * self.P, np.inf))
+        return b
 
     def _exact_curvature(self, hess: np.ndarray, dX: np.ndarray, dE: np.ndarray) -> np.ndarray:
         """The exact Hessian of the Lagrangian in U less Gauss-Newton's J'J, in the QP's scale (half
@@ -263,6 +285,8 @@ class _Buffer:
 
     def __init__(self, f: ca.Function) -> None:
         self.buffer, self.evaluate = f.buffer()
+        self.index_in = {name: i for i, name in enumerate(f.name_in())}
+        self.index_out = {name: i for i, name in enumerate(f.name_out())}
         # CasADi is column-major: a C-ordered (columns, rows) array holds the matrix transposed
         self.args = [np.zeros((f.size2_in(i), f.size1_in(i))) for i in range(f.n_in())]
         self.res = [np.zeros((f.size2_out(i), f.size1_out(i))) for i in range(f.n_out())]
@@ -280,6 +304,17 @@ class _Buffer:
             a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
         self.evaluate()
         return [a.T.copy() for a in self.res]
+
+    def put(self, name: str, v: np.ndarray) -> "_Buffer":
+        """The input of that name set to v (its shape, or flat), for ``run``."""
+        a = self.args[self.index_in[name]]
+        a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
+        return self
+
+    def run(self, *outputs: str) -> list[np.ndarray]:
+        """Evaluate with the inputs as ``put``; the outputs of those names, flat copies."""
+        self.evaluate()
+        return [self.res[self.index_out[name]].ravel().copy() for name in outputs]
 
 
 def _shifted(v: np.ndarray, per_stage: int) -> np.ndarray:
