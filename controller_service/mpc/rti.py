@@ -69,39 +69,90 @@ class RTIProblem(MPCProblem):
         it; with the pair multipliers nu, also the gaps (symbols, zero when evaluated) added to the
         states, the Lagrangian (the cost plus twice nu' c, so that its Hessian is twice the QP's), and
         each stage's alignment multipliers and (the AC model's) headings."""
-        s, n, N, m, ub, P = self.s, self.n, self.N, self.m, self.model.u_bound, self.P
-        wq = ca.vertcat(sym.Wq, sym.Wq)
+        s, n, N, m, P = self.s, self.n, self.N, self.m, self.P
         out = {k: [] for k in ("res", "rows", "starts", "es", "xs", "gaps", "mus", "ths")}
         lagrangian, xk = 0, sym.X0
         for j in range(N):
             uj = Uv[j * m : (j + 1) * m]
-            ek = dyn.field(xk, uj)
             out["starts"].append(xk)
+            gap = ca.MX.sym(f"gap{j + 1}", self.nx) if nu is not None else None
+            ek, xk, align, res, row = self._stage(sym, dyn, xk, uj, j, gap)
             out["es"].append(ek)
-            xk, align = dyn.stage(xk, ek, j)
+            out["res"] += res
             if nu is not None:
-                out["gaps"].append(ca.MX.sym(f"gap{j + 1}", self.nx))
-                xk = xk + out["gaps"][-1]
+                out["gaps"].append(gap)
                 out["mus"].append(2 * s.w_alignment * align.T if align is not None else ca.MX.zeros(1, n))
                 if self.full:
                     out["ths"].append(ca.MX.zeros(1, n))
                 else:
                     rate = physics.ac_rotation_rate(dyn.wire("epsilon"), dyn.wire("omega_ac"), dyn.wire("ac_scale"))
                     out["ths"].append((sym.th0 + rate * (j * self.model.dt)).T)
-            q = s.q_position + (s.q_terminal if j == N - 1 else 0.0)
-            out["res"].append(math.sqrt(q) * wq * (xk[: 2 * n] - sym.T))
-            out["res"].append(math.sqrt(s.r_voltage) * ub * uj)
-            if align is not None:  # soft alignment (hard is refused with this scheme)
-                out["res"].append(math.sqrt(s.w_alignment) * align)
             if P:
-                out["rows"].append(dyn.apart(xk))
+                out["rows"].append(row)
                 if nu is not None:  # the QP's rows C d >= -c carry multipliers <= 0 in f + nu' c (CasADi's sign)
-                    lagrangian += 2 * ca.dot(nu[j * P : (j + 1) * P], out["rows"][-1])
+                    lagrangian += 2 * ca.dot(nu[j * P : (j + 1) * P], row)
             out["xs"].append(xk)
         out["r"] = ca.vertcat(*out["res"])
         out["c"] = ca.vertcat(*out["rows"]) if out["rows"] else ca.MX(0, 1)
         out["lagrangian"] = lagrangian + ca.sumsqr(out["r"])
         return out
+
+    def _stage(self, sym: _Symbols, dyn: _Dynamics, xk, uj, j: int, gap=None) -> tuple:
+        """Stage j from the state xk with the voltages uj: (its field, the next state (plus gap),
+        its alignment term or None, its cost residuals, the next state's pair rows or None)."""
+        ek = dyn.field(xk, uj)
+        nxt, align = dyn.stage(xk, ek, j)
+        if gap is not None:
+            nxt = nxt + gap
+        return (ek, nxt, align, *self._residuals(sym, dyn, nxt, uj, align, j))
+
+    def _residuals(self, sym: _Symbols, dyn: _Dynamics, nxt, uj, align, j: int) -> tuple:
+        """(stage j's cost residuals, its pair rows or None) from the state after it, its voltages
+        and its alignment term (or None)."""
+        s, n, ub = self.s, self.n, self.model.u_bound
+        q = s.q_position + (s.q_terminal if j == self.N - 1 else 0.0)
+        res = [math.sqrt(q) * ca.vertcat(sym.Wq, sym.Wq) * (nxt[: 2 * n] - sym.T), math.sqrt(s.r_voltage) * ub * uj]
+        if align is not None:  # soft alignment (hard is refused with this scheme)
+            res.append(math.sqrt(s.w_alignment) * align)
+        return res, dyn.apart(nxt) if self.P else None
+
+    def _sensitivities(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX, pr: dict, Uv: ca.MX) -> tuple:
+        """(dr/dU, dc/dU, Z) along the plan Uv of the prediction pr, Z the derivatives in U of every
+        stage's and wire's (state, field) (rows stage by stage, wire by wire, the wire's state
+        then its field), by the chain rule over the stages: each wire's step differentiated in
+        its own state and field alone (a few directions), carried forward through the horizon.
+        One Jacobian of the whole prediction in the N*m voltages swept every voltage through
+        every wire's step of every stage, at three times this cost."""
+        nx, n, m, N, P = self.nx, self.n, self.m, self.N, self.P
+        k, nv = nx // n, N * m
+        x, u, xn, al = ca.MX.sym("x", nx), ca.MX.sym("u", m), ca.MX.sym("x_next", nx), ca.MX.sym("a", n)
+        e = dyn.field(x, u)
+        field = ca.Function("field_derivatives", [x, u, p], [ca.jacobian(e, x), ca.jacobian(e, u)])
+        wire = _wire_jacobian(self).map(n)
+        aligned = self.s.w_alignment > 0
+        placed = lambda D, j: ca.horzcat(ca.MX(D.shape[0], j * m), D, ca.MX(D.shape[0], nv - (j + 1) * m))  # noqa: E731
+        S = ca.MX(nx, nv)  # the stage's starting state in U: X_0 is given
+        J, C, Z = [], [], []
+        for j in range(N):
+            uj = Uv[j * m : (j + 1) * m]
+            Ex, Eu = field(pr["starts"][j], uj, p)
+            dE = ca.mtimes(Ex, S) + placed(Eu, j)
+            Zw = [ca.vertcat(S[[c * n + i for c in range(k)], :], dE[[i, n + i], :]) for i in range(n)]
+            z = ca.vertcat(dyn.per_wire(pr["starts"][j], k), dyn.per_wire(pr["es"][j], 2))
+            Dz, Da = wire(z, sym.Wp, pr["ths"][j])
+            blocks = [ca.mtimes(Dz[:, i * (k + 2) : (i + 1) * (k + 2)], Zw[i]) for i in range(n)]
+            S = ca.vertcat(*[blocks[i][c, :] for c in range(k) for i in range(n)])
+            res, row = self._residuals(sym, dyn, xn, u, al if aligned else None, j)
+            res = ca.vertcat(*res)
+            Jj = ca.mtimes(ca.jacobian(res, xn), S) + placed(ca.jacobian(res, u), j)
+            if aligned:
+                dA = ca.vertcat(*[ca.mtimes(Da[:, i * (k + 2) : (i + 1) * (k + 2)], Zw[i]) for i in range(n)])
+                Jj += ca.mtimes(ca.jacobian(res, al), dA)
+            J.append(Jj)
+            if P:  # the pair rows are linear in the state after the stage
+                C.append(ca.mtimes(ca.jacobian(row, xn), S))
+            Z += Zw
+        return ca.vertcat(*J), ca.vertcat(*C) if P else ca.MX(0, nv), ca.vertcat(*Z)
 
     def _trial_cost(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
         """(U, parameters) -> the cost residuals: all a trial plan needs, at a fraction of the rest."""
@@ -113,11 +164,11 @@ class RTIProblem(MPCProblem):
         pair rows c, dc/dU, the simulated fields and states (N columns), and the parts of the exact
         Hessian of the Lagrangian in U: for every wire and stage (columns stage by stage, wire by
         wire) the Hessian of that wire's step and alignment term weighted by their multipliers, in
-        the wire's (state, field), and the stages' starting states' and fields' derivatives in U.
+        the wire's (state, field), and the derivatives in U of those (state, field) (rows in the
+        same order).
 
         The multipliers of the steps are the adjoints of the simulation, the Lagrangian's gradient
-        in a gap added to each state (zero: the plan is simulated), so none is carried. One
-        Jacobian of everything the derivatives in U are wanted of, so its sweeps are shared."""
+        in a gap added to each state (zero: the plan is simulated), so none is carried."""
         n, N, m = self.n, self.N, self.m
         k = self.nx // n  # state rows per wire
         Uv, nu = ca.MX.sym("U", N * m), ca.MX.sym("nu", N * self.P)
@@ -130,13 +181,11 @@ class RTIProblem(MPCProblem):
             ca.vertcat(cols(pr["starts"], k), cols(pr["es"], 2)), cols(lams, k), ca.horzcat(*pr["mus"]),
             ca.repmat(sym.Wp, 1, N), ca.horzcat(*pr["ths"]),
         )  # fmt: skip
-        r, c, X, E = pr["r"], pr["c"], ca.vertcat(*pr["starts"]), ca.vertcat(*pr["es"])
-        sizes = np.cumsum([0, r.shape[0], c.shape[0], X.shape[0], E.shape[0]])
-        jac = ca.densify(ca.jacobian(ca.vertcat(r, c, X, E), Uv))
-        J, C, dX, dE = (jac[sizes[i] : sizes[i + 1], :] for i in range(4))
+        r, c = pr["r"], pr["c"]
+        J, C, Z = (ca.densify(v) for v in self._sensitivities(sym, dyn, p, pr, Uv))
         fields = ca.horzcat(*pr["es"]) if self.lift else ca.MX(0, N)
         inner = ca.Function("with_gaps", [Uv, nu, p, gap],
-                            [r, J, c, C, fields, ca.horzcat(*pr["xs"]), ca.densify(hess), dX, dE])  # fmt: skip
+                            [r, J, c, C, fields, ca.horzcat(*pr["xs"]), ca.densify(hess), Z])  # fmt: skip
         return ca.Function("rti_linearisation", [Uv, nu, p], inner(Uv, nu, p, ca.DM.zeros(gap.shape)))
 
     def use_compiled(self, results) -> None:
@@ -240,8 +289,8 @@ class RTIProblem(MPCProblem):
     def _linearised(self, U: np.ndarray, p) -> tuple:
         """(r, dr/dU, c, dc/dU, fields, states, and the Hessian's parts) of the plan U, as numpy
         values (copies), the pair rows' multipliers those of the last QP taken."""
-        r, J, c, C, E, X, hess, dX, dE = self._evaluate(self.linearise, U, self._nu, p)
-        return r.ravel(), J, c.ravel(), C, E, X, hess, dX, dE
+        r, J, c, C, E, X, hess, Z = self._evaluate(self.linearise, U, self._nu, p)
+        return r.ravel(), J, c.ravel(), C, E, X, hess, Z
 
     def _evaluate(self, f: ca.Function, *args) -> list[np.ndarray]:
         """f's results at args, as numpy arrays, through f's buffer."""
@@ -264,18 +313,14 @@ class RTIProblem(MPCProblem):
             b.put("uba", np.full(self.N * self.P, np.inf))
         return b
 
-    def _exact_curvature(self, hess: np.ndarray, dX: np.ndarray, dE: np.ndarray) -> np.ndarray:
+    def _exact_curvature(self, hess: np.ndarray, Z: np.ndarray) -> np.ndarray:
         """The exact Hessian of the Lagrangian in U less Gauss-Newton's J'J, in the QP's scale (half
-        the cost's): every wire's and stage's small Hessian taken through the derivatives of its
+        the cost's): every wire's and stage's small Hessian taken through the derivatives Z of its
         state and field in U."""
-        n, N, nv = self.n, self.N, self.N * self.m
-        k = self.nx // n
-        z = k + 2
-        # rows of dX: stage, then state row (x_1..x_n, y_1..y_n[, theta_1..theta_n]); of dE: stage, ex, ey
-        Z = np.concatenate([dX.reshape(N, k, n, nv), dE.reshape(N, 2, n, nv)], axis=1)
-        Z = Z.transpose(0, 2, 1, 3).reshape(N * n, z, nv)
-        Hw = hess.T.reshape(N * n, z, z)  # symmetric blocks, so the transpose of the layout is harmless
-        return 0.5 * Z.reshape(N * n * z, nv).T @ (Hw @ Z).reshape(N * n * z, nv)
+        nz = self.nx // self.n + 2
+        Zw = Z.reshape(-1, nz, Z.shape[1])
+        Hw = hess.T.reshape(-1, nz, nz)  # symmetric blocks, so the transpose of the layout is harmless
+        return 0.5 * Z.T @ (Hw @ Zw).reshape(Z.shape)
 
 
 class _Buffer:
@@ -324,19 +369,34 @@ def _shifted(v: np.ndarray, per_stage: int) -> np.ndarray:
     return np.concatenate([v[per_stage:], v[-per_stage:]])
 
 
-def _wire_hessian(pr: RTIProblem) -> ca.Function:
-    """(z = one wire's state and field, its step's multipliers, its alignment term's, its
-    parameters, its heading (the AC model's, else unused)) -> the Hessian in z of
-    lambda' step(z) + mu a(z): a few entries, where the horizon's own Hessian in U did not build."""
+def _wire_terms(pr: RTIProblem) -> tuple:
+    """One wire's stage in SX: (z = its state and field, its parameters, its heading (the AC
+    model's, else unused), its next state, its alignment term (the heading change the DC torque
+    makes in a step))."""
     model, k = pr.model, pr.nx // pr.n
-    z, lam, mu = ca.SX.sym("z", k + 2), ca.SX.sym("lam", k), ca.SX.sym("mu")
-    wp, th_ac = ca.SX.sym("wire", len(WIRE_PARAMETERS)), ca.SX.sym("theta")
+    z, wp, th_ac = ca.SX.sym("z", k + 2), ca.SX.sym("wire", len(WIRE_PARAMETERS)), ca.SX.sym("theta")
     step = _wire_step(model, pr.full, pr.substeps)
     x, e = z[:k], z[k:]
     nxt, th = (step(x, e, wp), x[2]) if pr.full else (step(x, th_ac, e, wp), th_ac)
     par = {name: wp[i] for i, name in enumerate(WIRE_PARAMETERS)}
     a = physics.alignment_rate(th, e[0] * E_REF, e[1] * E_REF, par["kappa"], par["eps_fluid"], par["viscosity"])
-    ell = ca.dot(lam, nxt) + mu * a * model.dt
+    return z, wp, th_ac, nxt, a * model.dt
+
+
+def _wire_jacobian(pr: RTIProblem) -> ca.Function:
+    """(z = one wire's state and field, its parameters, its heading (the AC model's, else unused))
+    -> the derivatives in z of its next state and of its alignment term."""
+    z, wp, th_ac, nxt, a = _wire_terms(pr)
+    return ca.Function("wire_jacobian", [z, wp, th_ac], [ca.densify(ca.jacobian(nxt, z)), ca.densify(ca.jacobian(a, z))])
+
+
+def _wire_hessian(pr: RTIProblem) -> ca.Function:
+    """(z = one wire's state and field, its step's multipliers, its alignment term's, its
+    parameters, its heading (the AC model's, else unused)) -> the Hessian in z of
+    lambda' step(z) + mu a(z): a few entries, where the horizon's own Hessian in U did not build."""
+    z, wp, th_ac, nxt, a = _wire_terms(pr)
+    lam, mu = ca.SX.sym("lam", nxt.shape[0]), ca.SX.sym("mu")
+    ell = ca.dot(lam, nxt) + mu * a
     return ca.Function("wire_hessian", [z, lam, mu, wp, th_ac], [ca.densify(ca.hessian(ell, z)[0])])
 
 
