@@ -3,8 +3,12 @@ in one run: a standby controller (alive: its liveliness token is declared before
 measured) flooding 52 KB Diagnostics on its own key (an estimate of 360 wires: well formed, over
 the 32 KiB limit, so the few its budget lets through are refused and recorded bounded), the same
 under a name no liveliness token announces ("invented-name"), and wrong-step Commands on the
-active controller's key. Open mode (the run thread's budgets are the same in secure mode; access
-control only decides who may put where).
+active controller's key, alone ("active-key-commands": the twin keeps the only controller it has)
+and with a standby and failover ("active-key-failover": the twin fails the flooded controller over
+to the `independent` standby and stops hearing its key; the rate under attack is then the standby's,
+so the row's ratio is against the standby's own rate, measured after the flood, in the same run).
+Open mode (the run thread's budgets are the same in secure mode; access control only decides who
+may put where, and in secure mode only the active controller itself may put on its key).
 
 Twin and the `zero` controller are real processes on loopback; the flood comes from this process.
 Prints, per attack, the median over --runs (every attack once a round) of the quiet rate, the
@@ -22,6 +26,7 @@ Usage: python bench/abuse.py [--runs R] [--seconds S]
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
@@ -37,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from busutil import StateWatcher, client_session, start_controller, start_twin, stop_all  # noqa: E402
 from nanowire_core.messages import encode_command, encode_json  # noqa: E402
+from nanowire_core.scenario import load_scenario  # noqa: E402
 from twin.recording import read_recording  # noqa: E402
 
 
@@ -74,6 +80,17 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICK
 
 
+def _wait_alive(session, name: str, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for reply in session.get("nanowire/twin0/control", timeout=3.0):
+            if reply.ok is not None and name in json.loads(reply.ok.payload.to_bytes()).get("alive", []):
+                return
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{name} never came alive")
+        time.sleep(0.2)
+
+
 def _rate(watcher: StateWatcher, seconds: float, pid: int) -> tuple[float, float]:
     """Steps per second over seconds, and the twin's CPU seconds per step meanwhile."""
     a, c = watcher.last_step, _cpu_s(pid)
@@ -85,14 +102,24 @@ def _rate(watcher: StateWatcher, seconds: float, pid: int) -> tuple[float, float
 def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, float]:
     tmp = Path(tempfile.mkdtemp())
     rec = tmp / "run.mcap"
-    twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero", record=rec)
+    failover = attack == "active-key-failover"
+    standby = ("--controller", "independent", "--failover") if failover else ()
+    scenario = "one-wire"
+    if failover:  # with noise and a tolerance no run reaches: the standby, which steers, must not end the run
+        sc = load_scenario("one-wire").with_changes(name="endless-one-wire", run={"tolerance_um": 1e-9, "noise": True})
+        scenario = tmp / "endless.toml"
+        scenario.write_text(sc.to_toml())
+    twin, endpoint = start_twin(str(scenario), "--max-steps", "10000000", "--controller", "zero", *standby, record=rec)
     ctrl = start_controller("zero", endpoint)
+    others = [start_controller("independent", endpoint)] if failover else []
     stop = threading.Event()
     try:
         with client_session(endpoint) as s:
             if attack == "standby-diagnostics":  # a standby that is alive, as a controller is
                 token = s.liveliness().declare_token("nanowire/twin0/alive/controller/other")
             w = StateWatcher(s, n_wires=1)
+            if failover:
+                _wait_alive(s, "independent")
             w.wait_step(200, timeout_s=120)
             quiet, quiet_cpu = _rate(w, seconds, twin.pid)
             part = rec.with_name(rec.name + ".part")
@@ -108,7 +135,7 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, f
             elif attack == "unheard-commands":  # the same for the active key's flood
                 target = (s, "nanowire/elsewhere/command/zero",
                           lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
-            else:
+            else:  # active-key-commands, active-key-failover
                 target = (s, "nanowire/twin0/command/zero",
                           lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
             th = threading.Thread(target=_flood, args=target, daemon=True)
@@ -119,12 +146,15 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, f
             growth = (part.stat().st_size - s0) / (time.monotonic() - t0) / 1e6
             stop.set()
             th.join(5)
+            if failover:  # the standby's own rate, now that it drives: what the attacked rate is against
+                time.sleep(0.5)
+                quiet, quiet_cpu = _rate(w, seconds, twin.pid)
             w.close()
             if attack == "standby-diagnostics":
                 token.undeclare()
     finally:
-        stop_all(twin, ctrl)
-    muted = sum(e["kind"] == "diagnostics_muted" for e in read_recording(rec).events())
+        stop_all(twin, ctrl, *others)
+    muted = sum(e["kind"] in ("diagnostics_muted", "commands_muted") for e in read_recording(rec).events())
     return quiet, attacked, growth, muted, quiet_cpu * 1e6, attacked_cpu * 1e6
 
 
@@ -132,14 +162,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--attack", choices=["standby-diagnostics", "invented-name", "active-key-commands", "unheard-key",
-                                         "unheard-commands"],
+    ap.add_argument("--attack", choices=["standby-diagnostics", "invented-name", "active-key-commands",
+                                         "active-key-failover", "unheard-key", "unheard-commands"],
                     action="append")  # fmt: skip
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     attacks = args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "unheard-commands",
-                              "active-key-commands"]  # fmt: skip
+                              "active-key-commands", "active-key-failover"]  # fmt: skip
     # every attack once a round, so that a load that changes meanwhile falls on all of them alike
     results: dict[str, list] = {attack: [] for attack in attacks}
     for _ in range(args.runs):

@@ -248,6 +248,10 @@ class Status(msgspec.Struct):
     # token): what a muted peer sends never reaches the twin, so `rejected` and `dropped` leave it out
     mutes: Int53 = 0
     muted: list[str] = []
+    # command keys muted so far, and those muted now (a controller's name, "*": every key but the
+    # active controller's): while any is, only the active controller's commands reach the twin
+    command_mutes: Int53 = 0
+    commands_muted: list[str] = []
 
 
 class Switched(msgspec.Struct):

@@ -24,6 +24,7 @@ from nanowire_core.messages import (
     MessageRejected, bounded_payload, decode_diagnostics, decode_event, decode_select, decode_state,
     parse_command,
 )  # fmt: skip
+from twin.inbox import MUTE_MESSAGES
 from twin.recording import read_recording
 
 N_EL = 6
@@ -334,13 +335,17 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
                     time.sleep(0.002)
                 n = ROUNDS * sum(1 for k, _ in batch if _reaches_twin(k))
                 n_diag = ROUNDS * sum(1 for k, _ in batch if k.startswith("diagnostics/"))
+                n_cmd = n - n_diag
                 expected = before["rejected"] + before["dropped"] + n
-                sent_to_twin[0] += n
                 step = watcher.last_step
                 deadline = time.monotonic() + 30
 
-                def muted(st: dict) -> bool:  # diagnostics sent while muted never reach the twin
-                    return st["mutes"] > before["mutes"] or bool(before["muted"]) or bool(st["muted"])
+                def uncounted(st: dict) -> int:
+                    """What may go uncounted: sent while its kind's keys were muted, it never reached the twin."""
+                    diag = st["mutes"] > before["mutes"] or bool(before["muted"]) or bool(st["muted"])
+                    cmd = st["command_mutes"] > before["command_mutes"] or bool(before["commands_muted"]) \
+                        or bool(st["commands_muted"])  # fmt: skip
+                    return n_diag * diag + n_cmd * cmd
 
                 while True:  # every payload that reached the twin is counted: rejected, or dropped
                     after = _status(session)
@@ -348,14 +353,13 @@ def test_hostile_traffic_changes_nothing_and_ends_nothing(tmp_path):
                     counted = after["rejected"] + after["dropped"]
                     if counted >= expected:
                         break
-                    if muted(after) and counted >= expected - n_diag and watcher.last_step >= step + 3:
+                    if uncounted(after) and counted >= expected - uncounted(after) and watcher.last_step >= step + 3:
                         break
                     assert time.monotonic() < deadline, f"counted {after}, expected {expected}"
                     time.sleep(0.02)
-                if muted(after):  # every payload but the diagnostics is counted still
-                    assert expected - n_diag <= counted <= expected, after
-                else:
-                    assert counted == expected, after
+                # every payload is counted, but those of a muted kind
+                assert expected - uncounted(after) <= counted <= expected, after
+                sent_to_twin[0] += counted - before["rejected"] - before["dropped"]  # (all n, unless muted)
                 # only what a standby may send beyond its own rate (diagnostics by name) is dropped
                 assert after["dropped"] == before["dropped"] or any(k == "diagnostics/intruder" for k, _ in batch)
                 assert twin.poll() is None and ctrl.poll() is None, "no process ended"
@@ -440,13 +444,17 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
             s0 = watcher.last_step
             for _ in range(n):
                 pub.put(payload)
-            deadline = time.monotonic() + 60
+            # what reached the twin is all counted, once the counts stand still (past the budget
+            # the twin stops hearing the key, and what is sent then reaches nobody)
+            deadline, last = time.monotonic() + 60, -1
             while True:
                 st = _status(session)
-                if st["rejected"] + st["dropped"] >= n:  # every payload is accounted for
+                counted = st["rejected"] + st["dropped"]
+                if counted == last and counted > 0:
                     break
                 assert time.monotonic() < deadline, st
-                time.sleep(0.1)
+                last = counted
+                time.sleep(0.5)
             during = watcher.last_step - s0
             step = watcher.last_step
             watcher.wait_step(step + 100, timeout_s=30)
@@ -455,8 +463,12 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
         stop_all(twin, ctrl)
     print(f"flood: {n} payloads; {during} steps while the twin took them; rejected {st['rejected']}, "
           f"dropped {st['dropped']}")
+    # muted past its budget: the status says so, and the event at least how many came
+    assert st["command_mutes"] >= 1, st
+    muted = [e["detail"] for e in read_recording(rec).events() if e["kind"] == "commands_muted"]
+    assert muted and muted[0]["controller"] is None and muted[0]["messages_at_least"] > MUTE_MESSAGES, muted
     # the active controller's diagnostics share the lane of the flood: some of them are dropped too
-    assert n <= st["rejected"] + st["dropped"] <= n + watcher.last_step, st
+    assert MUTE_MESSAGES < st["rejected"] + st["dropped"] <= n + watcher.last_step, st
     # the run went on while the flood was taken (a twin that served the flood first would stand still)
     assert during >= 20, f"{during} steps while {n} payloads were taken"
     r = read_recording(rec)
@@ -470,7 +482,7 @@ def test_a_flood_of_foreign_commands_neither_stalls_the_run_nor_fills_the_record
     times = [t / 1e9 for t, m in r.messages["nanowire/twin0/events"] if m["kind"] == "rejection"]
     announced = len(times)
     suppressed = [e["detail"] for e in events if e["kind"] == "rejections_suppressed"]
-    assert announced >= 100 and suppressed and all(d["per_s"] == 100 for d in suppressed)
+    assert announced >= 100 and all(d["per_s"] == 100 for d in suppressed)
     assert announced + sum(d["count"] for d in suppressed) == st["rejected"]
     # windows of at least a second hold at most 100 each: any 201 in a row span a whole window
     assert all(b - a >= 0.99 for a, b in zip(times, times[200:])), "more than 100 rejection events a second"

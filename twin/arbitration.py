@@ -85,10 +85,13 @@ class Arbiter:
         """The watchdog fired: True when the active controller is to be lost (gone, or failover
         can hand over to another live one), False when it gets a safe step and stays active."""
         with self.lock:
-            name = self.active
-            alive = name in self.alive
-            others = bool(self.alive - {name})
-        return not alive or (self.failover and others)
+            alive = self.active in self.alive
+        return not alive or self.can_hand_over()
+
+    def can_hand_over(self) -> bool:
+        """Whether failover has another live controller to make active in the active one's place."""
+        with self.lock:
+            return self.failover and bool(self.alive - {self.active})
 
     def select(self, name: str, phase: str, step: int) -> tuple[Switched | Refused, Decision]:
         """A selection query: the reply, and what the run thread is to do."""

@@ -372,6 +372,10 @@ def cmd_status(args) -> int:
         if st.get("mutes"):
             now = ", ".join("names without a token" if n == "*" else n for n in st.get("muted", [])) or "none"
             print(f"diagnostics muted for flooding: {st['mutes']} times; now: {now} (what a muted peer sends is not counted)")
+        if st.get("command_mutes"):
+            now = ", ".join("every other controller" if n == "*" else n for n in st.get("commands_muted", [])) or "none"
+            print(f"command keys muted for flooding: {st['command_mutes']} times; now: {now} "
+                  f"(only the active controller's commands are heard meanwhile)")
     except (KeyError, TypeError):
         print(f"error: the status reply is not a twin's status: {json.dumps(st)[:200]}", file=sys.stderr)
         return EXIT_ERROR

@@ -149,6 +149,12 @@ class Inbox:
         with self._lock:
             self._count_dropped(name, n)
 
+    def drop_commands(self, n: int) -> None:
+        """Commands that reached the twin on a key it stopped hearing before it took them."""
+        if n:
+            with self._lock:
+                self.dropped["other"] += n
+
     def _count_dropped(self, name: str, n: int) -> None:
         self.dropped["other"] += n
         counted = name if name in self.dropped_diagnostics or len(self.dropped_diagnostics) < COUNTED_NAMES else "*"
@@ -231,6 +237,11 @@ class Hearing:
         h = self._heard[who]
         h.messages += messages
         h.bytes += size
+
+    def window(self, who: str, now: float) -> Muted:
+        """What who's window counted so far (not a mute: no hold-off)."""
+        h = self._heard[who]
+        return Muted(who, 0.0, h.messages, h.bytes, max(0.0, now - h.since))
 
     def mute(self, who: str, now: float) -> Muted:
         h = self._heard[who]

@@ -46,7 +46,8 @@ FIELD_COLOUR = (0.15, 0.15, 0.15, 0.8)
 # foxglove.LogLevel
 INFO, WARNING, ERROR = 2, 3, 4
 WARNING_EVENTS = frozenset({"timeout", "safe", "rejection", "rejections_suppressed", "collision",
-                            "controller_lost", "overload", "waiting", "diagnostics_muted"})  # fmt: skip
+                            "controller_lost", "overload", "waiting", "diagnostics_muted",
+                            "commands_muted", "commands_flooded"})  # fmt: skip
 
 
 # The channels' JSON Schemas, made from their messages' structs (twin.recording.foxglove).

@@ -31,6 +31,7 @@ from nanowire_core.messages import (
     encode_json,
 )  # fmt: skip
 from twin.arbitration import Arbiter, Decision
+from twin.command_channel import CommandChannel
 from twin.inbox import MUTE_BYTES, MUTE_MESSAGES, MUTE_WINDOW_S, Hearing, Inbox, Item
 from twin.plant import open_plant
 from twin.run import SAFE, Run, bounded_name, peek_step, reject_key
@@ -54,6 +55,8 @@ DIAGNOSTICS_RING = 64  # every controller's diagnostics waiting for the run thre
 HEARD_NAMES = 16  # standbys heard by name; the diagnostics of any more only through the wildcard
 MIN_WAKE_S = 0.001  # the clock thread's shortest wait, so that it never spins on a deadline being served
 SELECT_TIMEOUT_S = 2.0  # how long a selection query waits for the run thread
+FLOOD_TOLD_S = 10.0  # an active controller flooding its key that is kept: said again after this long
+OTHERS = "*"  # the window of every command key but the active controller's (a standby sends none)
 
 STARTING, RUNNING, FINISHED = "starting", "running", "finished"
 
@@ -153,7 +156,8 @@ class TwinService:
         self._safe_announced = False
         self._dropped_reported = 0
         self.replayed = 0
-        self._commands = None  # every controller's commands, in Zenoh's FIFO
+        self._commands: CommandChannel | None = None  # controllers' commands, in Zenoh's FIFO
+        self._flood_told: dict[str, float] = {}  # when a kept flooding controller may be told of again
         # the clock thread's wake-up: put on the command channel within this process only, and
         # told apart by a mark no peer can know
         self._wake_token = secrets.token_bytes(16)
@@ -200,7 +204,9 @@ class TwinService:
         once, the rest refused from what is cheap to see or deferred. True when the clock thread's
         wake-up was among them. A command on the active key is told from the rest by its key
         alone, and in lockstep refused from its step alone (a flood on that key is taken here, one
-        message at a time, and each costs the run what this loop spends on it)."""
+        message at a time, and each costs the run what this loop spends on it, until the key's
+        refusals pass their budget: ``_commands_flooded``). The loop ends where the active
+        controller changes, so that nothing is taken as the one that was active."""
         commands, woken, run, stop = self._commands, False, self.run_core, self._stop
         active = self.arb.active
         if active != self._keyed_for:
@@ -218,10 +224,14 @@ class TwinService:
                     payload = sample.payload.to_bytes()
                     if not (lockstep and self._refused_step(payload)):
                         self._take_active(Item("command", active, payload, time.monotonic()))
+                    elif commands.count(active, len(payload), time.monotonic()):
+                        self._commands_flooded(active)
                 else:
                     woken = self._take_command(sample) or woken
             except Exception:  # one bad sample must not end the run
                 log.exception("taking a command")
+            if self.arb.active != active:
+                break
         return woken
 
     def _take_command(self, sample) -> bool:
@@ -230,16 +240,59 @@ class TwinService:
         if attachment is not None:
             if attachment.to_bytes() == self._wake_token:
                 return True  # the clock thread's wake-up
-            if self._replayed_here(sample):
+            if self._replayed_here(sample):  # an operator's replay: no fault of the controller named
+                self._count_refused(OTHERS, len(sample.payload))
                 return False
         name = str(sample.key_expr)[self._command_chunk:]
         if name == self.arb.active:
             item = Item("command", name, sample.payload.to_bytes(), time.monotonic())
             if not self._wrong_step(item):
                 self._take_active(item)
+            else:
+                self._count_refused(name, len(item.payload))
         else:  # foreign commands: refused when the run thread has time, at a bounded rate
-            self.inbox.defer(Item("command", name, sample.payload.to_bytes(), time.monotonic()))
+            payload = sample.payload.to_bytes()
+            self.inbox.defer(Item("command", name, payload, time.monotonic()))
+            self._count_refused(OTHERS, len(payload))
         return False
+
+    def _count_refused(self, who: str, size: int) -> None:
+        """One refused command of who's window (the active controller's name, or OTHERS)."""
+        if self._commands.count(who, size, time.monotonic()):
+            self._commands_flooded(who)
+
+    def _commands_flooded(self, who: str) -> None:
+        """who's command keys (the active controller's, or OTHERS: every other) brought more
+        refused commands in a second than a working controller ever sends (one command a State,
+        and a standby none): not heard for a hold-off, the active controller failed over first.
+        An active controller nobody can take over from is kept and heard (a slow run, not a
+        stopped one, as the watchdog keeps a slow one), and said so every FLOOD_TOLD_S."""
+        now, active = time.monotonic(), self.arb.active
+        if who == active and not self.arb.can_hand_over():
+            if now >= self._flood_told.get(who, 0.0):
+                self._flood_told[who] = now + FLOOD_TOLD_S
+                window = self._commands.hearing.window(who, now)
+                self.event("commands_flooded", controller=who, key=self.keys.command_for(who), messages=window.messages,
+                           bytes=window.bytes, window_s=round(window.window_s, 3),
+                           reason=f"the active controller's key brought {window.messages} refused commands in "
+                                  f"{window.window_s:.2f} s, over the budget of {MUTE_MESSAGES}; it is kept and heard, "
+                                  f"since no other live controller can take over (run the twin with --failover "
+                                  f"and a standby controller)")  # fmt: skip
+            return
+        m = self._commands.mute(who, now)
+        heard = f"commands of {who}" if who != OTHERS else "commands of every controller but the active one"
+        self.event("commands_muted", controller=None if who == OTHERS else who,
+                   key=self.keys.commands if who == OTHERS else self.keys.command_for(who), muted_s=m.seconds,
+                   messages_at_least=m.messages, bytes_at_least=m.bytes, window_s=round(m.window_s, 3),
+                   budget={"messages": MUTE_MESSAGES, "bytes": MUTE_BYTES, "per_s": MUTE_WINDOW_S},
+                   reason=f"{heard} muted for {m.seconds:g} s: at least {m.messages} refused commands / {m.bytes} "
+                          f"bytes in the last {m.window_s:.2f} s, over the budget of {MUTE_MESSAGES} or "
+                          f"{MUTE_BYTES // 1024} KiB in {MUTE_WINDOW_S:g} s; while muted, only the active "
+                          f"controller's commands reach the twin")  # fmt: skip
+        if who == active:
+            self._lose_active(f"flooded its command key: at least {m.messages} refused commands in {m.window_s:.2f} s")
+        else:
+            self.inbox.drop_commands(self._commands.follow(active))
 
     def _take_active(self, item: Item) -> None:
         # its diagnostics of the steps before first: several steps may be taken in one drain of
@@ -279,7 +332,7 @@ class TwinService:
         channel may be full, and then this waits until the run thread made room)."""
         import zenoh
 
-        self.session.put(self.keys.command_for("twin"), b"", attachment=self._wake_token,
+        self.session.put(self._commands.wake_key, b"", attachment=self._wake_token,
                          allowed_destination=zenoh.Locality.SESSION_LOCAL)  # fmt: skip
 
     def _clock(self) -> None:
@@ -325,7 +378,14 @@ class TwinService:
         alive, active = self.arb.snapshot()
         return Status(self.keys.twin, self.published_scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
                       self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped,
-                      self.replayed, self.hearing.mutes, self.hearing.not_heard())  # fmt: skip
+                      self.replayed, self.hearing.mutes, self.hearing.not_heard(), self._command_mutes(),
+                      self._commands_muted())  # fmt: skip
+
+    def _command_mutes(self) -> int:
+        return self._commands.hearing.mutes if self._commands is not None else 0
+
+    def _commands_muted(self) -> list[str]:
+        return self._commands.hearing.not_heard() if self._commands is not None else []
 
     def _select_request(self, raw: bytes) -> Switched | Refused:
         try:
@@ -349,24 +409,22 @@ class TwinService:
     # ---- the run ----
 
     def run(self) -> RunSummary:
-        import zenoh
-
         keys, s = self.keys, self.session
         t0 = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant:
             self.run_core = Run(self.scenario, plant, keys, record=self.recorder, publish=self._publish,
                                 publish_applied=self.publish_applied)  # fmt: skip
             # Everything a controller may ask for exists before the token says the twin is here.
+            # every controller's commands, in arrival order, for the run thread to take
+            self._commands = CommandChannel(s, keys, COMMANDS_FIFO)
+            self._commands.open()
             declared = [
-                # every controller's commands, in arrival order, for the run thread to take
-                s.declare_subscriber(keys.commands, zenoh.handlers.FifoChannel(COMMANDS_FIFO)),
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
                 s.declare_queryable(keys.scenario, self._on_scenario_query),
                 s.declare_queryable(keys.select, self._on_select_query),
             ]
             # Status stays answerable until the session closes, so "finished" can be seen.
             s.declare_queryable(keys.control, self._on_control_query)
-            self._commands = declared[0]
             # the diagnostics of names without a liveliness token (a controller's own come through
             # a subscriber by its name: _hear, _follow_active_diagnostics), into a ring that drops
             # in Zenoh, not in Python
@@ -386,6 +444,7 @@ class TwinService:
                 token.undeclare()
                 for d in declared:
                     d.undeclare()
+                self._commands.close()
             self._report_overload()
             return self.run_core.finish(self.arb.active or SAFE, time.perf_counter() - t0, self._stop.is_set())
 
@@ -556,6 +615,12 @@ class TwinService:
             if sub is not None:
                 sub.undeclare()
 
+    def _follow_active(self, name: str | None) -> None:
+        """Hear the newly active controller (None: nobody is active): its diagnostics, and its
+        commands even while other command keys are muted."""
+        self._follow_active_diagnostics(name)
+        self.inbox.drop_commands(self._commands.follow(name))
+
     def _follow_active_diagnostics(self, name: str | None) -> None:
         """A ring of the active controller's diagnostics alone (they come once a step and must not
         wait in the ring with the others', nor ever be muted), moved when the active one changes;
@@ -630,6 +695,8 @@ class TwinService:
         now = time.monotonic()
         if now >= self.hearing.next_due:
             self._hear_again(now)
+        if now >= self._commands.hearing.next_due:
+            self._commands.hear_again(now, self.arb.active)
         if self.run_core.housekeeping(now):
             self._report_overload()
         if self.recorder is not None:
@@ -653,7 +720,7 @@ class TwinService:
             return
         self.phase = RUNNING
         self.event("switch", active=decision.active, previous=None, reason=decision.reason)
-        self._follow_active_diagnostics(decision.active)
+        self._follow_active(decision.active)
         self.run_core.start()
         self._waited_since = self._next_tick = time.monotonic()
         self._next_tick += self.scenario.run.dt_s
@@ -661,6 +728,12 @@ class TwinService:
     # ---- handlers ----
 
     def _handle_command(self, item: Item) -> None:
+        rejected = self.rejected
+        self._judge_command(item)
+        if self.rejected > rejected and item.name == self.arb.active:  # the active key's refusals count
+            self._count_refused(item.name, len(item.payload))
+
+    def _judge_command(self, item: Item) -> None:
         raw, name = item.payload, item.name
         if not NAME_PATTERN.fullmatch(name):
             self._reject("the key's last chunk is not a controller name", item)
@@ -741,7 +814,7 @@ class TwinService:
         if decision.active is None:
             return
         detail = {} if decision.reason is None else {"reason": decision.reason}
-        self._follow_active_diagnostics(decision.active)
+        self._follow_active(decision.active)
         self.event(decision.kind, active=decision.active, previous=decision.previous, **detail)
         self.run_core.republish_state()  # the newly active controller learns it is active only now
         self._waited_since = time.monotonic()
@@ -790,7 +863,7 @@ class TwinService:
     def _lose_active(self, why: str) -> None:
         """Safe voltages at once; then fail over or wait for a selection."""
         lost, decision = self.arb.lose()
-        self._follow_active_diagnostics(decision.active)
+        self._follow_active(decision.active)
         if lost is not None:
             self._hear(lost)  # still alive (only slow): heard on as a standby
         self.event("controller_lost", controller=lost, reason=why)

@@ -1,0 +1,158 @@
+"""Floods of commands on the run's command keys.
+
+The active controller flooding its own key with commands for steps the run is not at, in secure
+mode with its own credentials (only it may put there): failed over to the standby, its key not
+heard for a hold-off (Zenoh then sends the flood nowhere, seen from its own publisher), the run
+driven on by the standby, and the twin's counts still. With nobody to take over, the flooding
+controller is kept and the run goes on (slower), said in an event. And the channel that hears the
+keys, on a real Zenoh session: every key, or the active controller's alone while any is muted."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+
+import numpy as np
+
+from busutil import ENV, StateWatcher, cli, client_session, start_controller, start_twin, stop_all, stop_twin, wait_listening
+from test_bus import write_scenario
+from test_secure import _controller, _secure_dir, _session, _status, _wait_alive
+
+from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
+from nanowire_core.messages import encode_command
+from twin.command_channel import CommandChannel
+from twin.inbox import MUTE_MESSAGES
+from twin.recording import read_recording
+
+KEY = "nanowire/twin0/command/zero"
+
+
+def _wrong_step(i: int) -> bytes:
+    return encode_command("zero", 10**9 + i, np.zeros(6))  # a step no run reaches
+
+
+def test_an_active_controller_flooding_its_key_is_failed_over_and_not_heard(tmp_path):
+    d, port = _secure_dir(tmp_path)
+    rec = tmp_path / "run.mcap"
+    endless = write_scenario(tmp_path, "one-wire", name="endless-one-wire", run={"tolerance_um": 1e-9, "noise": True})
+    twin = subprocess.Popen(cli("serve", str(endless), "--secure", str(d), "--json", "--controller", "zero",
+                                "--controller", "independent", "--failover", "--max-steps", "10000000",
+                                "--record", str(rec)),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
+    wait_listening(port, twin)
+    procs = [_controller(d, "zero"), _controller(d, "independent")]
+    try:
+        with _session(d, "observer") as obs:
+            watcher = StateWatcher(obs, n_wires=1)
+            _wait_alive(obs, "independent")
+            watcher.wait_step(20, timeout_s=120)
+            # the active controller's own credentials: nobody else may put on its key
+            with _session(d, "controller", "zero") as own:
+                pub = own.declare_publisher(KEY)
+                deadline, i = time.monotonic() + 30, 0
+                while pub.matching_status.matching:
+                    assert time.monotonic() < deadline, f"the twin kept hearing the flood: {i} commands sent"
+                    pub.put(_wrong_step(i))
+                    i += 1
+                sent_unheard, marks = 0, []
+                for _ in range(2):  # what was heard before is taken first; then nothing more is counted
+                    marks.append((_status(obs), watcher.last_step))
+                    end = time.monotonic() + 0.3
+                    while time.monotonic() < end and not pub.matching_status.matching:
+                        pub.put(_wrong_step(i))
+                        i, sent_unheard = i + 1, sent_unheard + 1
+                (_, step), (before, _) = marks
+                after = _status(obs)
+                unheard = not pub.matching_status.matching
+            watcher.wait_step(watcher.last_step + 100, timeout_s=60)  # the standby drives on
+            _, err = stop_twin(twin, watcher)
+    finally:
+        stop_all(twin, *procs)
+    assert twin.returncode == 0, err
+    assert unheard and sent_unheard > 100, (unheard, sent_unheard)
+    assert after["rejected"] == before["rejected"], "refusals counted while the key was not heard"
+    assert after["command_mutes"] >= 1 and "zero" in after["commands_muted"], after
+    assert after["active"] == "independent" and watcher.last_step > step, (after, step)
+    r = read_recording(rec)
+    events = r.events()
+    muted = [e["detail"] for e in events if e["kind"] == "commands_muted" and e["detail"]["controller"] == "zero"]
+    assert muted and muted[0]["key"] == KEY and muted[0]["messages_at_least"] > MUTE_MESSAGES, muted
+    lost = [e["detail"] for e in events if e["kind"] == "controller_lost"]
+    assert lost and lost[0]["controller"] == "zero" and "flooded its command key" in lost[0]["reason"], lost
+    assert [e["detail"]["active"] for e in events if e["kind"] == "failover"] == ["independent"]
+    assert any(c["controller"] == "independent" for c in r.commands()), "the standby never drove the run"
+
+
+def test_an_active_controller_nobody_can_take_over_from_is_kept_and_said(tmp_path):
+    rec = tmp_path / "run.mcap"
+    twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero", record=rec)
+    ctrl = start_controller("zero", endpoint)
+    try:
+        with client_session(endpoint) as s:
+            watcher = StateWatcher(s, n_wires=1)
+            watcher.wait_step(20, timeout_s=120)
+            pub, step = s.declare_publisher(KEY), watcher.last_step
+            end, i = time.monotonic() + 1.5, 0
+            while time.monotonic() < end:
+                pub.put(_wrong_step(i))
+                i += 1
+            still_heard = pub.matching_status.matching
+            watcher.wait_step(watcher.last_step + 50, timeout_s=60)
+            _, err = stop_twin(twin, watcher)
+    finally:
+        stop_all(twin, ctrl)
+    assert twin.returncode == 0, err
+    assert still_heard and watcher.last_step > step + 50
+    events = read_recording(rec).events()
+    told = [e["detail"] for e in events if e["kind"] == "commands_flooded"]
+    assert len(told) == 1 and told[0]["controller"] == "zero" and "--failover" in told[0]["reason"], told
+    assert not [e for e in events if e["kind"] in ("controller_lost", "commands_muted", "timeout")]
+
+
+def _samples(channel: CommandChannel, within_s: float = 2.0) -> list[str]:
+    """The keys of what the channel brings until it has been quiet for a while."""
+    keys, quiet_until = [], time.monotonic() + within_s
+    while time.monotonic() < quiet_until:
+        sample = channel.try_recv()
+        if sample is None:
+            time.sleep(0.01)
+            continue
+        keys.append(str(sample.key_expr).rsplit("/", 1)[-1])
+        quiet_until = time.monotonic() + 0.3
+    return keys
+
+
+def test_the_channel_hears_every_key_or_the_active_ones_alone_while_any_is_muted():
+    keys = Keys("channel-test")
+    endpoint = loopback_endpoint(free_port())
+    with open_session(listen=[endpoint]) as twin_side, open_session(connect=[endpoint]) as peer:
+        channel = CommandChannel(twin_side, keys, 64)
+        channel.open()
+        put = lambda name: peer.put(keys.command_for(name), b"x")  # noqa: E731
+        for name in ("a", "b"):
+            pub = peer.declare_publisher(keys.command_for(name))
+            deadline = time.monotonic() + 10
+            while not pub.matching_status.matching:
+                assert time.monotonic() < deadline, "the channel never subscribed"
+                time.sleep(0.02)
+        put("a"), put("b")
+        assert _samples(channel) == ["a", "b"]
+        now = time.monotonic()
+        while not channel.count("*", 10, now):
+            pass
+        m = channel.mute("*", now)
+        put("a")  # waiting in the old subscriber when the channel changes: taken first
+        time.sleep(0.3)
+        channel.follow("a")
+        assert channel.exclusive and channel.wake_key == keys.command_for("a")
+        put("b"), put("a")
+        assert _samples(channel) == ["a", "a"], "only the active controller's key while one is muted"
+        channel.follow("b")  # another became active: its key alone
+        put("a"), put("b")
+        assert _samples(channel) == ["b"]
+        assert channel.hear_again(now + m.seconds / 2, "b") == [] and channel.exclusive
+        assert channel.hear_again(now + m.seconds, "b") == ["*"] and not channel.exclusive
+        assert channel.wake_key == keys.command_for("twin")
+        put("a"), put("b")
+        assert _samples(channel) == ["a", "b"], "every key once none is muted"
+        channel.close()
