@@ -30,8 +30,12 @@ __all__ = ["RTIProblem", "compile_rti"]
 QP_TOL = 1e-6  # how far the QP's answer may lie outside its bounds and rows and still be taken
 MIN_CURVATURE = 1e-3  # the QP's Hessian eigenvalues are raised to this (the cost per (u / u_bound)^2)
 # The trust region (in u_bound, on every voltage of the plan): quartered where the true cost fell by
-# less than a quarter of the QP's prediction, doubled (up to the whole range, 2) where by more than
-# three quarters at its edge; each control step begins at rti_step.
+# less than a quarter of the QP's prediction, quadrupled (up to the whole range, 2) where by more than
+# three quarters at its edge; each control step begins at rti_step. Most accepted steps fall as the QP
+# predicts (rho 0.93-1.12 between the quartiles on paper-mpc-6) and end at the region's edge, so that
+# doubling took a linearisation per doubling: quadrupled, 6.3 linearisations a step instead of 7.7 and
+# steps to arrival within a few per cent either way (docs/controllers.md).
+TR_SHRINK, TR_GROW = 4.0, 4.0
 TR_SHRINK_BELOW, TR_GROW_ABOVE, TR_MIN, TR_MAX = 0.25, 0.75, 1e-4, 2.0
 
 
@@ -240,9 +244,9 @@ class RTIProblem(MPCProblem):
                 H = self._model_hessian(here)
                 g = here[1].T @ here[0]
             if rho < TR_SHRINK_BELOW:
-                radius = max(radius / 4.0, TR_MIN)
+                radius = max(radius / TR_SHRINK, TR_MIN)
             elif rho > TR_GROW_ABOVE and limited:
-                radius = min(radius * 2.0, TR_MAX)
+                radius = min(radius * TR_GROW, TR_MAX)
             last = time.perf_counter() - t_it
         E, X = here[4], here[5]
         w = np.hstack([U.reshape(self.N, self.m), E.T.reshape(self.N, self.ne), X.T]).ravel()
