@@ -310,7 +310,7 @@ class RTIProblem(MPCProblem):
         return [v.ravel() for v in b(U, p)]
 
     @property
-    def _qp_buffer(self) -> "_Buffer":
+    def _qp_buffer(self) -> _Buffer:
         b = self._buffers.get("qp")
         if b is None:  # the inputs the QP is never given stay zero: no warm start, no linear term q, p
             b = self._buffers["qp"] = _Buffer(self._qp)
@@ -354,7 +354,7 @@ class _Buffer:
         self.evaluate()
         return [a.T.copy() for a in self.res]
 
-    def put(self, name: str, v: np.ndarray) -> "_Buffer":
+    def put(self, name: str, v: np.ndarray) -> _Buffer:
         """The input of that name set to v (its shape, or flat), for ``run``."""
         a = self.args[self.index_in[name]]
         a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
