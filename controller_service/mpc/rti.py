@@ -126,7 +126,7 @@ class RTIProblem(MPCProblem):
         then its field), by the chain rule over the stages: each wire's step differentiated in
         its own state and field alone (a few directions), carried forward through the horizon.
         One Jacobian of the whole prediction in the N*m voltages swept every voltage through
-        every wire's step of every stage, at three times this cost."""
+        every wire's step of every stage, at 1.8 times this cost (paper-mpc-6)."""
         nx, n, m, N, P = self.nx, self.n, self.m, self.N, self.P
         k, nv = nx // n, N * m
         x, u, xn, al = ca.MX.sym("x", nx), ca.MX.sym("u", m), ca.MX.sym("x_next", nx), ca.MX.sym("a", n)
@@ -391,7 +391,8 @@ def _wire_jacobian(pr: RTIProblem) -> ca.Function:
     """(z = one wire's state and field, its parameters, its heading (the AC model's, else unused))
     -> the derivatives in z of its next state and of its alignment term."""
     z, wp, th_ac, nxt, a = _wire_terms(pr)
-    return ca.Function("wire_jacobian", [z, wp, th_ac], [ca.densify(ca.jacobian(nxt, z)), ca.densify(ca.jacobian(a, z))])
+    derivatives = [ca.densify(ca.jacobian(nxt, z)), ca.densify(ca.jacobian(a, z))]
+    return ca.Function("wire_jacobian", [z, wp, th_ac], derivatives)
 
 
 def _wire_hessian(pr: RTIProblem) -> ca.Function:
