@@ -102,11 +102,16 @@ class ControllerService:
             return
         try:
             if self.controller.inline:  # answered here: no hand-over between threads
-                run.offer(sample.payload)
-            elif run.note(sample.payload):
+                good = run.offer(sample.payload)
+            elif good := run.note(sample.payload):
                 # Decoded here, so that nothing queues while a step is being answered: the run
                 # keeps the newest good state, the service's thread answers it when it is free.
                 self._inbox.put("state")
+            if good and run.shown_again and not run.active:
+                # The twin shows a State again after a switch and while it waits for an answer;
+                # the switch's event may have been pushed out of the events ring by a flood of
+                # others (rejections), so a standby asks the twin whether it is active now.
+                self._inbox.put("check", "state shown again")
         except Exception:  # nothing from the bus may take the service down
             log.exception("answering a state")
 
@@ -283,24 +288,29 @@ class _Run:
         self.pub_cmd, self.pub_diag = pub_cmd, pub_diag
         self.active = active
         self.newest: StateMessage | None = None
+        self.shown_again = False  # the newest State had the step of the one before it
         self.answered = -1
         self.lock = threading.Lock()  # held while a state is answered
         self._newest_lock = threading.Lock()  # never held long: states keep arriving meanwhile
 
     def note(self, payload: zenoh.ZBytes) -> bool:
-        """Keep a State as the newest if it is good; True if it was."""
+        """Keep a State as the newest if it is good; True if it was (``shown_again`` then says
+        whether it is the step of the newest one before it)."""
         try:
             state = decode_state(_bounded_bytes(payload, self.s.limits.state_bytes), self.n_wires, self.s.limits)
         except MessageRejected as exc:  # the newest good state stays the one to answer
             self.s._garbage.warn("state", f"ignored a state: {exc}")
             return False
         with self._newest_lock:
+            self.shown_again = self.newest is not None and self.newest.step == state.step
             self.newest = state
         return True
 
-    def offer(self, payload: zenoh.ZBytes) -> None:
-        if self.note(payload):
-            self.answer_newest()
+    def offer(self, payload: zenoh.ZBytes) -> bool:
+        if not self.note(payload):
+            return False
+        self.answer_newest()
+        return True
 
     def answer_newest(self) -> None:
         """Answer the newest state (older ones are already past)."""

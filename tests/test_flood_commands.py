@@ -9,6 +9,7 @@ keys, on a real Zenoh session: every key, or the active controller's alone while
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import time
 
@@ -18,8 +19,10 @@ from busutil import ENV, StateWatcher, cli, client_session, start_controller, st
 from test_bus import write_scenario
 from test_secure import _controller, _secure_dir, _session, _status, _wait_alive
 
+from controller_service.service import RING
 from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
-from nanowire_core.messages import encode_command
+from nanowire_core.messages import encode_command, encode_json
+from twin.client import ask
 from twin.command_channel import CommandChannel
 from twin.inbox import MUTE_MESSAGES
 from twin.recording import read_recording
@@ -29,6 +32,29 @@ KEY = "nanowire/twin0/command/zero"
 
 def _wrong_step(i: int) -> bytes:
     return encode_command("zero", 10**9 + i, np.zeros(6))  # a step no run reaches
+
+
+def _muted_quietly(pub, watcher: StateWatcher, obs, within_s: float = 30.0) -> tuple[dict, dict, int, int]:
+    """Flood until the publisher has nobody to send to; then, unheard throughout, the status after
+    what was heard before is taken (0.3 s), and again 0.3 s later: the two statuses, the step at
+    the first, and how many were sent unheard. Measured again if a hold-off ended meanwhile."""
+    deadline, i = time.monotonic() + within_s, 0
+    while time.monotonic() < deadline:
+        pub.put(_wrong_step(i))
+        i += 1
+        if pub.matching_status.matching:
+            continue
+        sent_unheard, marks = 0, []
+        for _ in range(2):
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end and not pub.matching_status.matching:
+                pub.put(_wrong_step(i))
+                i, sent_unheard = i + 1, sent_unheard + 1
+            marks.append((_status(obs), watcher.last_step))
+        if not pub.matching_status.matching:  # (else the hold-off ended meanwhile)
+            (before, step), (after, _) = marks
+            return before, after, step, sent_unheard
+    raise AssertionError(f"the twin kept hearing the flood: {i} commands sent, still matched")
 
 
 def test_an_active_controller_flooding_its_key_is_failed_over_and_not_heard(tmp_path):
@@ -48,28 +74,13 @@ def test_an_active_controller_flooding_its_key_is_failed_over_and_not_heard(tmp_
             watcher.wait_step(20, timeout_s=120)
             # the active controller's own credentials: nobody else may put on its key
             with _session(d, "controller", "zero") as own:
-                pub = own.declare_publisher(KEY)
-                deadline, i = time.monotonic() + 30, 0
-                while pub.matching_status.matching:
-                    assert time.monotonic() < deadline, f"the twin kept hearing the flood: {i} commands sent"
-                    pub.put(_wrong_step(i))
-                    i += 1
-                sent_unheard, marks = 0, []
-                for _ in range(2):  # what was heard before is taken first; then nothing more is counted
-                    marks.append((_status(obs), watcher.last_step))
-                    end = time.monotonic() + 0.3
-                    while time.monotonic() < end and not pub.matching_status.matching:
-                        pub.put(_wrong_step(i))
-                        i, sent_unheard = i + 1, sent_unheard + 1
-                (_, step), (before, _) = marks
-                after = _status(obs)
-                unheard = not pub.matching_status.matching
+                before, after, step, sent_unheard = _muted_quietly(own.declare_publisher(KEY), watcher, obs)
             watcher.wait_step(watcher.last_step + 100, timeout_s=60)  # the standby drives on
             _, err = stop_twin(twin, watcher)
     finally:
         stop_all(twin, *procs)
     assert twin.returncode == 0, err
-    assert unheard and sent_unheard > 100, (unheard, sent_unheard)
+    assert sent_unheard > 100, sent_unheard
     assert after["rejected"] == before["rejected"], "refusals counted while the key was not heard"
     assert after["command_mutes"] >= 1 and "zero" in after["commands_muted"], after
     assert after["active"] == "independent" and watcher.last_step > step, (after, step)
@@ -118,7 +129,7 @@ def _samples(channel: CommandChannel, within_s: float = 2.0) -> list[str]:
             time.sleep(0.01)
             continue
         keys.append(str(sample.key_expr).rsplit("/", 1)[-1])
-        quiet_until = time.monotonic() + 0.3
+        quiet_until = time.monotonic() + 0.5
     return keys
 
 
@@ -156,3 +167,40 @@ def test_the_channel_hears_every_key_or_the_active_ones_alone_while_any_is_muted
         put("a"), put("b")
         assert _samples(channel) == ["a", "b"], "every key once none is muted"
         channel.close()
+
+
+def test_a_standby_whose_switch_event_is_lost_in_a_flood_of_events_still_takes_over(tmp_path):
+    """A controller keeps only the newest few events: a flood of others (forged here, in open mode;
+    the twin's own rejections under a command flood) can push a switch's event out before it is
+    read. Made certain here: the standby is stopped while the switch's event and more events than
+    it keeps after it arrive. It then learns it is active from the State the twin shows again."""
+    rec = tmp_path / "run.mcap"
+    endless = write_scenario(tmp_path, "one-wire", name="endless-one-wire", run={"tolerance_um": 1e-9, "noise": True})
+    twin, endpoint = start_twin(str(endless), "--max-steps", "10000000", "--controller", "zero", record=rec)
+    procs = [start_controller("zero", endpoint), start_controller("independent", endpoint)]
+    noise = encode_json({"kind": "rejection", "step": 0, "t_s": 0.0, "detail": {"reason": "forged"}})
+    try:
+        with client_session(endpoint) as s:
+            watcher = StateWatcher(s, n_wires=1)
+            _wait_alive(s, "independent")
+            watcher.wait_step(20, timeout_s=120)
+            events = s.declare_publisher("nanowire/twin0/events")
+            procs[1].send_signal(signal.SIGSTOP)
+            try:
+                reply = ask(s, Keys("twin0").select, '{"select": "independent"}', 10.0)
+                assert reply.get("ok"), reply
+                time.sleep(0.2)  # the switch's event on its way, then more than the controller keeps
+                for _ in range(4 * RING):
+                    events.put(noise)
+                time.sleep(0.3)
+            finally:
+                procs[1].send_signal(signal.SIGCONT)
+            switched_at = watcher.last_step
+            watcher.wait_step(switched_at + 50, timeout_s=8)  # within the watchdog's 10 s
+            _, err = stop_twin(twin, watcher)
+    finally:
+        stop_all(twin, *procs)
+    assert twin.returncode == 0, err
+    r = read_recording(rec)
+    assert not [e for e in r.events() if e["kind"] in ("timeout", "safe", "controller_lost")]
+    assert sum(c["controller"] == "independent" for c in r.commands()) >= 50
