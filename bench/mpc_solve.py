@@ -5,7 +5,8 @@ scenarios and random family scenarios (seeded), each run in process until it arr
 the cases of a row, steps are summed, and the path figure is the median wire's path length over
 its start-to-target distance. "steps / first" is the median over the row's cases of each case's
 steps against the first variant's on the same case (issue 23's ratio of the new scheme to the
-full solve).
+full solve), and "steps / floor" the median over the row's cases that arrived of each case's steps
+against its physical floor (``twin.floor``: the fewest steps any controller could need).
 
 Prints one row per case set and variant. Usage:
   python bench/mpc_solve.py [--steps N] [--scenarios paper-mpc-6] [--sizes 2x3:6,4x4:16]
@@ -25,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
+from twin.floor import physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import Scenario, load_scenario  # noqa: E402
 from twin.sweep import Family, family_scenario  # noqa: E402
@@ -73,9 +75,10 @@ def main() -> None:
     for name, settings in variants:
         print(f"  {name}: {settings or 'defaults'}")
     print("| cases | wires | variant | solve median (ms) | p95 (ms) | p99 (ms) | max (ms) | steps | steps / first "
-          "| arrived | path / distance |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| steps / floor | arrived | path / distance |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, wires, cases in case_sets(args):
+        floors = np.array([physical_floor(Scenario.from_dict(case)) for case in cases])
         first = None
         for name, settings in variants:
             figures = [run_figures(Scenario.from_dict({**case, "controller": {**case.get("controller", {}),
@@ -85,9 +88,12 @@ def main() -> None:
             ratio = np.median(np.concatenate([f["path_ratio"] for f in figures]))
             steps = np.array([f["steps"] for f in figures], dtype=float)
             first = steps if first is None else first
+            arrived = np.array([f["arrived"] for f in figures])
+            # a case that did not arrive has no steps to the floor: its run was cut, not finished
+            per_floor = f"{np.median(steps[arrived] / floors[arrived]):.2f}" if arrived.any() else "-"
             print(f"| {label} | {wires} | {name} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
                   f"{np.percentile(ms, 99):.1f} | {ms.max():.1f} | {int(steps.sum())} | "
-                  f"{np.median(steps / first):.3f} | {sum(f['arrived'] for f in figures)}/{len(figures)} | "
+                  f"{np.median(steps / first):.3f} | {per_floor} | {int(arrived.sum())}/{len(figures)} | "
                   f"{ratio:.2f} |", flush=True)
 
 
