@@ -6,7 +6,8 @@ under a name no liveliness token announces ("invented-name"), and wrong-step Com
 active controller's key, alone ("active-key-commands": the twin keeps the only controller it has)
 and with a standby and failover ("active-key-failover": the twin fails the flooded controller over
 to the `independent` standby and stops hearing its key; the rate under attack is then the standby's,
-so the row's ratio is against the standby's own rate, measured after the flood, in the same run).
+so the row's ratio is against the standby's own rate, measured after the flood, in the same run;
+"unheard-failover" is its floor: the standby driving, the same flood on a key nobody hears).
 Open mode (the run thread's budgets are the same in secure mode; access control only decides who
 may put where, and in secure mode only the active controller itself may put on its key).
 
@@ -43,6 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from busutil import StateWatcher, client_session, start_controller, start_twin, stop_all  # noqa: E402
 from nanowire_core.messages import encode_command, encode_json  # noqa: E402
 from nanowire_core.scenario import load_scenario  # noqa: E402
+from nanowire_core.bus import Keys  # noqa: E402
+from twin.client import ask  # noqa: E402
 from twin.recording import read_recording  # noqa: E402
 
 
@@ -102,7 +105,7 @@ def _rate(watcher: StateWatcher, seconds: float, pid: int) -> tuple[float, float
 def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, float]:
     tmp = Path(tempfile.mkdtemp())
     rec = tmp / "run.mcap"
-    failover = attack == "active-key-failover"
+    failover = attack in ("active-key-failover", "unheard-failover")
     standby = ("--controller", "independent", "--failover") if failover else ()
     scenario = "one-wire"
     if failover:  # with noise and a tolerance no run reaches: the standby, which steers, must not end the run
@@ -121,6 +124,10 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, f
             if failover:
                 _wait_alive(s, "independent")
             w.wait_step(200, timeout_s=120)
+            if attack == "unheard-failover":  # the standby drives from the start: its own floor
+                reply = ask(s, Keys("twin0").select, '{"select": "independent"}', 10.0)
+                assert reply.get("ok"), reply
+                w.wait_step(w.last_step + 200, timeout_s=120)
             quiet, quiet_cpu = _rate(w, seconds, twin.pid)
             part = rec.with_name(rec.name + ".part")
             blob = _diagnostics("other", 360)
@@ -132,7 +139,7 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, f
             elif attack == "unheard-key":  # the same flood on a key nobody subscribes to: the
                 # attacker's own cost on a machine it shares with the run, the floor of every ratio
                 target = (s, "nanowire/elsewhere/diagnostics/other", lambda i: blob, 6000.0, stop)
-            elif attack == "unheard-commands":  # the same for the active key's flood
+            elif attack in ("unheard-commands", "unheard-failover"):  # the same for the active key's flood
                 target = (s, "nanowire/elsewhere/command/zero",
                           lambda i: encode_command("zero", 10**9 + i, np.zeros(6)), 20000.0, stop)
             else:  # active-key-commands, active-key-failover
@@ -146,7 +153,7 @@ def one(attack: str, seconds: float) -> tuple[float, float, float, int, float, f
             growth = (part.stat().st_size - s0) / (time.monotonic() - t0) / 1e6
             stop.set()
             th.join(5)
-            if failover:  # the standby's own rate, now that it drives: what the attacked rate is against
+            if attack == "active-key-failover":  # the standby's own rate, now that it drives: the quiet one
                 time.sleep(0.5)
                 quiet, quiet_cpu = _rate(w, seconds, twin.pid)
             w.close()
@@ -163,13 +170,14 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--attack", choices=["standby-diagnostics", "invented-name", "active-key-commands",
-                                         "active-key-failover", "unheard-key", "unheard-commands"],
+                                         "active-key-failover", "unheard-key", "unheard-commands",
+                                         "unheard-failover"],
                     action="append")  # fmt: skip
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}")
     print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     attacks = args.attack or ["unheard-key", "standby-diagnostics", "invented-name", "unheard-commands",
-                              "active-key-commands", "active-key-failover"]  # fmt: skip
+                              "active-key-commands", "unheard-failover", "active-key-failover"]  # fmt: skip
     # every attack once a round, so that a load that changes meanwhile falls on all of them alike
     results: dict[str, list] = {attack: [] for attack in attacks}
     for _ in range(args.runs):
