@@ -271,7 +271,7 @@ class ControllerService:
             cmd = Command(np.zeros(run.n_electrodes), 1.0, Diagnostics(cmd.diagnostics.solve_time_s, None,
                           f"fallback: the controller's command is not valid ({exc}); zero volts"))  # fmt: skip
             result = StepResult(cmd, fallback=True)
-        run.pub_cmd.put(encode_command(self.name, obs.step, cmd.u_V, cmd.ac_scale))
+        run.send_command(obs.step, encode_command(self.name, obs.step, cmd.u_V, cmd.ac_scale))
         self.commands_sent += 1
         run.pub_diag.put(diagnostics_payload(self.name, obs.step, cmd, result.fallback, self.controller.restarts))
 
@@ -284,12 +284,14 @@ class _Run:
         self.s = service
         self.n_wires = scenario.n_wires
         self.n_electrodes, self.u_bound = scenario.n_electrodes, scenario.device.u_bound_V
+        self.lockstep = scenario.run.mode == "lockstep"
         self.budget = budget
         self.pub_cmd, self.pub_diag = pub_cmd, pub_diag
         self.active = active
         self.newest: StateMessage | None = None
         self.shown_again = False  # the newest State had the step of the one before it
         self.answered = -1
+        self.sent: tuple[int, bytes] | None = None  # the last command put: its step and payload
         self.lock = threading.Lock()  # held while a state is answered
         self._newest_lock = threading.Lock()  # never held long: states keep arriving meanwhile
 
@@ -328,11 +330,23 @@ class _Run:
         with self.lock:
             self.active = False
 
+    def send_command(self, step: int, payload: bytes) -> None:
+        self.sent = (step, payload)
+        self.pub_cmd.put(payload)
+
     def _answer_newest(self) -> None:
         with self._newest_lock:
-            state = self.newest
-        if state is None or not self.active or state.step == self.answered:
-            return  # (the same step again: the twin republished it after a switch)
+            state, again = self.newest, self.shown_again
+        if state is None or not self.active:
+            return
+        if state.step == self.answered:  # a step is answered once
+            if again and self.lockstep and self.sent is not None and self.sent[0] == state.step:
+                # Lockstep shows a State again only while it waits for its answer: the answer was
+                # lost on its way (a congested link, or a subscriber of the twin's declared so
+                # lately that this session did not know it yet), so the same answer goes again.
+                # The twin applies one command a step, so a copy that arrives too changes nothing.
+                self.pub_cmd.put(self.sent[1])
+            return
         self.answered = state.step
         self.s._answer(state, self)
 

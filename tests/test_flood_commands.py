@@ -140,12 +140,15 @@ def test_the_channel_hears_every_key_or_the_active_ones_alone_while_any_is_muted
         channel = CommandChannel(twin_side, keys, 64)
         channel.open()
         put = lambda name: peer.put(keys.command_for(name), b"x")  # noqa: E731
-        for name in ("a", "b"):
-            pub = peer.declare_publisher(keys.command_for(name))
+        pubs = {name: peer.declare_publisher(keys.command_for(name)) for name in ("a", "b")}
+
+        def heard(*names: str) -> None:  # until the peer knows the channel's subscriber (a declaration travels)
             deadline = time.monotonic() + 10
-            while not pub.matching_status.matching:
-                assert time.monotonic() < deadline, "the channel never subscribed"
+            while not all(pubs[n].matching_status.matching for n in names):
+                assert time.monotonic() < deadline, f"the channel never subscribed to {names}"
                 time.sleep(0.02)
+
+        heard("a", "b")
         put("a"), put("b")
         assert _samples(channel) == ["a", "b"]
         now = time.monotonic()
@@ -156,14 +159,17 @@ def test_the_channel_hears_every_key_or_the_active_ones_alone_while_any_is_muted
         time.sleep(0.3)
         channel.follow("a")
         assert channel.exclusive and channel.wake_key == keys.command_for("a")
+        heard("a")
         put("b"), put("a")
         assert _samples(channel) == ["a", "a"], "only the active controller's key while one is muted"
         channel.follow("b")  # another became active: its key alone
+        heard("b")
         put("a"), put("b")
         assert _samples(channel) == ["b"]
         assert channel.hear_again(now + m.seconds / 2, "b") == [] and channel.exclusive
         assert channel.hear_again(now + m.seconds, "b") == ["*"] and not channel.exclusive
         assert channel.wake_key == keys.command_for("twin")
+        heard("a", "b")
         put("a"), put("b")
         assert _samples(channel) == ["a", "b"], "every key once none is muted"
         channel.close()

@@ -72,3 +72,57 @@ def test_forged_states_while_a_step_waits_grow_the_controller_by_at_most_50_mb(t
             os.kill(worker, signal.SIGCONT)
         stop_all(twin, ctrl)
     assert growth <= 50 * MB, f"the controller grew by {growth / MB:.0f} MB"
+
+
+def test_a_lockstep_state_shown_again_gets_the_same_answer_again_and_nothing_else_does():
+    """Lockstep shows a State again only while it waits for its answer, so an answer lost on its
+    way (a congested link, a subscriber the twin declared too lately for this session to know) is
+    sent again, the same bytes; a new step is answered anew, a standby and realtime send nothing
+    again. Pure logic: the run's answering state, with a publisher that keeps what it is given."""
+    import types
+
+    import numpy as np
+    import zenoh
+
+    from controller_service.service import _Run
+    from nanowire_core.messages import DEFAULT_LIMITS, encode_state
+    from nanowire_core.scenario import load_scenario
+
+    class Kept:
+        def __init__(self) -> None:
+            self.puts: list[bytes] = []
+
+        def put(self, payload: bytes) -> None:
+            self.puts.append(payload)
+
+    def answer(state, run) -> None:  # what the service sends: one command a step, its step in it
+        run.send_command(state.step, b"command %d" % state.step)
+
+    def state(step: int) -> zenoh.ZBytes:
+        return zenoh.ZBytes(encode_state(step, 0.01 * step, np.zeros((5, 1))))
+
+    def runs(mode: str) -> tuple[_Run, Kept]:
+        scenario = load_scenario("one-wire").with_changes(run={"mode": mode})
+        service = types.SimpleNamespace(limits=DEFAULT_LIMITS, _answer=answer, _garbage=None)
+        pub = Kept()
+        return _Run(service, scenario, 1.0, pub, Kept(), active=False), pub
+
+    run, pub = runs("lockstep")
+    run.offer(state(7))
+    assert pub.puts == [], "a standby answers nothing"
+    run.set_active(True)
+    assert pub.puts == [b"command 7"]
+    run.offer(state(7))  # shown again: the answer is sent again
+    assert pub.puts == [b"command 7"] * 2
+    run.offer(state(8))
+    run.offer(state(8))
+    assert pub.puts == [b"command 7"] * 2 + [b"command 8"] * 2
+    run.set_active(False)
+    run.offer(state(8))
+    assert len(pub.puts) == 4, "no longer active: nothing again"
+
+    run, pub = runs("realtime")
+    run.set_active(True)
+    run.offer(state(3))
+    run.offer(state(3))  # a switch's copy in realtime: the held command stands, nothing again
+    assert pub.puts == [b"command 3"]

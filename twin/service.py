@@ -685,8 +685,9 @@ class TwinService:
     def _resend_state(self, now: float) -> None:
         """The current State again, every RESEND_S that lockstep waits: a State can be lost on its way
         (in open mode a flood of forged States overruns the ring a controller keeps them in), and
-        the run would then wait for its watchdog and take a safe step. A controller answers a step
-        once, so a copy of a State it is answering, or has answered, changes nothing."""
+        the run would then wait for its watchdog and take a safe step. So can a command: a controller
+        computes a step once, and sends the same answer again for a copy of a State it answered
+        (the second copy of a command that did arrive is refused as not for the current step)."""
         if now >= max(self._waited_since, self._resent_at) + RESEND_S:
             self._resent_at = now
             self.run_core.republish_state()
