@@ -257,8 +257,10 @@ class Hearing:
         return h is not None and now < h.until
 
     def not_heard(self) -> list[str]:
-        """Those muted now: their hold-off not over, or over and not yet heard again."""
-        return sorted(w for w, h in self._heard.items() if h.until)
+        """Those muted now: their hold-off not over, or over and not yet heard again. Status queries
+        ask from Zenoh's thread while the run thread changes the windows: the items are copied at
+        once (one step under the interpreter's lock), never iterated while they may change."""
+        return sorted(w for w, h in list(self._heard.items()) if h.until)
 
     def due(self, now: float) -> list[str]:
         """Those whose hold-off is over and who are not heard again yet (heard_again marks it)."""
