@@ -10,14 +10,14 @@ keys, on a real Zenoh session: every key, or the active controller's alone while
 from __future__ import annotations
 
 import signal
-import subprocess
 import time
 
 import numpy as np
 
-from busutil import ENV, StateWatcher, cli, client_session, start_controller, start_twin, stop_all, stop_twin, wait_listening
+from busutil import StateWatcher, client_session, start_controller, start_twin, stop_all, stop_twin
 from test_bus import write_scenario
-from test_secure import _controller, _secure_dir, _session, _status, _wait_alive
+from test_flood_mute import secure_pair
+from test_secure import _session, _status, _wait_alive
 
 from controller_service.service import RING
 from nanowire_core.bus import Keys, free_port, loopback_endpoint, open_session
@@ -58,15 +58,7 @@ def _muted_quietly(pub, watcher: StateWatcher, obs, within_s: float = 30.0) -> t
 
 
 def test_an_active_controller_flooding_its_key_is_failed_over_and_not_heard(tmp_path):
-    d, port = _secure_dir(tmp_path)
-    rec = tmp_path / "run.mcap"
-    endless = write_scenario(tmp_path, "one-wire", name="endless-one-wire", run={"tolerance_um": 1e-9, "noise": True})
-    twin = subprocess.Popen(cli("serve", str(endless), "--secure", str(d), "--json", "--controller", "zero",
-                                "--controller", "independent", "--failover", "--max-steps", "10000000",
-                                "--record", str(rec)),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
-    wait_listening(port, twin)
-    procs = [_controller(d, "zero"), _controller(d, "independent")]
+    d, twin, procs, rec = secure_pair(tmp_path, "--failover")
     try:
         with _session(d, "observer") as obs:
             watcher = StateWatcher(obs, n_wires=1)

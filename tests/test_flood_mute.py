@@ -51,15 +51,22 @@ def _muted_quietly(pub, watcher: StateWatcher, obs, within_s: float = 30.0) -> t
     raise AssertionError(f"the twin kept hearing the flood: {i} diagnostics sent, still matched")
 
 
-def test_a_flooding_standby_is_muted_heard_again_and_followed_when_active(tmp_path):
+def secure_pair(tmp_path, *twin_args: str):
+    """A secure twin on one wire that never arrives, recording, with `zero` active and `independent`
+    standing by, each with its own credentials: (secure folder, twin, controllers, recording)."""
     d, port = _secure_dir(tmp_path)
     rec = tmp_path / "run.mcap"
     endless = write_scenario(tmp_path, "one-wire", name="endless-one-wire", run={"tolerance_um": 1e-9, "noise": True})
     twin = subprocess.Popen(cli("serve", str(endless), "--secure", str(d), "--json", "--controller", "zero",
-                                "--controller", "independent", "--max-steps", "10000000", "--record", str(rec)),
+                                "--controller", "independent", "--max-steps", "10000000", "--record", str(rec),
+                                *twin_args),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)  # fmt: skip
     wait_listening(port, twin)
-    procs = [_controller(d, "zero"), _controller(d, "independent")]
+    return d, twin, [_controller(d, "zero"), _controller(d, "independent")], rec
+
+
+def test_a_flooding_standby_is_muted_heard_again_and_followed_when_active(tmp_path):
+    d, twin, procs, rec = secure_pair(tmp_path)
     try:
         with _session(d, "observer") as obs:
             watcher = StateWatcher(obs, n_wires=1)
