@@ -30,6 +30,7 @@ from twin.floor import physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import Scenario, load_scenario  # noqa: E402
 from twin.sweep import Family, family_scenario  # noqa: E402
+from twin.sweep.cases import path_ratios  # noqa: E402
 
 DEFAULT_SIZES = "4x4:16"
 DEFAULT_VARIANTS = "full=scheme:full;rti=scheme:rti"
@@ -119,17 +120,7 @@ def run_figures(scenario, steps: int | None) -> dict:
     r = run_in_process(scenario, "mpc", max_steps=steps,
                        on_command=lambda k, out, cmd: times.append(cmd.diagnostics.solve_time_s))  # fmt: skip
     return {"times": np.array(times), "steps": len(times), "arrived": bool(r.summary.success),
-            "path_ratio": path_ratios(scenario, r.states)}
-
-
-def path_ratios(scenario, states: np.ndarray) -> np.ndarray:
-    """Each wire's path length over its start-to-target distance; states rows are x(n), y(n),
-    theta(n) per step, row 0 the start."""
-    n = scenario.n_wires
-    x, y = states[:, :n], states[:, n : 2 * n]
-    path = np.hypot(np.diff(x, axis=0), np.diff(y, axis=0)).sum(axis=0)
-    dist = np.hypot(*(scenario.targets_m() - np.column_stack([x[0], y[0]])).T)
-    return path / dist
+            "path_ratio": path_ratios(r.states, scenario.targets_m())}
 
 
 if __name__ == "__main__":

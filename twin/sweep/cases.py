@@ -159,17 +159,23 @@ def run_case(case: Case, fmu_blob: bytes | None, fmu_name: str, time_limit_s: fl
     return row
 
 
-def _path_ratios(states: np.ndarray, targets_m: np.ndarray) -> dict:
+def path_ratios(states: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
     """Each wire's path length over its start-to-target distance (1: straight there; how much the
-    one shared field made it zig-zag), median and largest over the wires."""
+    one shared field made it zig-zag); states rows are x(n), y(n), theta(n) a step, row 0 the
+    start. A wire that starts on its target has no ratio: it is left out."""
     n = len(targets_m)
     xy = np.stack([states[:, :n], states[:, n:2 * n]], axis=-1)  # (steps + 1, n, 2)
     path = np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=-1), axis=0)
     distance = np.linalg.norm(targets_m - xy[0], axis=-1)
-    away = distance > 1e-9  # a wire that starts on its target has no ratio
-    if not np.any(away):
+    away = distance > 1e-9
+    return path[away] / distance[away]
+
+
+def _path_ratios(states: np.ndarray, targets_m: np.ndarray) -> dict:
+    """The path ratios' median and largest over the wires, as the results' columns."""
+    ratio = path_ratios(states, targets_m)
+    if not ratio.size:
         return {"path_ratio_median": "", "path_ratio_max": ""}
-    ratio = path[away] / distance[away]
     return {"path_ratio_median": round(float(np.median(ratio)), 3), "path_ratio_max": round(float(np.max(ratio)), 3)}
 
 
