@@ -6,7 +6,9 @@ the cases of a row, steps are summed, and the path figure is the median wire's p
 its start-to-target distance. "steps / first" is the median over the row's cases of each case's
 steps against the first variant's on the same case (issue 23's ratio of the new scheme to the
 full solve), and "steps / floor" the median over the row's cases that arrived of each case's steps
-against its physical floor (``twin.floor``: the fewest steps any controller could need).
+against its physical floor (``twin.floor``: the fewest steps any controller could need, each
+wire alone at its top speed), and "steps / joint" the same against the joint floor of the array
+moved by one field (``twin.floor.joint_floor``; "-" beyond its electrode count).
 
 Prints one row per case set and variant. Usage:
   python bench/mpc_solve.py [--steps N] [--scenarios paper-mpc-6] [--sizes 2x3:6,4x4:16]
@@ -26,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from twin.floor import physical_floor  # noqa: E402
+from twin.floor import JOINT_MAX_ELECTRODES, joint_floor, physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import Scenario, load_scenario  # noqa: E402
 from twin.sweep import Family, family_scenario  # noqa: E402
@@ -76,10 +78,11 @@ def main() -> None:
     for name, settings in variants:
         print(f"  {name}: {settings or 'defaults'}")
     print("| cases | wires | variant | solve median (ms) | p95 (ms) | p99 (ms) | max (ms) | steps | steps / first "
-          "| steps / floor | arrived | path / distance |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| steps / floor | steps / joint | arrived | path / distance |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for label, wires, cases in case_sets(args):
         floors = np.array([physical_floor(Scenario.from_dict(case)) for case in cases])
+        joints = np.array([_joint(Scenario.from_dict(case)) for case in cases])
         first = None
         for name, settings in variants:
             figures = [run_figures(Scenario.from_dict({**case, "controller": {**case.get("controller", {}),
@@ -92,9 +95,11 @@ def main() -> None:
             arrived = np.array([f["arrived"] for f in figures])
             # a case that did not arrive has no steps to the floor: its run was cut, not finished
             per_floor = f"{np.median(steps[arrived] / floors[arrived]):.2f}" if arrived.any() else "-"
+            joint = arrived & np.isfinite(joints)
+            per_joint = f"{np.median(steps[joint] / joints[joint]):.2f}" if joint.any() else "-"
             print(f"| {label} | {wires} | {name} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
                   f"{np.percentile(ms, 99):.1f} | {ms.max():.1f} | {int(steps.sum())} | "
-                  f"{np.median(steps / first):.3f} | {per_floor} | {int(arrived.sum())}/{len(figures)} | "
+                  f"{np.median(steps / first):.3f} | {per_floor} | {per_joint} | {int(arrived.sum())}/{len(figures)} | "
                   f"{ratio:.2f} |", flush=True)
 
 
@@ -111,6 +116,11 @@ def case_sets(args) -> list[tuple[str, int, list[dict]]]:
                      wires=(int(wires), int(wires)), move_um=(40.0, 80.0))  # fmt: skip
         out.append((f"{rows} x {cols} random", int(wires), [family_scenario(fam, i, args.seed) for i in range(args.cases)]))
     return out
+
+
+def _joint(scenario) -> float:
+    """The joint floor, NaN beyond the electrodes whose sign patterns it visits."""
+    return joint_floor(scenario) if scenario.n_electrodes <= JOINT_MAX_ELECTRODES else float("nan")
 
 
 def run_figures(scenario, steps: int | None) -> dict:

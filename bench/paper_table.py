@@ -3,7 +3,8 @@
 For each scenario: the paper's result, our steps, our max final error, success, the controller's
 solve time (median / p95), and the physical floor - the fewest steps any controller could need:
 max over wires of distance / (largest speed the bounded voltages can give that wire at its start,
-times dt) - with our steps divided by it.
+times dt) - with our steps divided by it, and the joint floor of the array moved by one field
+(``twin.floor.joint_floor``) with our steps divided by that.
 
 The two-stage law is open loop and its paper figure is the error after its k steps, so it is run
 for exactly k steps (and the step at which every wire was first within tolerance is given too).
@@ -24,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from twin.floor import physical_floor  # noqa: E402
+from twin.floor import joint_floor, physical_floor  # noqa: E402
 from twin.inprocess import run_in_process  # noqa: E402
 from nanowire_core.scenario import FIELD_MODELS, bundled_scenarios  # noqa: E402
 
@@ -40,7 +41,7 @@ PAPER = {
 
 
 def row(scenario, controller: str) -> dict:
-    floor = physical_floor(scenario)
+    floor, joint = physical_floor(scenario), joint_floor(scenario)
     t0 = time.perf_counter()
     if controller == "two-stage":
         k = int(scenario.controller["k"])
@@ -62,6 +63,7 @@ def row(scenario, controller: str) -> dict:
         "success": success,
         "solve": solve,
         "floor": floor,
+        "joint": joint,
         "wall": time.perf_counter() - t0,
     }
 
@@ -91,14 +93,15 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}; "
           f"plant field {args.field or 'as bundled'}, controllers' field {args.nominal_field or 'as the plant'}\n")
     print("| scenario | method | wires | paper | our steps | our max final error (um) | success | "
-          "solve median / p95 (ms) | floor (steps) | steps / floor |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "solve median / p95 (ms) | floor (steps) | steps / floor | joint floor | steps / joint |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         steps = "-" if r["steps"] is None else str(r["steps"])
         ratio = "-" if r["steps"] is None else f"{r['steps'] / r['floor']:.1f}"
+        per_joint = "-" if r["steps"] is None else f"{r['steps'] / r['joint']:.2f}"
         print(f"| {r['scenario']} | {r['method']} | {r['wires']} | {r['paper']} | {steps} | {r['max_err']:.2f} | "
               f"{'yes' if r['success'] else 'no'} | {r['solve']['median']:.2f} / {r['solve']['p95']:.2f} | "
-              f"{r['floor']:.0f} | {ratio} |")  # fmt: skip
+              f"{r['floor']:.0f} | {ratio} | {r['joint']:.0f} | {per_joint} |")  # fmt: skip
     print("\ntwo-stage rows: error after the k planned steps; 'our steps' is the first step with every wire "
           "within tolerance ('-' if never).")
 
