@@ -344,7 +344,7 @@ class _Run:
                 # Lockstep shows a State again only while it waits for its answer: the answer was
                 # lost on its way (a congested link, or a subscriber of the twin's declared so
                 # lately that this session did not know it yet), so the same answer goes again.
-                # The twin applies one command a step, so a copy that arrives too changes nothing.
+                # The twin applies one command a step, and takes a late copy of it as no fault.
                 self.pub_cmd.put(self.sent[1])
             return
         self.answered = state.step

@@ -202,3 +202,39 @@ def test_a_standby_whose_switch_event_is_lost_in_a_flood_of_events_still_takes_o
     r = read_recording(rec)
     assert not [e for e in r.events() if e["kind"] in ("timeout", "safe", "controller_lost")]
     assert sum(c["controller"] == "independent" for c in r.commands()) >= 50
+
+
+def test_a_copy_of_the_command_applied_last_is_no_refusal_but_another_for_that_step_is(tmp_path):
+    """A controller sends its answer again when it sees its State shown again; a copy that arrives
+    after the first was applied is no fault, and is neither recorded nor counted as refused. Any
+    other command for that step still is."""
+    twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero")
+    ctrl = start_controller("zero", endpoint)
+    sent: dict[int, bytes] = {}
+    try:
+        with client_session(endpoint) as s:
+            watcher = StateWatcher(s, n_wires=1)
+            sub = s.declare_subscriber(KEY, lambda smp: sent.__setitem__(len(sent), smp.payload.to_bytes()))
+            watcher.wait_step(20, timeout_s=120)
+            ctrl.send_signal(signal.SIGSTOP)  # the twin waits at a step, the one before it applied
+            try:
+                time.sleep(0.5)
+                waiting = watcher.last_step
+                last = next(p for p in reversed(list(sent.values())) if f'"step":{waiting - 1},'.encode() in p)
+                before = _status(s)["rejected"]
+                pub = s.declare_publisher(KEY)
+                pub.put(last)
+                time.sleep(0.5)
+                copied = _status(s)["rejected"]
+                pub.put(last.replace(b'"u_V":[0.0', b'"u_V":[1.0', 1))
+                time.sleep(0.5)
+                other = _status(s)["rejected"]
+            finally:
+                ctrl.send_signal(signal.SIGCONT)
+            watcher.wait_step(waiting + 20, timeout_s=60)
+            sub.undeclare()
+            stop_twin(twin, watcher)
+    finally:
+        stop_all(twin, ctrl)
+    assert copied == before, "a copy of the command applied last was refused"
+    assert other == before + 1, "another command for the step applied last was not refused"

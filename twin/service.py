@@ -158,6 +158,7 @@ class TwinService:
         self.replayed = 0
         self._commands: CommandChannel | None = None  # controllers' commands, in Zenoh's FIFO
         self._flood_told: dict[str, float] = {}  # when a kept flooding controller may be told of again
+        self._applied = b""  # lockstep: the payload of the command applied last (a copy of it is no fault)
         # the clock thread's wake-up: put on the command channel within this process only, and
         # told apart by a mark no peer can know
         self._wake_token = secrets.token_bytes(16)
@@ -314,6 +315,11 @@ class TwinService:
         step, current = peek_step(payload), self.run_core.step
         if step is None or step == current:
             return False  # not a number, or the current step: the full check decides
+        if step == current - 1 and payload == self._applied:
+            # the very command applied last, again: the controller sends its answer again when it
+            # sees its State shown again, and one that arrived late is no fault (it counts towards
+            # the key's flood budget all the same, so that copies cannot flood unseen)
+            return True
         if not self.run_core.count_rejection(self._active_rejected_as):
             self.inbox.defer(Item("wrong_step", self._keyed_for, (payload, step, current), time.monotonic()))
         return True
@@ -687,7 +693,7 @@ class TwinService:
         (in open mode a flood of forged States overruns the ring a controller keeps them in), and
         the run would then wait for its watchdog and take a safe step. So can a command: a controller
         computes a step once, and sends the same answer again for a copy of a State it answered
-        (the second copy of a command that did arrive is refused as not for the current step)."""
+        (a copy of the command applied last is no fault: ``_refused_step``)."""
         if now >= max(self._waited_since, self._resent_at) + RESEND_S:
             self._resent_at = now
             self.run_core.republish_state()
@@ -759,6 +765,7 @@ class TwinService:
             self._reject(f"step {cmd.step} is not the current step {self.step}", item, cmd.step)
         else:
             self._apply(cmd.u_V, cmd.ac_scale, cmd.controller)
+            self._applied = raw
 
     def _handle_wrong_step(self, item: Item) -> None:
         """A command on the active key found in its callback to be for another step: refused with
