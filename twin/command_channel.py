@@ -12,8 +12,9 @@ is always heard: the service fails a flooding active controller over before it m
 with nobody to hand over to, keeps hearing it (``twin.service``).
 
 A change of subscriber declares the new one before the old one goes, so that no command put in
-the instant of the change is lost (one put then may be heard twice; the second is refused as not
-for the current step), and what waited in the old one is taken first, in arrival order, but for
+the instant of the change is lost (one put then may be heard twice; a second copy of the command
+applied is no fault, any other is refused as not for the current step), and what waited in the
+old one is taken first, in arrival order, but for
 the commands of keys no longer heard: those are dropped at once, and counted by the caller.
 """
 

@@ -156,7 +156,7 @@ class TwinService:
         self._safe_announced = False
         self._dropped_reported = 0
         self.replayed = 0
-        self._commands: CommandChannel | None = None  # controllers' commands, in Zenoh's FIFO
+        self._commands = CommandChannel(session, keys, COMMANDS_FIFO)  # controllers' commands, in Zenoh's FIFO
         self._flood_told: dict[str, float] = {}  # when a kept flooding controller may be told of again
         self._applied = b""  # lockstep: the payload of the command applied last (a copy of it is no fault)
         # the clock thread's wake-up: put on the command channel within this process only, and
@@ -225,8 +225,8 @@ class TwinService:
                     payload = sample.payload.to_bytes()
                     if not (lockstep and self._refused_step(payload)):
                         self._take_active(Item("command", active, payload, time.monotonic()))
-                    elif commands.count(active, len(payload), time.monotonic()):
-                        self._commands_flooded(active)
+                    else:
+                        self._count_refused(active, len(payload))
                 else:
                     woken = self._take_command(sample) or woken
             except Exception:  # one bad sample must not end the run
@@ -281,15 +281,11 @@ class TwinService:
                                   f"and a standby controller)")  # fmt: skip
             return
         m = self._commands.mute(who, now)
-        heard = f"commands of {who}" if who != OTHERS else "commands of every controller but the active one"
-        self.event("commands_muted", controller=None if who == OTHERS else who,
-                   key=self.keys.commands if who == OTHERS else self.keys.command_for(who), muted_s=m.seconds,
-                   messages_at_least=m.messages, bytes_at_least=m.bytes, window_s=round(m.window_s, 3),
-                   budget={"messages": MUTE_MESSAGES, "bytes": MUTE_BYTES, "per_s": MUTE_WINDOW_S},
-                   reason=f"{heard} muted for {m.seconds:g} s: at least {m.messages} refused commands / {m.bytes} "
-                          f"bytes in the last {m.window_s:.2f} s, over the budget of {MUTE_MESSAGES} or "
-                          f"{MUTE_BYTES // 1024} KiB in {MUTE_WINDOW_S:g} s; while muted, only the active "
-                          f"controller's commands reach the twin")  # fmt: skip
+        named = who != OTHERS
+        self._say_muted("commands_muted", m, named, self.keys.command_for(who) if named else self.keys.commands,
+                        "refused commands",
+                        f"commands of {who}" if named else "commands of every controller but the active one",
+                        "only the active controller's commands reach the twin")  # fmt: skip
         if who == active:
             self._lose_active(f"flooded its command key: at least {m.messages} refused commands in {m.window_s:.2f} s")
         else:
@@ -384,14 +380,8 @@ class TwinService:
         alive, active = self.arb.snapshot()
         return Status(self.keys.twin, self.published_scenario.name, self.mode, self.phase, self.step, self.phase == RUNNING,
                       self.phase == FINISHED, active, alive, self.failover, self.rejected, self.inbox.total_dropped,
-                      self.replayed, self.hearing.mutes, self.hearing.not_heard(), self._command_mutes(),
-                      self._commands_muted())  # fmt: skip
-
-    def _command_mutes(self) -> int:
-        return self._commands.hearing.mutes if self._commands is not None else 0
-
-    def _commands_muted(self) -> list[str]:
-        return self._commands.hearing.not_heard() if self._commands is not None else []
+                      self.replayed, self.hearing.mutes, self.hearing.not_heard(), self._commands.hearing.mutes,
+                      self._commands.hearing.not_heard())  # fmt: skip
 
     def _select_request(self, raw: bytes) -> Switched | Refused:
         try:
@@ -422,7 +412,6 @@ class TwinService:
                                 publish_applied=self.publish_applied)  # fmt: skip
             # Everything a controller may ask for exists before the token says the twin is here.
             # every controller's commands, in arrival order, for the run thread to take
-            self._commands = CommandChannel(s, keys, COMMANDS_FIFO)
             self._commands.open()
             declared = [
                 s.liveliness().declare_subscriber(keys.alive_controllers, self._on_liveliness, history=True),
@@ -575,14 +564,19 @@ class TwinService:
         else:
             del self._standby[who]
         m = self.hearing.mute(who, now)
-        heard = f"diagnostics of {who}" if who != "*" else "diagnostics of names without a liveliness token"
-        self.event("diagnostics_muted", controller=None if who == "*" else who, key=self.keys.diagnostics(who),
-                   muted_s=m.seconds, messages_at_least=m.messages, bytes_at_least=m.bytes, window_s=round(m.window_s, 3),
+        self._say_muted("diagnostics_muted", m, who != "*", self.keys.diagnostics(who), "messages",
+                        f"diagnostics of {who}" if who != "*" else "diagnostics of names without a liveliness token",
+                        "what it sends does not reach the twin and is not counted")  # fmt: skip
+
+    def _say_muted(self, kind: str, m, named: bool, key: str, counted: str, heard: str, meanwhile: str) -> None:
+        """One event for a mute, diagnostics' or commands': whose (named: a controller's, else a
+        wildcard's), for how long, and at least what was counted before it against the budget."""
+        self.event(kind, controller=m.who if named else None, key=key, muted_s=m.seconds, messages_at_least=m.messages,
+                   bytes_at_least=m.bytes, window_s=round(m.window_s, 3),
                    budget={"messages": MUTE_MESSAGES, "bytes": MUTE_BYTES, "per_s": MUTE_WINDOW_S},
-                   reason=f"{heard} muted for {m.seconds:g} s: at least {m.messages} messages / {m.bytes} bytes "
-                          f"in the last {m.window_s:.2f} s, over the budget of {MUTE_MESSAGES} messages or "
-                          f"{MUTE_BYTES // 1024} KiB in {MUTE_WINDOW_S:g} s; while muted, what it sends does not "
-                          f"reach the twin and is not counted")  # fmt: skip
+                   reason=f"{heard} muted for {m.seconds:g} s: at least {m.messages} {counted} / {m.bytes} bytes "
+                          f"in the last {m.window_s:.2f} s, over the budget of {MUTE_MESSAGES} {counted} or "
+                          f"{MUTE_BYTES // 1024} KiB in {MUTE_WINDOW_S:g} s; while muted, {meanwhile}")  # fmt: skip
 
     def _hear_again(self, now: float) -> None:
         """Subscribers whose hold-off is over, declared again."""
