@@ -210,17 +210,16 @@ def test_a_copy_of_the_command_applied_last_is_no_refusal_but_another_for_that_s
     other command for that step still is."""
     twin, endpoint = start_twin("one-wire", "--max-steps", "10000000", "--controller", "zero")
     ctrl = start_controller("zero", endpoint)
-    sent: dict[int, bytes] = {}
     try:
         with client_session(endpoint) as s:
             watcher = StateWatcher(s, n_wires=1)
-            sub = s.declare_subscriber(KEY, lambda smp: sent.__setitem__(len(sent), smp.payload.to_bytes()))
             watcher.wait_step(20, timeout_s=120)
             ctrl.send_signal(signal.SIGSTOP)  # the twin waits at a step, the one before it applied
             try:
                 time.sleep(0.5)
-                waiting = watcher.last_step
-                last = next(p for p in reversed(list(sent.values())) if f'"step":{waiting - 1},'.encode() in p)
+                waiting = _status(s)["step"]  # the twin's own word: the watcher may lag behind it
+                # what `zero` sent for the step before, byte for byte (the same encoder, zero volts)
+                last = encode_command("zero", waiting - 1, np.zeros(6))
                 before = _status(s)["rejected"]
                 pub = s.declare_publisher(KEY)
                 pub.put(last)
@@ -232,7 +231,6 @@ def test_a_copy_of_the_command_applied_last_is_no_refusal_but_another_for_that_s
             finally:
                 ctrl.send_signal(signal.SIGCONT)
             watcher.wait_step(waiting + 20, timeout_s=60)
-            sub.undeclare()
             stop_twin(twin, watcher)
     finally:
         stop_all(twin, ctrl)
