@@ -15,6 +15,7 @@ import zenoh
 
 from nanowire_core.bus import free_port, loopback_endpoint
 from nanowire_core.messages import MessageRejected, decode_state
+from twin.recording import PART_SUFFIX
 
 
 def cli(*args: str) -> list[str]:
@@ -38,14 +39,26 @@ def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 60.0) -
     raise AssertionError(f"the twin did not listen on port {port} within {timeout_s} s")
 
 
+PORT_TRIES = 3  # a free port can be taken before the twin binds it (by another test's session)
+
+
 def start_twin(scenario: str, *args: str, record: Path | None = None) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    endpoint = loopback_endpoint(port)
-    cmd = cli("serve", scenario, "--listen", endpoint, "--json", *args)
-    cmd += ["--record", str(record)] if record else ["--no-record"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
-    wait_listening(port, proc)
-    return proc, endpoint
+    for attempt in range(PORT_TRIES):
+        port = free_port()
+        endpoint = loopback_endpoint(port)
+        cmd = cli("serve", scenario, "--listen", endpoint, "--json", *args)
+        cmd += ["--record", str(record)] if record else ["--no-record"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+        try:
+            wait_listening(port, proc)
+            return proc, endpoint
+        except AssertionError as exc:  # only a port another process took is tried again
+            if "Address already in use" not in str(exc) or attempt == PORT_TRIES - 1:
+                raise
+            if record is not None:  # what the attempt began to record is no run's
+                for leftover in (record, record.with_name(record.name + PART_SUFFIX)):
+                    leftover.unlink(missing_ok=True)
+    raise AssertionError("unreachable")
 
 
 def start_controller(name: str, endpoint: str) -> subprocess.Popen:
