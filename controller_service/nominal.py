@@ -103,6 +103,7 @@ class NominalModel:
         x, y = ca.SX.sym("x"), ca.SX.sym("y")
         B = self.gain(x, y)
         self.gain_fn = ca.Function("B", [x, y], [B], ["x", "y"], ["B"])
+        self._gain_maps: dict[int, ca.Function] = {}  # gain_fn mapped over so many points, made once
         self._gain_grad_fn = ca.Function(
             "dB", [x, y],
             [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m)],
@@ -134,7 +135,10 @@ class NominalModel:
         """B(p) at positions (..., 2) in m, e.g. every wire's (n, 2): numpy (..., 2, m)."""
         pos = np.asarray(positions, dtype=float)
         flat = pos.reshape(-1, 2)
-        g = np.asarray(self.gain_fn.map(flat.shape[0])(flat[:, 0], flat[:, 1]))  # 2 x (points m)
+        count = flat.shape[0]
+        if count not in self._gain_maps:  # making the map took a third of a 6-wire call
+            self._gain_maps[count] = self.gain_fn.map(count)
+        g = np.asarray(self._gain_maps[count](flat[:, 0], flat[:, 1]))  # 2 x (points m)
         g = g.reshape(2, flat.shape[0], self.n_electrodes).transpose(1, 0, 2)
         return g.reshape(*pos.shape[:-1], 2, self.n_electrodes)
 

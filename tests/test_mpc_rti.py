@@ -34,6 +34,8 @@ def test_scheme_is_validated() -> None:
         MPCSettings.from_controller({"scheme": "rti", "rti_iterations": 0})
     with pytest.raises(ValueError, match="controller.rti_tol"):
         MPCSettings.from_controller({"scheme": "rti", "rti_tol": 0})
+    with pytest.raises(ValueError, match="controller.rti_moves"):
+        MPCSettings.from_controller({"scheme": "rti", "rti_moves": 6})
     s = MPCSettings.from_controller({"scheme": "rti", "heading_model": "ac"})
     with pytest.raises(ValueError, match="controller.scheme"):
         s.check_structure(4, 6)
@@ -55,16 +57,17 @@ def _kept_apart_problem(settings: dict, monkeypatch) -> tuple[RTIProblem, np.nda
     return pr, np.concatenate([p, Ax.ravel(order="F"), Ay.ravel(order="F"), R])
 
 
-@pytest.mark.parametrize("heading_model", ["full", "ac"])
-def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> None:
+@pytest.mark.parametrize("heading_model, moves", [("full", 0), ("ac", 0), ("full", 3)])
+def test_exact_hessian_is_the_lagrangians(heading_model: str, moves: int, monkeypatch) -> None:
     """J'J plus the curvature put together from the wires' small Hessians is the Hessian of half
     the cost plus the pair rows' multipliers times the rows (alignment weighed, pairs kept apart),
-    by central differences of its gradient; Gauss-Newton's J'J alone is far from it."""
+    by central differences of its gradient, in the QP's voltages (a block's with move blocking);
+    Gauss-Newton's J'J alone is far from it."""
     settings = {"scheme": "rti", "compile": False, "heading_model": heading_model, "w_alignment": 10.0,
-                "alignment": "soft", "rti_iterations": 1}  # fmt: skip
+                "alignment": "soft", "rti_iterations": 1, "rti_moves": moves}  # fmt: skip
     pr, p = _kept_apart_problem(settings, monkeypatch)
     rng = np.random.default_rng(5)
-    U = rng.uniform(-0.8, 0.8, pr.N * pr.m)
+    U = rng.uniform(-0.8, 0.8, pr.blocks.count * pr.m)
     pr._nu = -rng.uniform(0.0, 50.0, pr.N * pr.P)  # CasADi's sign for rows at their lower bound
 
     def gradient(V: np.ndarray) -> np.ndarray:
@@ -78,6 +81,36 @@ def test_exact_hessian_is_the_lagrangians(heading_model: str, monkeypatch) -> No
     J = here[1]
     assert np.linalg.norm(J.T @ J + pr._exact_curvature(*here[6:]) - fd) <= 1e-5 * np.linalg.norm(fd)
     assert np.linalg.norm(J.T @ J - fd) >= 0.1 * np.linalg.norm(fd)
+
+
+def test_move_blocks_share_their_stages_columns(monkeypatch) -> None:
+    """With move blocking the linearisation's derivatives in a block's voltages are the sums of its
+    stages' columns of the unblocked one at the same plan, and a blocked plan shifted by a stage
+    (the next step's warm start) is again a blocked plan."""
+    settings = {"scheme": "rti", "compile": False}
+    free, p = _kept_apart_problem(settings, monkeypatch)
+    sc = load_scenario("paper-mpc-4")
+    blocked = RTIProblem(NominalModel(sc), MPCSettings.from_controller({**settings, "rti_moves": 3}), separation=True)
+    b, N, m = blocked.blocks, blocked.N, blocked.m
+    assert (b.count, list(b.stage_block)) == (3, [0, 1, 2, 2, 2])
+    T = np.zeros((N * m, b.count * m))  # every stage's voltages from the blocks'
+    for j in range(N):
+        T[j * m : (j + 1) * m, b.stage_block[j] * m : (b.stage_block[j] + 1) * m] = np.eye(m)
+    v = np.random.default_rng(3).uniform(-0.8, 0.8, b.count * m)
+    assert np.array_equal(b.expand(v), T @ v)
+    one, other = free._linearised(T @ v, p), blocked._linearised(v, p)
+    for k in (0, 2, 4, 5, 6):  # residuals, pair rows, fields, states, the wires' Hessians
+        assert np.allclose(other[k], one[k], rtol=1e-12, atol=1e-12)
+    for k in (1, 3, 7):  # the derivatives of the residuals, the pair rows and the wires' states
+        assert np.allclose(other[k], one[k] @ T, rtol=1e-10, atol=1e-10 * np.abs(one[k]).max())
+    h = 1e-6  # and they are the derivatives: central differences in the blocks' voltages
+    fd = np.array([(blocked._linearised(v + h * e, p)[0] - blocked._linearised(v - h * e, p)[0]) / (2 * h)
+                   for e in np.eye(v.size)]).T  # fmt: skip
+    assert np.allclose(other[1], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+    U = (T @ v).reshape(N, m)
+    shifted = np.vstack([U[1:], U[-1:]]).ravel()
+    assert np.allclose(b.expand(b.project(shifted)), shifted)
+    assert np.allclose(b.project(T @ v), v)
 
 
 def test_pairs_out_of_reach_relax_the_qp_instead_of_stopping_it(monkeypatch) -> None:

@@ -330,7 +330,10 @@ class MPCProblem:
         if self.field_model == "exact":
             return np.zeros(0)
         ub = self.model.u_bound
-        blocks = self.model.gains_with_gradients(positions)[: 1 if self.field_model == "frozen" else 3]
+        if self.field_model == "frozen":  # B alone: its gradients took 1.4 ms of 2.2 at 25 wires
+            blocks = [self.model.gains(np.asarray(positions, dtype=float).reshape(self.n, 2))]
+        else:
+            blocks = self.model.gains_with_gradients(positions)
         out = []
         for k, b in enumerate(blocks):  # (n, 2, m) -> [ex rows; ey rows], column-major
             g = np.vstack([b[:, 0, :], b[:, 1, :]]) * (ub / E_REF) * (UM if k else 1.0)

@@ -55,13 +55,15 @@ class RTIProblem(MPCProblem):
         gains = sym.gains()
         self._bounds(self.N * (self.nu + self.nx), 0, np.zeros(0, dtype=bool))
         self.wires = model.wire_parameter_matrix().ravel(order="F")
+        self.blocks = _MoveBlocks(self.N, self.m, s.rti_moves or self.N)
         self.simulate = self._simulator(sym, dyn, gains)
         self.linearise = self._linearisation(sym, dyn, sym.parameters(gains))
         self.trial = self._trial_cost(sym, dyn, sym.parameters(gains))
         self.solver_name, self.compiled, self._child = "rti", "no (compile = false)", None
         name = f"mpc_rti_{self.n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
+        name += f"_moves{self.blocks.count}" if self.blocks.blocked else ""
         self.to_compile = [(f"{name}_{f.name()}", f) for f in (self.linearise, self.trial)] if s.compile else None
-        self._qp = _dense_qp(self.N * self.m, self.N * self.P)
+        self._qp = _dense_qp(self.blocks.count * self.m, self.N * self.P)
         self._nu = np.zeros(self.N * self.P)  # the pair rows' multipliers of the last QP
         self._buffers: dict = {}  # a _Buffer per function, by name
         if compile_now:
@@ -126,15 +128,17 @@ class RTIProblem(MPCProblem):
         then its field), by the chain rule over the stages: each wire's step differentiated in
         its own state and field alone (a few directions), carried forward through the horizon.
         One Jacobian of the whole prediction in the N*m voltages swept every voltage through
-        every wire's step of every stage, at 1.8 times this cost (paper-mpc-6)."""
+        every wire's step of every stage, at 1.8 times this cost (paper-mpc-6). The derivatives
+        are in the QP's voltages: with move blocking, a block's stages share its columns."""
         nx, n, m, N, P = self.nx, self.n, self.m, self.N, self.P
-        k, nv = nx // n, N * m
+        k, nv, block = nx // n, self.blocks.count * m, self.blocks.stage_block
         x, u, xn, al = ca.MX.sym("x", nx), ca.MX.sym("u", m), ca.MX.sym("x_next", nx), ca.MX.sym("a", n)
         e = dyn.field(x, u)
         field = ca.Function("field_derivatives", [x, u, p], [ca.jacobian(e, x), ca.jacobian(e, u)])
         wire = _wire_jacobian(self).map(n)
         aligned = self.s.w_alignment > 0
-        placed = lambda D, j: ca.horzcat(ca.MX(D.shape[0], j * m), D, ca.MX(D.shape[0], nv - (j + 1) * m))  # noqa: E731
+        placed = lambda D, j: ca.horzcat(  # noqa: E731
+            ca.MX(D.shape[0], block[j] * m), D, ca.MX(D.shape[0], nv - (block[j] + 1) * m))
         S = ca.MX(nx, nv)  # the stage's starting state in U: X_0 is given
         J, C, Z = [], [], []
         for j in range(N):
@@ -215,7 +219,8 @@ class RTIProblem(MPCProblem):
         region, predicts less than ``rti_tol`` of decrease; the best plan found, in w0's layout."""
         t0 = time.perf_counter()
         s = self.s
-        U = self.split(w0)[0].ravel()
+        blocks = self.blocks
+        U = blocks.project(self.split(w0)[0].ravel())  # the QP's voltages: a stage's, or a block's
         self._nu = _shifted(self._nu, self.P)
         here = self._linearised(U, p)
         cost = float(here[0] @ here[0])
@@ -235,7 +240,7 @@ class RTIProblem(MPCProblem):
                 last = time.perf_counter() - t_it
                 break  # converged: a small step the trust region did not cut
             trial = np.clip(U + d, -1.0, 1.0)
-            r_trial = self._trial_buffer(trial, p)[0]
+            r_trial = self._trial_buffer(blocks.expand(trial), p)[0]
             trial_cost = float(r_trial @ r_trial)
             rho = (trial_cost - cost) / predicted
             if trial_cost < cost:
@@ -249,7 +254,7 @@ class RTIProblem(MPCProblem):
                 radius = min(radius * TR_GROW, TR_MAX)
             last = time.perf_counter() - t_it
         E, X = here[4], here[5]
-        w = np.hstack([U.reshape(self.N, self.m), E.T.reshape(self.N, self.ne), X.T]).ravel()
+        w = np.hstack([blocks.expand(U).reshape(self.N, self.m), E.T.reshape(self.N, self.ne), X.T]).ravel()
         return {"w": w, "lam": None, "cost": cost, "success": success, "status": status, "iterations": iterations}
 
     def _model_hessian(self, here: tuple) -> np.ndarray:
@@ -291,9 +296,11 @@ class RTIProblem(MPCProblem):
         return d, nu, ok
 
     def _linearised(self, U: np.ndarray, p) -> tuple:
-        """(r, dr/dU, c, dc/dU, fields, states, and the Hessian's parts) of the plan U, as numpy
-        values (copies), the pair rows' multipliers those of the last QP taken."""
-        r, J, c, C, E, X, hess, Z = self._evaluate(self.linearise, U, self._nu, p)
+        """(r, dr/dU, c, dc/dU, fields, states, and the Hessian's parts) of the plan U (the QP's
+        voltages: see ``_MoveBlocks``), as numpy values (copies), the pair rows' multipliers those
+        of the last QP taken."""
+        b = self.blocks
+        r, J, c, C, E, X, hess, Z = self._evaluate(self.linearise, b.expand(U), self._nu, p)
         return r.ravel(), J, c.ravel(), C, E, X, hess, Z
 
     def _evaluate(self, f: ca.Function, *args) -> list[np.ndarray]:
@@ -364,6 +371,34 @@ class _Buffer:
         """Evaluate with the inputs as ``put``; the outputs of those names, flat copies."""
         self.evaluate()
         return [self.res[self.index_out[name]].ravel().copy() for name in outputs]
+
+
+class _MoveBlocks:
+    """Move blocking: the plan's voltages free in ``count`` stages, the first count - 1 each and the
+    last held over the rest of the horizon, so that the QP (its Hessian's eigendecomposition and
+    its solve, cubic in its size) and the derivatives carried over the stages have count * m
+    voltages, while the prediction and its cost run over all N stages. A plan so blocked, shifted
+    by one stage, is again so blocked."""
+
+    def __init__(self, N: int, m: int, count: int) -> None:
+        self.N, self.m, self.count = N, m, count
+        self.stage_block = np.minimum(np.arange(N), count - 1)  # the block of every stage
+        self.sizes = np.bincount(self.stage_block, minlength=count).astype(float)
+
+    @property
+    def blocked(self) -> bool:
+        return self.count < self.N
+
+    def expand(self, v: np.ndarray) -> np.ndarray:
+        """Every stage's voltages (N*m) from the blocks' (count*m)."""
+        return v if not self.blocked else v.reshape(self.count, self.m)[self.stage_block].ravel()
+
+    def project(self, U: np.ndarray) -> np.ndarray:
+        """The blocks' voltages nearest a plan of every stage's: the mean over a block's stages."""
+        if not self.blocked:
+            return U
+        sums = np.add.reduceat(U.reshape(self.N, self.m), np.arange(self.count), axis=0)
+        return (sums / self.sizes[:, None]).ravel()
 
 
 def _shifted(v: np.ndarray, per_stage: int) -> np.ndarray:

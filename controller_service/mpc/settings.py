@@ -33,6 +33,9 @@ class MPCSettings:
     rti_tol: float = 1.0  # "rti": the iterations stop once a QP predicts less decrease of the cost than this
     # "rti": no iteration begins that would end later in the step (a fifth of a realtime budget at dt 0.1 s)
     rti_time_s: float = 0.01
+    # "rti": the plan's voltages free in this many stages, the first ones each and the last held over
+    # the rest of the horizon (move blocking); 0: free in every stage
+    rti_moves: int = 0
     horizon: int = 5  # prediction horizon N_h, steps
     q_position: float = 1.0  # per um^2, on every predicted stage 1..N
     q_terminal: float = 0.0  # per um^2, added on stage N
@@ -83,6 +86,8 @@ class MPCSettings:
             raise ValueError("controller.rti_tol: must be > 0")
         if self.rti_time_s <= 0:
             raise ValueError("controller.rti_time_s: must be > 0")
+        if self.rti_moves > self.horizon:
+            raise ValueError(f"controller.rti_moves: at most the horizon ({self.horizon}), got {self.rti_moves}")
         if self.max_solve_time_s <= 0:
             raise ValueError("controller.max_solve_time_s: must be > 0")
 
@@ -108,7 +113,7 @@ def _checked(f: Field, value: Any) -> Any:
         if not isinstance(value, bool):
             raise ValueError(f"{where}: expected true or false, got {value!r}")
     elif kind is int:
-        lowest = 0 if key == "substeps" else 1
+        lowest = 0 if key in ("substeps", "rti_moves") else 1
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"{where}: expected an integer, got {value!r}")
         if value < lowest:
