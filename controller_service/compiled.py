@@ -41,6 +41,10 @@ from plant_fmu.build import in_directory
 __all__ = ["CompileError", "cache_dir", "compiled_functions", "compiled_nlpsols"]
 
 FLAGS = ("-O2", "-fPIC", "-shared")
+# A source this large (a function expanded to scalar expressions) is compiled at -O1: GCC's -O2 took
+# 251 s on the 3.9 MB of an expanded six-wire linearisation, -O1 24 s for code 1.26 times slower
+# (-O0: 8 s, 9 times slower); the usual sources are a few hundred KB.
+LARGE_SOURCE_BYTES = 1_000_000
 
 
 class CompileError(RuntimeError):
@@ -98,19 +102,20 @@ def _compiled(names: list[str], items: list, generate, load) -> list:
         with tempfile.TemporaryDirectory(prefix="nanowire-nlp-") as tmp:
             directory = cache_dir()
             directory.mkdir(parents=True, exist_ok=True)
-            jobs = []  # (index, C source, library)
+            jobs = []  # (index, C source, library, flags)
             for k, item in enumerate(items):
                 try:
                     sub = Path(tmp, str(k))
                     sub.mkdir()
                     generate(item, sub)
                     source = (sub / "nlp.c").read_bytes()
-                    key = hashlib.sha256(source + " ".join((cc, *FLAGS, ca.__version__)).encode()).hexdigest()
-                    jobs.append((k, sub / "nlp.c", directory / f"{names[k]}-{key[:16]}.so"))
+                    flags = _flags(source)
+                    key = hashlib.sha256(source + " ".join((cc, *flags, ca.__version__)).encode()).hexdigest()
+                    jobs.append((k, sub / "nlp.c", directory / f"{names[k]}-{key[:16]}.so", flags))
                 except (OSError, RuntimeError) as exc:
                     results[k] = CompileError(f"the NLP could not be generated: {exc}")
-            if any(not path.exists() for _, _, path in jobs):
-                todo = [names[k] for k, _, path in jobs if not path.exists()]
+            if any(not job[2].exists() for job in jobs):
+                todo = [names[job[0]] for job in jobs if not job[2].exists()]
                 # a first use can take a minute on a busy machine: say what is being done, and why,
                 # and count the seconds on a terminal
                 print(started_line(todo, cc, directory), file=sys.stderr, flush=True)
@@ -118,10 +123,10 @@ def _compiled(names: list[str], items: list, generate, load) -> list:
                 with Elapsed(f"compiling {', '.join(todo)}", enabled=on_terminal()), \
                         open(directory / ".lock", "w") as lock:  # fmt: skip
                     fcntl.flock(lock, fcntl.LOCK_EX)  # one build per key, whatever the processes
-                    for k, error in _build_all(cc, [(k, c, path) for k, c, path in jobs if not path.exists()]):
+                    for k, error in _build_all(cc, [job for job in jobs if not job[2].exists()]):
                         results[k] = error
                 print(done_line(time.monotonic() - t0), file=sys.stderr, flush=True)
-            for k, _, path in jobs:
+            for k, _, path, _ in jobs:
                 if results[k] is None:
                     try:
                         results[k] = load(items[k], path)
@@ -132,13 +137,18 @@ def _compiled(names: list[str], items: list, generate, load) -> list:
     return results
 
 
-def _build_all(cc: str, jobs: list[tuple[int, Path, Path]]) -> list[tuple[int, CompileError]]:
-    """Compile every (index, source, library) at once; the failures, by index."""
+def _flags(source: bytes) -> tuple[str, ...]:
+    """The compiler's flags for this C source: -O1 for a large one (see LARGE_SOURCE_BYTES)."""
+    return ("-O1", *FLAGS[1:]) if len(source) > LARGE_SOURCE_BYTES else FLAGS
+
+
+def _build_all(cc: str, jobs: list[tuple[int, Path, Path, tuple[str, ...]]]) -> list[tuple[int, CompileError]]:
+    """Compile every (index, source, library, flags) at once; the failures, by index."""
     running, failed = [], []
-    for k, source, path in jobs:
+    for k, source, path, flags in jobs:
         partial = path.with_suffix(f".{os.getpid()}.tmp")
         try:
-            proc = subprocess.Popen([cc, *FLAGS, str(source), "-o", str(partial), "-lm"],
+            proc = subprocess.Popen([cc, *flags, str(source), "-o", str(partial), "-lm"],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
         except OSError as exc:
             failed.append((k, CompileError(f"{cc} could not compile the NLP: {exc}")))

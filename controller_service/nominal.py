@@ -60,6 +60,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from controller_service.buffer import Buffer
 from plant_fmu import coupling, physics
 from plant_fmu.model import rk4_step
 
@@ -67,6 +68,7 @@ __all__ = ["NominalModel", "RK4_STABLE", "WIRE_PARAMETERS"]
 
 RK4_STABLE = 2.5  # |lambda| h below which classic RK4 is stable (the bound is 2.785)
 
+BUFFERED_POINTS = 256  # the most points whose gains are evaluated through a buffer kept per count
 WIRE_PARAMETERS = ("zeta_par", "zeta_perp", "epsilon", "kappa", "eps_fluid", "viscosity", "omega_ac", "ac_scale")
 
 
@@ -103,7 +105,7 @@ class NominalModel:
         x, y = ca.SX.sym("x"), ca.SX.sym("y")
         B = self.gain(x, y)
         self.gain_fn = ca.Function("B", [x, y], [B], ["x", "y"], ["B"])
-        self._gain_maps: dict[int, ca.Function] = {}  # gain_fn mapped over so many points, made once
+        self._gain_maps: dict[int, ca.Function | Buffer] = {}  # gain_fn mapped over so many points, made once
         self._gain_grad_fn = ca.Function(
             "dB", [x, y],
             [B, ca.reshape(ca.jacobian(ca.vec(B), x), 2, m), ca.reshape(ca.jacobian(ca.vec(B), y), 2, m)],
@@ -137,8 +139,12 @@ class NominalModel:
         flat = pos.reshape(-1, 2)
         count = flat.shape[0]
         if count not in self._gain_maps:  # making the map took a third of a 6-wire call
-            self._gain_maps[count] = self.gain_fn.map(count)
-        g = np.asarray(self._gain_maps[count](flat[:, 0], flat[:, 1]))  # 2 x (points m)
+            f = self.gain_fn.map(count)
+            # a few points (the controller's every step) through a buffer: the DM results' conversion
+            # took 60 of a 6-wire call's 80 us
+            self._gain_maps[count] = Buffer(f) if count <= BUFFERED_POINTS else f
+        f = self._gain_maps[count]
+        g = f(flat[:, 0], flat[:, 1])[0] if isinstance(f, Buffer) else np.asarray(f(flat[:, 0], flat[:, 1]))
         g = g.reshape(2, flat.shape[0], self.n_electrodes).transpose(1, 0, 2)
         return g.reshape(*pos.shape[:-1], 2, self.n_electrodes)
 

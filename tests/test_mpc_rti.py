@@ -99,9 +99,9 @@ def test_move_blocks_share_their_stages_columns(monkeypatch) -> None:
     v = np.random.default_rng(3).uniform(-0.8, 0.8, b.count * m)
     assert np.array_equal(b.expand(v), T @ v)
     one, other = free._linearised(T @ v, p), blocked._linearised(v, p)
-    for k in (0, 2, 4, 5, 6):  # residuals, pair rows, fields, states, the wires' Hessians
+    for k in (0, 2, 4, 5):  # residuals, pair rows, fields, states
         assert np.allclose(other[k], one[k], rtol=1e-12, atol=1e-12)
-    for k in (1, 3, 7):  # the derivatives of the residuals, the pair rows and the wires' states
+    for k in (1, 3, 6, 7):  # the derivatives of the residuals, the pair rows, the wires' (state, field)
         assert np.allclose(other[k], one[k] @ T, rtol=1e-10, atol=1e-10 * np.abs(one[k]).max())
     h = 1e-6  # and they are the derivatives: central differences in the blocks' voltages
     fd = np.array([(blocked._linearised(v + h * e, p)[0] - blocked._linearised(v - h * e, p)[0]) / (2 * h)
@@ -111,6 +111,24 @@ def test_move_blocks_share_their_stages_columns(monkeypatch) -> None:
     shifted = np.vstack([U[1:], U[-1:]]).ravel()
     assert np.allclose(b.expand(b.project(shifted)), shifted)
     assert np.allclose(b.project(T @ v), v)
+
+
+def test_expanded_functions_are_the_same_functions(monkeypatch) -> None:
+    """With ``expand`` the linearisation and the trial are scalar expressions of the same
+    functions: every output the same at a plan (pairs kept apart, the multipliers nonzero)."""
+    settings = {"scheme": "rti", "compile": False, "rti_moves": 3}
+    plain, p = _kept_apart_problem(settings, monkeypatch)
+    sc = load_scenario("paper-mpc-4")
+    expanded = RTIProblem(NominalModel(sc), MPCSettings.from_controller({**settings, "expand": True}), separation=True)
+    assert expanded.linearise.is_a("SXFunction") and not plain.linearise.is_a("SXFunction")
+    rng = np.random.default_rng(11)
+    v = rng.uniform(-0.8, 0.8, plain.blocks.count * plain.m)
+    plain._nu = expanded._nu = -rng.uniform(0.0, 50.0, plain.N * plain.P)
+    for a, b in zip(plain._linearised(v, p), expanded._linearised(v, p), strict=True):
+        assert a.shape == b.shape and np.allclose(a, b, rtol=1e-9, atol=1e-9 * max(np.abs(a).max(initial=0), 1))
+    U = plain.blocks.expand(v)
+    trial = [pr._trial_buffer.put("U", U).put("p", p).run("r")[0] for pr in (plain, expanded)]
+    assert np.allclose(trial[0], trial[1], rtol=1e-9)
 
 
 def test_pairs_out_of_reach_relax_the_qp_instead_of_stopping_it(monkeypatch) -> None:

@@ -18,7 +18,9 @@ import time
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import lapack
 
+from controller_service.buffer import Buffer
 from controller_service.compiled import CompileError, compiled_functions
 from controller_service.mpc.problem import E_REF, GAINS_PER_FIELD_MODEL, MPCProblem, _Dynamics, _Symbols, _wire_step
 from controller_service.mpc.settings import MPCSettings
@@ -59,13 +61,17 @@ class RTIProblem(MPCProblem):
         self.simulate = self._simulator(sym, dyn, gains)
         self.linearise = self._linearisation(sym, dyn, sym.parameters(gains))
         self.trial = self._trial_cost(sym, dyn, sym.parameters(gains))
+        if s.expand:  # scalar expressions: compiled, 0.45 times the time of a linearisation at 6 wires
+            self.linearise, self.trial = self.linearise.expand(), self.trial.expand()
         self.solver_name, self.compiled, self._child = "rti", "no (compile = false)", None
         name = f"mpc_rti_{self.n}w_{model.rows}x{model.cols}" + ("_apart" if self.P else "")
         name += f"_moves{self.blocks.count}" if self.blocks.blocked else ""
+        name += "_expanded" if s.expand else ""
         self.to_compile = [(f"{name}_{f.name()}", f) for f in (self.linearise, self.trial)] if s.compile else None
         self._qp = _dense_qp(self.blocks.count * self.m, self.N * self.P)
         self._nu = np.zeros(self.N * self.P)  # the pair rows' multipliers of the last QP
-        self._buffers: dict = {}  # a _Buffer per function, by name
+        self._buffers: dict = {}  # a Buffer per function, by name
+        self._qp_put: tuple = (None, None)  # the Hessian and gradient the QP's buffer holds
         if compile_now:
             compile_rti([self])
 
@@ -165,15 +171,16 @@ class RTIProblem(MPCProblem):
     def _trial_cost(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
         """(U, parameters) -> the cost residuals: all a trial plan needs, at a fraction of the rest."""
         Uv = ca.MX.sym("U", self.N * self.m)
-        return ca.Function("rti_trial", [Uv, p], [self._prediction(sym, dyn, Uv)["r"]])
+        return ca.Function("rti_trial", [Uv, p], [self._prediction(sym, dyn, Uv)["r"]], ["U", "p"], ["r"])
 
     def _linearisation(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
         """(U stacked by stage, pair multipliers, parameters) -> the cost residuals r, dr/dU, the
         pair rows c, dc/dU, the simulated fields and states (N columns), and the parts of the exact
-        Hessian of the Lagrangian in U: for every wire and stage (columns stage by stage, wire by
-        wire) the Hessian of that wire's step and alignment term weighted by their multipliers, in
-        the wire's (state, field), and the derivatives in U of those (state, field) (rows in the
-        same order).
+        Hessian of the Lagrangian in U: the derivatives Z in U of every wire's and stage's (state,
+        field) (rows stage by stage, wire by wire), and HZ, Z's rows of each wire and stage taken
+        through the Hessian in its (state, field) of that wire's step and alignment term weighted
+        by their multipliers (HZ = blockdiag(those Hessians) Z, a product of small blocks here
+        rather than batched in numpy: docs/controllers.md has the times).
 
         The multipliers of the steps are the adjoints of the simulation, the Lagrangian's gradient
         in a gap added to each state (zero: the plan is simulated), so none is carried."""
@@ -190,10 +197,12 @@ class RTIProblem(MPCProblem):
             ca.repmat(sym.Wp, 1, N), ca.horzcat(*pr["ths"]),
         )  # fmt: skip
         r, c = pr["r"], pr["c"]
-        J, C, Z = (ca.densify(v) for v in self._sensitivities(sym, dyn, p, pr, Uv))
+        J, C, Z = self._sensitivities(sym, dyn, p, pr, Uv)
+        nz = k + 2
+        HZ = ca.mtimes(ca.diagcat(*[hess[:, b * nz : (b + 1) * nz] for b in range(n * N)]), Z)
         fields = ca.horzcat(*pr["es"]) if self.lift else ca.MX(0, N)
-        inner = ca.Function("with_gaps", [Uv, nu, p, gap],
-                            [r, J, c, C, fields, ca.horzcat(*pr["xs"]), ca.densify(hess), Z])  # fmt: skip
+        outputs = [r, J, c, C, fields, ca.horzcat(*pr["xs"]), HZ, Z]
+        inner = ca.Function("with_gaps", [Uv, nu, p, gap], [ca.densify(v) for v in outputs])
         return ca.Function("rti_linearisation", [Uv, nu, p], inner(Uv, nu, p, ca.DM.zeros(gap.shape)))
 
     def use_compiled(self, results) -> None:
@@ -226,6 +235,7 @@ class RTIProblem(MPCProblem):
         cost = float(here[0] @ here[0])
         H = self._model_hessian(here)
         g = here[1].T @ here[0]
+        trial_cost_of = self._trial_buffer.put("p", p)  # the parameters once; a trial's plan each time
         radius = s.rti_step  # each step's problem anew: a radius carried over took 10-30 % more steps
         iterations, last, status, success = 0, 0.0, "no iteration", True
         while iterations < s.rti_iterations:
@@ -240,7 +250,7 @@ class RTIProblem(MPCProblem):
                 last = time.perf_counter() - t_it
                 break  # converged: a small step the trust region did not cut
             trial = np.clip(U + d, -1.0, 1.0)
-            r_trial = self._trial_buffer(blocks.expand(trial), p)[0]
+            r_trial = trial_cost_of.put("U", blocks.expand(trial)).run("r")[0]
             trial_cost = float(r_trial @ r_trial)
             rho = (trial_cost - cost) / predicted
             if trial_cost < cost:
@@ -260,7 +270,10 @@ class RTIProblem(MPCProblem):
     def _model_hessian(self, here: tuple) -> np.ndarray:
         """The QP's Hessian: the exact one, each eigenvalue by its magnitude (at least MIN_CURVATURE)."""
         J = here[1]
-        w, V = np.linalg.eigh(J.T @ J + self._exact_curvature(*here[6:]))
+        # LAPACK's dsyevd, as numpy's eigh calls it, without the wrapper's 10 us (a quarter at 6 wires)
+        w, V, info = lapack.dsyevd(J.T @ J + self._exact_curvature(*here[6:]))
+        if info:
+            raise np.linalg.LinAlgError(f"the QP's Hessian has no eigendecomposition (dsyevd: {info})")
         return (V * np.maximum(np.abs(w), MIN_CURVATURE)) @ V.T
 
     def _qp_solve(self, U: np.ndarray, here: tuple, H: np.ndarray, g: np.ndarray, radius: float) -> tuple:
@@ -285,14 +298,17 @@ class RTIProblem(MPCProblem):
         rows C d >= -c."""
         C = here[3]
         lb, ub = np.maximum(-1.0 - U, -radius), np.minimum(1.0 - U, radius)
-        qp = self._qp_buffer.put("h", H).put("g", g).put("lbx", lb).put("ubx", ub)
+        qp = self._qp_buffer.put("lbx", lb).put("ubx", ub)
+        if H is not self._qp_put[0] or g is not self._qp_put[1]:  # new only after a step is taken
+            qp.put("h", H).put("g", g)
+            self._qp_put = (H, g)
         if self.P:
             qp.put("a", C).put("lba", -c)
         d, lam_a = qp.run("x", "lam_a")
         nu = lam_a if self.P else self._nu
-        # a buffer's call leaves no statistics: whether the answer is one is checked here
-        ok = bool(np.isfinite(d).all() and (d >= lb - QP_TOL).all() and (d <= ub + QP_TOL).all()
-                  and (not self.P or (C @ d >= -c - QP_TOL).all()))  # fmt: skip
+        # a buffer's call leaves no statistics: whether the answer is one is checked here (NaN
+        # compares false, so a non-finite answer is none)
+        ok = bool(np.all((d >= lb - QP_TOL) & (d <= ub + QP_TOL)) and (not self.P or np.all(C @ d >= -c - QP_TOL)))
         return d, nu, ok
 
     def _linearised(self, U: np.ndarray, p) -> tuple:
@@ -300,77 +316,37 @@ class RTIProblem(MPCProblem):
         voltages: see ``_MoveBlocks``), as numpy values (copies), the pair rows' multipliers those
         of the last QP taken."""
         b = self.blocks
-        r, J, c, C, E, X, hess, Z = self._evaluate(self.linearise, b.expand(U), self._nu, p)
-        return r.ravel(), J, c.ravel(), C, E, X, hess, Z
+        r, J, c, C, E, X, HZ, Z = self._evaluate(self.linearise, b.expand(U), self._nu, p)
+        return r.ravel(), J, c.ravel(), C, E, X, HZ, Z
 
     def _evaluate(self, f: ca.Function, *args) -> list[np.ndarray]:
         """f's results at args, as numpy arrays, through f's buffer."""
         if f.name() not in self._buffers:
-            self._buffers[f.name()] = _Buffer(f)
+            self._buffers[f.name()] = Buffer(f)
         return self._buffers[f.name()](*args)
 
-    def _trial_buffer(self, U: np.ndarray, p) -> list[np.ndarray]:
-        """The trial's residuals at U (flat), through its buffer."""
+    @property
+    def _trial_buffer(self) -> Buffer:
+        """The trial's buffer: inputs U and p, output r (the cost residuals)."""
         b = self._buffers.get("trial")
         if b is None:
-            b = self._buffers["trial"] = _Buffer(self.trial)
-        return [v.ravel() for v in b(U, p)]
+            b = self._buffers["trial"] = Buffer(self.trial)
+        return b
 
     @property
-    def _qp_buffer(self) -> _Buffer:
+    def _qp_buffer(self) -> Buffer:
         b = self._buffers.get("qp")
         if b is None:  # the inputs the QP is never given stay zero: no warm start, no linear term q, p
-            b = self._buffers["qp"] = _Buffer(self._qp)
+            b = self._buffers["qp"] = Buffer(self._qp)
+            self._qp_put = (None, None)
             b.put("uba", np.full(self.N * self.P, np.inf))
         return b
 
-    def _exact_curvature(self, hess: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    def _exact_curvature(self, HZ: np.ndarray, Z: np.ndarray) -> np.ndarray:
         """The exact Hessian of the Lagrangian in U less Gauss-Newton's J'J, in the QP's scale (half
-        the cost's): every wire's and stage's small Hessian taken through the derivatives Z of its
-        state and field in U."""
-        nz = self.nx // self.n + 2
-        Zw = Z.reshape(-1, nz, Z.shape[1])
-        Hw = hess.T.reshape(-1, nz, nz)  # symmetric blocks, so the transpose of the layout is harmless
-        return 0.5 * Z.T @ (Hw @ Zw).reshape(Z.shape)
-
-
-class _Buffer:
-    """A CasADi function evaluated into numpy arrays it writes in place: called the usual way, its
-    DM results' conversion to numpy took 2 ms for six wires, the evaluation itself microseconds.
-    Every input and output must be dense (the linearisation's, the trial's and the QP's are)."""
-
-    def __init__(self, f: ca.Function) -> None:
-        self.buffer, self.evaluate = f.buffer()
-        self.index_in = {name: i for i, name in enumerate(f.name_in())}
-        self.index_out = {name: i for i, name in enumerate(f.name_out())}
-        # CasADi is column-major: a C-ordered (columns, rows) array holds the matrix transposed
-        self.args = [np.zeros((f.size2_in(i), f.size1_in(i))) for i in range(f.n_in())]
-        self.res = [np.zeros((f.size2_out(i), f.size1_out(i))) for i in range(f.n_out())]
-        for i, a in enumerate(self.args):
-            self.buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self.res):
-            self.buffer.set_res(i, memoryview(a))
-        if not all(f.sparsity_in(i).is_dense() for i in range(f.n_in())) or not all(
-            f.sparsity_out(i).is_dense() for i in range(f.n_out())
-        ):
-            raise ValueError(f"{f.name()}: every input and output must be dense")
-
-    def __call__(self, *args) -> list[np.ndarray]:
-        for a, v in zip(self.args, args):
-            a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
-        self.evaluate()
-        return [a.T.copy() for a in self.res]
-
-    def put(self, name: str, v: np.ndarray) -> _Buffer:
-        """The input of that name set to v (its shape, or flat), for ``run``."""
-        a = self.args[self.index_in[name]]
-        a.T[...] = np.asarray(v, dtype=float).reshape(a.T.shape, order="F")
-        return self
-
-    def run(self, *outputs: str) -> list[np.ndarray]:
-        """Evaluate with the inputs as ``put``; the outputs of those names, flat copies."""
-        self.evaluate()
-        return [self.res[self.index_out[name]].ravel().copy() for name in outputs]
+        the cost's): the sum over the wires and stages of Z_b' H_b Z_b, their small Hessians H_b taken
+        through the derivatives Z_b of their state and field in U."""
+        return 0.5 * Z.T @ HZ
 
 
 class _MoveBlocks:
