@@ -130,8 +130,8 @@ class RTIProblem(MPCProblem):
 
     def _sensitivities(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX, pr: dict, Uv: ca.MX) -> tuple:
         """(dr/dU, dc/dU, Z) along the plan Uv of the prediction pr, Z the derivatives in U of every
-        stage's and wire's (state, field) (rows stage by stage, wire by wire, the wire's state
-        then its field), by the chain rule over the stages: each wire's step differentiated in
+        stage's and wire's (state, field) (a block each, stage by stage, wire by wire, the wire's
+        state then its field), by the chain rule over the stages: each wire's step differentiated in
         its own state and field alone (a few directions), carried forward through the horizon.
         One Jacobian of the whole prediction in the N*m voltages swept every voltage through
         every wire's step of every stage, at 1.8 times this cost (paper-mpc-6). The derivatives
@@ -166,7 +166,7 @@ class RTIProblem(MPCProblem):
             if P:  # the pair rows are linear in the state after the stage
                 C.append(ca.mtimes(ca.jacobian(row, xn), S))
             Z += Zw
-        return ca.vertcat(*J), ca.vertcat(*C) if P else ca.MX(0, nv), ca.vertcat(*Z)
+        return ca.vertcat(*J), ca.vertcat(*C) if P else ca.MX(0, nv), Z
 
     def _trial_cost(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX) -> ca.Function:
         """(U, parameters) -> the cost residuals: all a trial plan needs, at a fraction of the rest."""
@@ -177,10 +177,9 @@ class RTIProblem(MPCProblem):
         """(U stacked by stage, pair multipliers, parameters) -> the cost residuals r, dr/dU, the
         pair rows c, dc/dU, the simulated fields and states (N columns), and the parts of the exact
         Hessian of the Lagrangian in U: the derivatives Z in U of every wire's and stage's (state,
-        field) (rows stage by stage, wire by wire), and HZ, Z's rows of each wire and stage taken
-        through the Hessian in its (state, field) of that wire's step and alignment term weighted
-        by their multipliers (HZ = blockdiag(those Hessians) Z, a product of small blocks here
-        rather than batched in numpy: docs/controllers.md has the times).
+        field) (rows stage by stage, wire by wire), and HZ, each wire's and stage's block of Z
+        taken through the Hessian in its (state, field) of that wire's step and alignment term
+        weighted by their multipliers (blocks side by side: ``_linearised`` stacks them as Z's).
 
         The multipliers of the steps are the adjoints of the simulation, the Lagrangian's gradient
         in a gap added to each state (zero: the plan is simulated), so none is carried."""
@@ -192,16 +191,14 @@ class RTIProblem(MPCProblem):
         lam = ca.gradient(pr["lagrangian"], gap)
         cols = lambda vs, rows: ca.horzcat(*[dyn.per_wire(v, rows) for v in vs])  # noqa: E731
         lams = [lam[j * self.nx : (j + 1) * self.nx] for j in range(N)]
-        hess = _wire_hessian(self).map(n * N)(
-            ca.vertcat(cols(pr["starts"], k), cols(pr["es"], 2)), cols(lams, k), ca.horzcat(*pr["mus"]),
-            ca.repmat(sym.Wp, 1, N), ca.horzcat(*pr["ths"]),
-        )  # fmt: skip
         r, c = pr["r"], pr["c"]
-        J, C, Z = self._sensitivities(sym, dyn, p, pr, Uv)
-        nz = k + 2
-        HZ = ca.mtimes(ca.diagcat(*[hess[:, b * nz : (b + 1) * nz] for b in range(n * N)]), Z)
+        J, C, Zs = self._sensitivities(sym, dyn, p, pr, Uv)
+        HZ = _wire_curvature(self).map(n * N)(
+            ca.vertcat(cols(pr["starts"], k), cols(pr["es"], 2)), cols(lams, k), ca.horzcat(*pr["mus"]),
+            ca.repmat(sym.Wp, 1, N), ca.horzcat(*pr["ths"]), ca.horzcat(*Zs),
+        )  # fmt: skip
         fields = ca.horzcat(*pr["es"]) if self.lift else ca.MX(0, N)
-        outputs = [r, J, c, C, fields, ca.horzcat(*pr["xs"]), HZ, Z]
+        outputs = [r, J, c, C, fields, ca.horzcat(*pr["xs"]), HZ, ca.vertcat(*Zs)]
         inner = ca.Function("with_gaps", [Uv, nu, p, gap], [ca.densify(v) for v in outputs])
         return ca.Function("rti_linearisation", [Uv, nu, p], inner(Uv, nu, p, ca.DM.zeros(gap.shape)))
 
@@ -317,6 +314,8 @@ class RTIProblem(MPCProblem):
         of the last QP taken."""
         b = self.blocks
         r, J, c, C, E, X, HZ, Z = self._evaluate(self.linearise, b.expand(U), self._nu, p)
+        nz, nv = self.nx // self.n + 2, Z.shape[1]  # the blocks of HZ, side by side, stacked as Z's
+        HZ = HZ.reshape(nz, -1, nv).transpose(1, 0, 2).reshape(Z.shape)
         return r.ravel(), J, c.ravel(), C, E, X, HZ, Z
 
     def _evaluate(self, f: ca.Function, *args) -> list[np.ndarray]:
@@ -406,14 +405,18 @@ def _wire_jacobian(pr: RTIProblem) -> ca.Function:
     return ca.Function("wire_jacobian", [z, wp, th_ac], derivatives)
 
 
-def _wire_hessian(pr: RTIProblem) -> ca.Function:
+def _wire_curvature(pr: RTIProblem) -> ca.Function:
     """(z = one wire's state and field, its step's multipliers, its alignment term's, its
-    parameters, its heading (the AC model's, else unused)) -> the Hessian in z of
-    lambda' step(z) + mu a(z): a few entries, where the horizon's own Hessian in U did not build."""
+    parameters, its heading (the AC model's, else unused), Z_b = the derivatives of z in the QP's
+    voltages) -> H Z_b, H the Hessian in z of lambda' step(z) + mu a(z): a few entries, where the
+    horizon's own Hessian in U did not build. The product is here, in scalar code mapped over the
+    wires and stages: as one MX product of the blocks it cost a 16-wire linearisation 23 % more,
+    batched in numpy 0.3 ms a 6-wire step (docs/controllers.md)."""
     z, wp, th_ac, nxt, a = _wire_terms(pr)
     lam, mu = ca.SX.sym("lam", nxt.shape[0]), ca.SX.sym("mu")
+    Zb = ca.SX.sym("Zb", z.shape[0], pr.blocks.count * pr.m)
     ell = ca.dot(lam, nxt) + mu * a
-    return ca.Function("wire_hessian", [z, lam, mu, wp, th_ac], [ca.densify(ca.hessian(ell, z)[0])])
+    return ca.Function("wire_curvature", [z, lam, mu, wp, th_ac, Zb], [ca.densify(ca.mtimes(ca.hessian(ell, z)[0], Zb))])
 
 
 def _dense_qp(nv: int, nc: int) -> ca.Function:
