@@ -1,18 +1,19 @@
 """MPC solve time (median, p95, p99), steps and path length against wire count and array size,
 variants side by side (by default the full solve against the real-time iteration): bundled
-scenarios and random family scenarios (seeded), each run in process until it arrives (or for
---steps), every variant on the same cases in the same run; the solve figures pool every step of
-the cases of a row, steps are summed, and the path figure is the median wire's path length over
-its start-to-target distance. "steps / first" is the median over the row's cases of each case's
-steps against the first variant's on the same case (issue 23's ratio of the new scheme to the
-full solve), and "steps / floor" the median over the row's cases that arrived of each case's steps
-against its physical floor (``twin.floor``: the fewest steps any controller could need, each
-wire alone at its top speed), and "steps / joint" the same against the joint floor of the array
-moved by one field (``twin.floor.joint_floor``; "-" beyond its electrode count).
+scenarios and random family scenarios (seeded; the plant's noise on with --noise), each run in
+process until it arrives (or for --steps), every variant on the same cases in the same run; the
+solve figures pool every step of the cases of a row, steps are summed, and the path figure is
+the median wire's path length over its start-to-target distance. "steps / first" is the median
+over the row's cases of each case's steps against the first variant's on the same case (issue
+23's ratio of the new scheme to the full solve), and "steps / floor" the median over the row's
+cases that arrived of each case's steps against its physical floor (``twin.floor``: the fewest
+steps any controller could need, each wire alone at its top speed), and "steps / joint" the same
+against the joint floor of the array moved by one field (``twin.floor.joint_floor``; "-" beyond
+its electrode count).
 
 Prints one row per case set and variant. Usage:
   python bench/mpc_solve.py [--steps N] [--scenarios paper-mpc-6] [--sizes 2x3:6,4x4:16]
-                            [--variants NAME=k:v+k:v;...]
+                            [--variants NAME=k:v+k:v;...] [--noise]
 """
 
 from __future__ import annotations
@@ -71,10 +72,13 @@ def main() -> None:
                     help=f"name=setting:value+...;... (MPC settings; the solvers': {SOLVER_VARIANTS})")
     ap.add_argument("--seed", type=int, default=2)
     ap.add_argument("--cases", type=int, default=1, help="random cases per size")
+    ap.add_argument("--noise", action="store_true",
+                    help="the random cases with the plant's Brownian noise on ([run] noise)")
     args = ap.parse_args()
     variants = parse_variants(args.variants)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
-    print(f"MPC, {args.steps or 'until arrival,'} steps in process, {args.cases} random cases per size")
+    print(f"MPC, {args.steps or 'until arrival,'} steps in process, {args.cases} random cases per size"
+          f"{', noise on' if args.noise else ''}")
     for name, settings in variants:
         print(f"  {name}: {settings or 'defaults'}")
     print("| cases | wires | variant | solve median (ms) | p95 (ms) | p99 (ms) | max (ms) | steps | steps / first "
@@ -113,7 +117,7 @@ def case_sets(args) -> list[tuple[str, int, list[dict]]]:
         shape, wires = item.split(":")
         rows, cols = (int(v) for v in shape.split("x"))
         fam = Family(name=f"solve-{rows}x{cols}-{wires}", base="paper-mpc-4", rows=rows, cols=cols,
-                     wires=(int(wires), int(wires)), move_um=(40.0, 80.0))  # fmt: skip
+                     wires=(int(wires), int(wires)), move_um=(40.0, 80.0), noise=args.noise)  # fmt: skip
         out.append((f"{rows} x {cols} random", int(wires), [family_scenario(fam, i, args.seed) for i in range(args.cases)]))
     return out
 
