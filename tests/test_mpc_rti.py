@@ -9,7 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from controller_service.mpc import MPCSettings, RTIProblem, separation_parameters
+from controller_service.base import Observation
+from controller_service.mpc import MPCController, MPCSettings, RTIProblem, separation_parameters
 from controller_service.mpc.problem import UM
 from controller_service.nominal import NominalModel
 from nanowire_core.scenario import load_scenario
@@ -181,3 +182,21 @@ def test_rti_begins_no_iteration_past_its_deadline() -> None:
     # past the deadline after the first: the first iteration is always taken, so a plan is always answered
     assert iterations[0] == [1] * 20
     assert max(iterations[1]) == 4 and min(iterations[1]) >= 1
+
+
+def test_rti_deadline_counts_from_the_controllers_step() -> None:
+    """Time the controller spends before the solve (here a slow observer) is spent from the
+    deadline: a step that reaches its solve past rti_time_s takes only the first iteration."""
+    sc = load_scenario("paper-mpc-6")
+    sc = sc.with_changes(controller={**sc.controller, "scheme": "rti", "rti_iterations": 4, "rti_time_s": 0.2})
+    x0, n = sc.initial_state(), sc.n_wires
+    obs = Observation(0, 0.0, x0[:n], x0[n : 2 * n], x0[2 * n :])
+    iterations = {}
+    for delay in (0.0, 0.3):
+        ctrl = MPCController()
+        ctrl.reset(sc)
+        see = ctrl.observer.see
+        ctrl.observer.see = lambda o, see=see, delay=delay: (time.sleep(delay), see(o))[1]
+        iterations[delay] = [ctrl.step(obs).diagnostics.extra["iterations"] for _ in range(3)]
+    assert iterations[0.3] == [1, 1, 1]
+    assert max(iterations[0.0]) > 1

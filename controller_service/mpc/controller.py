@@ -96,7 +96,7 @@ class MPCController(Controller):
             plan = np.vstack([self._plan[1:], self._plan[-1:]])
         extra: dict = {"solver": pr.solver_name, "compiled": pr.compiled == "yes", "apart": bool(pr.P)}
         try:
-            u_scaled, cost, status = self._solve(pr, observation, plan, extra)
+            u_scaled, cost, status = self._solve(pr, observation, plan, extra, t0)
         except Exception as exc:  # a solver failure must never take the control loop down
             u_scaled, cost, status = None, None, f"failed: {type(exc).__name__}: {exc}"
         fallback = u_scaled is None
@@ -128,9 +128,10 @@ class MPCController(Controller):
             pass
         return self.problem
 
-    def _solve(self, pr: MPCProblem, observation: Observation, plan: np.ndarray,
-               extra: dict) -> tuple[np.ndarray | None, float | None, str]:  # fmt: skip
-        """(the first voltages / u_bound or None, cost, status) of one solve warm-started from plan."""
+    def _solve(self, pr: MPCProblem, observation: Observation, plan: np.ndarray, extra: dict,
+               started: float) -> tuple[np.ndarray | None, float | None, str]:  # fmt: skip
+        """(the first voltages / u_bound or None, cost, status) of one solve warm-started from
+        plan; the RTI's deadline counts from started, the step's start."""
         theta = np.asarray(observation.theta_rad, dtype=float).reshape(pr.n)
         x0 = np.concatenate([observation.x_m, observation.y_m]).astype(float) / UM
         if pr.full:
@@ -150,7 +151,7 @@ class MPCController(Controller):
         w0 = pr.initial_guess(plan, x0, theta, gains, self._wires)
         if not np.all(np.isfinite(w0)):  # NaN in fatrop's KKT system stalls it for good
             raise ValueError("the initial guess is not finite")
-        r = pr.solve(w0, p, self._lam if self._lam_of is pr else None)
+        r = pr.solve(w0, p, self._lam if self._lam_of is pr else None, started)
         extra["iterations"] = r["iterations"]
         if not np.all(np.isfinite(r["w"])):
             return None, None, f"failed ({r['status']}): non-finite solution"

@@ -350,8 +350,9 @@ class MPCProblem:
 
     # ---- solving -------------------------------------------------------------------------------
 
-    def solve(self, w0, p, lam=None) -> dict:
-        """One NLP solve from w0; the result as numpy values and the solver's verdict."""
+    def solve(self, w0, p, lam=None, started: float | None = None) -> dict:
+        """One NLP solve from w0; the result as numpy values and the solver's verdict. Its budget
+        is ``max_solve_time_s`` from the call (``started``, the RTI's deadline's origin, is unused)."""
         kw = dict(x0=w0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
         if lam is not None and self.solver_name == "ipopt":
             kw.update(lam_x0=lam[0], lam_g0=lam[1])

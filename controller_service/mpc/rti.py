@@ -219,11 +219,12 @@ class RTIProblem(MPCProblem):
         w[:, : self.m] = U
         return w.ravel()
 
-    def solve(self, w0, p, lam=None) -> dict:
+    def solve(self, w0, p, lam=None, started: float | None = None) -> dict:
         """Real-time iterations from the plan in w0: up to ``rti_iterations`` QPs, none begun
-        that would end past ``rti_time_s`` by the last one's time, until the QP, inside the trust
-        region, predicts less than ``rti_tol`` of decrease; the best plan found, in w0's layout."""
-        t0 = time.perf_counter()
+        that would end past ``rti_time_s`` after ``started`` (the controller's step's
+        ``time.perf_counter()``; default now) by the last one's time, until the QP, inside the
+        trust region, predicts less than ``rti_tol`` of decrease; the best plan found, in w0's layout."""
+        t0 = time.perf_counter() if started is None else started
         s = self.s
         blocks = self.blocks
         U = blocks.project(self.split(w0)[0].ravel())  # the QP's voltages: a stage's, or a block's

@@ -31,7 +31,8 @@ class MPCSettings:
     rti_step: float = 0.3  # "rti": the trust region each step begins with, in u_bound on every voltage
     rti_iterations: int = 15  # "rti": the most QPs (SQP iterations) in one control step
     rti_tol: float = 0.1  # "rti": the iterations stop once a QP predicts less decrease of the cost than this
-    # "rti": no iteration begins that would end later in the step (a fifth of a realtime budget at dt 0.1 s)
+    # "rti": no iteration begins that would end later than this after the controller's step began
+    # (a fifth of a realtime budget at dt 0.1 s)
     rti_time_s: float = 0.01
     # "rti": the plan's voltages free in this many stages, the first ones each and the last held over
     # the rest of the horizon (move blocking); 0: free in every stage
