@@ -8,10 +8,13 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from controller_service.base import Observation
 from controller_service.mpc import MPCController, MPCSettings, RTIProblem, separation_parameters
-from controller_service.mpc.problem import UM
+from controller_service.mpc.problem import DETOUR_SMOOTHING_UM, UM, detour
 from controller_service.nominal import NominalModel
 from nanowire_core.scenario import load_scenario
 from twin.inprocess import run_in_process
@@ -49,7 +52,7 @@ def _kept_apart_problem(settings: dict, monkeypatch) -> tuple[RTIProblem, np.nda
     sc = sc.with_changes(controller={**sc.controller, **settings})
     seen = []
     solve = RTIProblem.solve
-    monkeypatch.setattr(RTIProblem, "solve", lambda pr, w0, p, lam=None: seen.append(np.array(p)) or solve(pr, w0, p, lam))
+    monkeypatch.setattr(RTIProblem, "solve", lambda pr, w0, p, *rest: seen.append(np.array(p)) or solve(pr, w0, p, *rest))
     run_in_process(sc, "mpc", max_steps=3)
     pr = RTIProblem(NominalModel(sc), MPCSettings.from_controller(settings), separation=True)
     p = seen[-1]
@@ -200,3 +203,41 @@ def test_rti_deadline_counts_from_the_controllers_step() -> None:
         iterations[delay] = [ctrl.step(obs).diagnostics.extra["iterations"] for _ in range(3)]
     assert iterations[0.3] == [1, 1, 1]
     assert max(iterations[0.0]) > 1
+
+
+COORD = st.floats(-500, 500, allow_nan=False, allow_infinity=False)  # um
+
+
+def _stacked(points: np.ndarray) -> np.ndarray:
+    """(n, 2) positions as the state's [x_1..x_n, y_1..y_n]."""
+    return np.concatenate([points[:, 0], points[:, 1]])
+
+
+@settings(max_examples=200, deadline=None)
+@given(arrays(float, (3, 3, 2), elements=COORD), st.floats(-1.0, 1.0))
+def test_detour_is_the_step_not_spent_approaching(points, along) -> None:
+    """Three wires stepping anywhere: the detour is never below the smoothing. One stepping along
+    the line to its target: none towards it (up to the smoothing), twice the step away from it."""
+    starts, ends, targets = points
+    got = detour(_stacked(starts), _stacked(ends), _stacked(targets), 3)
+    assert np.all(got >= -DETOUR_SMOOTHING_UM)
+    s, t = starts[:1], targets[:1]
+    end = s + along * (t - s)
+    step = float(np.hypot(*(end - s)[0]))
+    want = 0.0 if along >= 0 else 2 * step
+    got = float(detour(_stacked(s), _stacked(end), _stacked(t), 1)[0])
+    assert abs(got - want) <= 2 * DETOUR_SMOOTHING_UM + 1e-9 * max(1.0, float(np.abs(points).max()))
+
+
+def test_detour_derivatives_are_the_linearisations(monkeypatch) -> None:
+    """With ``w_detour`` (a residual not linear in the states) the condensed derivatives of the
+    residuals are still theirs: central differences in the voltages, pairs kept apart."""
+    pr, p = _kept_apart_problem({"scheme": "rti", "compile": False, "w_detour": 10.0}, monkeypatch)
+    plain, _ = _kept_apart_problem({"scheme": "rti", "compile": False}, monkeypatch)
+    v = np.random.default_rng(7).uniform(-0.8, 0.8, pr.N * pr.m)
+    here = pr._linearised(v, p)
+    assert here[0].size == plain._linearised(v, p)[0].size + pr.N * pr.n  # a detour a wire and stage
+    h = 1e-6
+    fd = np.array([(pr._linearised(v + h * e, p)[0] - pr._linearised(v - h * e, p)[0]) / (2 * h)
+                   for e in np.eye(v.size)]).T  # fmt: skip
+    assert np.allclose(here[1], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())

@@ -30,6 +30,7 @@ MU_INIT = 1e-3  # initial barrier parameter: the warm start is close to the solu
 # thousands for pairs far apart, in a first version) fatrop's first step of paper-mpc-4 took 36
 # iterations instead of 24, and with 25 stopped short at another point.
 SEPARATION_UNIT_UM = 100.0
+DETOUR_SMOOTHING_UM = 1e-2  # the detour's norms are smooth within this of zero
 FATROP_MAX_WIRES = 12  # beyond, IPOPT's sparse solve is faster (bench/mpc_solve.py)
 
 
@@ -151,10 +152,30 @@ class _Dynamics:
             return nxt, rates * pr.model.dt  # heading change in one step by the DC torque, rad
         return nxt, None
 
+    def detour(self, x, nxt):
+        """Every wire's detour in the step from x to nxt: see ``detour``."""
+        return detour(x, nxt, self.sym.T, self.pr.n)
+
     def apart(self, x):
         """>= 0 where every slot's pair keeps its distance, along its present direction."""
         n, sym = self.pr.n, self.sym
         return (ca.mtimes(sym.Ax, x[:n]) + ca.mtimes(sym.Ay, x[n : 2 * n]) - sym.R) / SEPARATION_UNIT_UM
+
+
+def detour(x, nxt, targets, n: int):
+    """Every wire's detour in a step from the state x to nxt (um; positions [x_1..x_n, y_1..y_n]
+    first; CasADi or numpy): the step's length less how much nearer its target it came. It is
+    >= 0 (the triangle inequality), zero for a step straight at the target, twice the step's
+    length for one straight away, and over a run it sums to the path less the distance covered.
+    The norms are smoothed by DETOUR_SMOOTHING_UM, so that it has derivatives where a wire does
+    not move (it is then >= -DETOUR_SMOOTHING_UM)."""
+
+    def norm(a, b):
+        return (a * a + b * b + DETOUR_SMOOTHING_UM**2) ** 0.5 - DETOUR_SMOOTHING_UM
+
+    T = targets
+    step = norm(nxt[:n] - x[:n], nxt[n : 2 * n] - x[n : 2 * n])
+    return step - (norm(x[:n] - T[:n], x[n : 2 * n] - T[n:]) - norm(nxt[:n] - T[:n], nxt[n : 2 * n] - T[n:]))
 
 
 # How many gain matrices each field model takes as parameters: none (exact), B (frozen), B and
@@ -241,6 +262,8 @@ class MPCProblem:
             q = s.q_position + (s.q_terminal if j == N - 1 else 0.0)
             cost += q * ca.sumsqr(wq * (sym.X[j][: 2 * n] - sym.T))
             cost += s.r_voltage * ub * ub * ca.sumsqr(sym.U[j])
+            if s.w_detour > 0:
+                cost += s.w_detour * ca.sumsqr(dyn.detour(x_prev, sym.X[j]))
             x_prev = sym.X[j]
         if self.P:  # the terminal stage's state
             g.append(dyn.apart(x_prev))

@@ -116,16 +116,18 @@ class RTIProblem(MPCProblem):
         nxt, align = dyn.stage(xk, ek, j)
         if gap is not None:
             nxt = nxt + gap
-        return (ek, nxt, align, *self._residuals(sym, dyn, nxt, uj, align, j))
+        return (ek, nxt, align, *self._residuals(sym, dyn, xk, nxt, uj, align, j))
 
-    def _residuals(self, sym: _Symbols, dyn: _Dynamics, nxt, uj, align, j: int) -> tuple:
-        """(stage j's cost residuals, its pair rows or None) from the state after it, its voltages
-        and its alignment term (or None)."""
+    def _residuals(self, sym: _Symbols, dyn: _Dynamics, start, nxt, uj, align, j: int) -> tuple:
+        """(stage j's cost residuals, its pair rows or None) from the states before and after it,
+        its voltages and its alignment term (or None)."""
         s, n, ub = self.s, self.n, self.model.u_bound
         q = s.q_position + (s.q_terminal if j == self.N - 1 else 0.0)
         res = [math.sqrt(q) * ca.vertcat(sym.Wq, sym.Wq) * (nxt[: 2 * n] - sym.T), math.sqrt(s.r_voltage) * ub * uj]
         if align is not None:  # soft alignment (hard is refused with this scheme)
             res.append(math.sqrt(s.w_alignment) * align)
+        if s.w_detour > 0:
+            res.append(math.sqrt(s.w_detour) * dyn.detour(start, nxt))
         return res, dyn.apart(nxt) if self.P else None
 
     def _sensitivities(self, sym: _Symbols, dyn: _Dynamics, p: ca.MX, pr: dict, Uv: ca.MX) -> tuple:
@@ -139,6 +141,7 @@ class RTIProblem(MPCProblem):
         nx, n, m, N, P = self.nx, self.n, self.m, self.N, self.P
         k, nv, block = nx // n, self.blocks.count * m, self.blocks.stage_block
         x, u, xn, al = ca.MX.sym("x", nx), ca.MX.sym("u", m), ca.MX.sym("x_next", nx), ca.MX.sym("a", n)
+        detour = self.s.w_detour > 0
         e = dyn.field(x, u)
         field = ca.Function("field_derivatives", [x, u, p], [ca.jacobian(e, x), ca.jacobian(e, u)])
         wire = _wire_jacobian(self).map(n)
@@ -152,13 +155,19 @@ class RTIProblem(MPCProblem):
             Ex, Eu = field(pr["starts"][j], uj, p)
             dE = ca.mtimes(Ex, S) + placed(Eu, j)
             Zw = [ca.vertcat(S[[c * n + i for c in range(k)], :], dE[[i, n + i], :]) for i in range(n)]
+            S_start = S
             z = ca.vertcat(dyn.per_wire(pr["starts"][j], k), dyn.per_wire(pr["es"][j], 2))
             Dz, Da = wire(z, sym.Wp, pr["ths"][j])
             blocks = [ca.mtimes(Dz[:, i * (k + 2) : (i + 1) * (k + 2)], Zw[i]) for i in range(n)]
             S = ca.vertcat(*[blocks[i][c, :] for c in range(k) for i in range(n)])
-            res, row = self._residuals(sym, dyn, xn, u, al if aligned else None, j)
+            res, row = self._residuals(sym, dyn, x, xn, u, al if aligned else None, j)
             res = ca.vertcat(*res)
-            Jj = ca.mtimes(ca.jacobian(res, xn), S) + placed(ca.jacobian(res, u), j)
+            Jx = ca.jacobian(res, xn)
+            Jj = placed(ca.jacobian(res, u), j)
+            if detour:  # the one residual not linear in the states: its derivatives along the plan
+                Jx, Js = ca.substitute([Jx, ca.jacobian(res, x)], [x, xn], [pr["starts"][j], pr["xs"][j]])
+                Jj += ca.mtimes(Js, S_start)
+            Jj += ca.mtimes(Jx, S)
             if aligned:
                 dA = ca.vertcat(*[ca.mtimes(Da[:, i * (k + 2) : (i + 1) * (k + 2)], Zw[i]) for i in range(n)])
                 Jj += ca.mtimes(ca.jacobian(res, al), dA)

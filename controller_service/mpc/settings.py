@@ -41,6 +41,7 @@ class MPCSettings:
     q_position: float = 1.0  # per um^2, on every predicted stage 1..N
     q_terminal: float = 0.0  # per um^2, added on stage N
     r_voltage: float = 1e-6  # per V^2
+    w_detour: float = 0.0  # per um^2 of every wire's detour in a stage: its step's length less its approach
     w_alignment: float = 0.0  # per rad^2 of DC-torque heading change in one step
     weighting: str = "mobility"  # per-wire distance weights: "mobility" or "none"
     heading_model: str = "full"  # "full": AC + DC rotation; "ac": AC rotation only (paper)
