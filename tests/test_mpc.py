@@ -10,6 +10,7 @@ import pytest
 
 from controller_service.base import Observation
 from controller_service.mpc import MPCController, MPCSettings
+from controller_service.mpc.problem import detour
 from controller_service.nominal import NominalModel
 from controller_service.registry import create
 from twin.inprocess import run_in_process
@@ -298,3 +299,20 @@ def test_mpc_keeps_wires_that_swap_places_apart():
     assert free_ok and kept_ok
     assert free < 1.5 * length, f"without the constraint the wires pass {free:.1f} um apart: no test"
     assert kept >= 0.98 * 1.5 * length, f"closest approach {kept:.2f} um with a separation of {1.5 * length} um"
+
+
+@pytest.mark.parametrize("scheme", ["rti", "full"])
+def test_a_detour_weight_shortens_the_detours(scheme):
+    """``w_detour`` weighs what each wire's steps spend not approaching its target: over the first
+    100 steps of paper-mpc-4 the wires' summed detour falls by 15 % or more, either scheme (0.73
+    and 0.68 of it when written)."""
+    s = load_scenario("paper-mpc-4")
+    n, T = s.n_wires, s.targets_m() / UM
+    targets = np.concatenate([T[:, 0], T[:, 1]])
+    summed = {}
+    for w in (0.0, 100.0):
+        sc = s.with_changes(controller={**s.controller, "scheme": scheme, "w_detour": w, "compile": False,
+                                        "rti_time_s": 1.0})  # fmt: skip
+        P = run_in_process(sc, "mpc", max_steps=100).states[:, : 2 * n] / UM
+        summed[w] = sum(float(detour(P[k], P[k + 1], targets, n).sum()) for k in range(len(P) - 1))
+    assert summed[100.0] < 0.85 * summed[0.0], summed
