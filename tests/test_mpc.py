@@ -301,18 +301,33 @@ def test_mpc_keeps_wires_that_swap_places_apart():
     assert kept >= 0.98 * 1.5 * length, f"closest approach {kept:.2f} um with a separation of {1.5 * length} um"
 
 
-@pytest.mark.parametrize("scheme", ["rti", "full"])
-def test_a_detour_weight_shortens_the_detours(scheme):
-    """``w_detour`` weighs what each wire's steps spend not approaching its target: over the first
-    100 steps of paper-mpc-4 the wires' summed detour falls by 15 % or more, either scheme (0.73
-    and 0.68 of it when written)."""
+def _summed_detour(positions_um: np.ndarray, targets_um: np.ndarray, n: int, power: int = 1) -> float:
+    """The wires' detours (to a power) summed over the steps between positions (steps, 2n)."""
+    return sum(float((detour(a, b, targets_um, n) ** power).sum()) for a, b in zip(positions_um[:-1], positions_um[1:]))
+
+
+def test_a_detour_weight_shortens_the_detours():
+    """``w_detour`` weighs what each wire's steps spend not approaching its target. In closed loop
+    (the RTI) over the first 100 steps of paper-mpc-4 the wires' summed detour falls by 15 % or
+    more (0.73 of it when written); the full solve's first plan, from the same start, has less
+    summed squared detour over its horizon (0.52 of it when written)."""
     s = load_scenario("paper-mpc-4")
     n, T = s.n_wires, s.targets_m() / UM
     targets = np.concatenate([T[:, 0], T[:, 1]])
-    summed = {}
+    closed, planned = {}, {}
     for w in (0.0, 100.0):
-        sc = s.with_changes(controller={**s.controller, "scheme": scheme, "w_detour": w, "compile": False,
+        sc = s.with_changes(controller={**s.controller, "scheme": "rti", "w_detour": w, "compile": False,
                                         "rti_time_s": 1.0})  # fmt: skip
         P = run_in_process(sc, "mpc", max_steps=100).states[:, : 2 * n] / UM
-        summed[w] = sum(float(detour(P[k], P[k + 1], targets, n).sum()) for k in range(len(P) - 1))
-    assert summed[100.0] < 0.85 * summed[0.0], summed
+        closed[w] = _summed_detour(P, targets, n)
+        ctrl = MPCController()
+        ctrl.reset(s.with_changes(controller={**s.controller, "scheme": "full", "w_detour": w, "compile": False}))
+        got, solve = {}, ctrl.problem.solve
+        ctrl.problem.solve = lambda *a: got.setdefault("r", solve(*a))
+        obs = first_observation(s)
+        ctrl.step(obs)
+        X = ctrl.problem.split(got["r"]["w"])[2][:, : 2 * n]
+        start = np.concatenate([obs.x_m, obs.y_m]) / UM
+        planned[w] = _summed_detour(np.vstack([start, X]), targets, n, power=2)
+    assert closed[100.0] < 0.85 * closed[0.0], closed
+    assert planned[100.0] < 0.85 * planned[0.0], planned
