@@ -5,7 +5,8 @@ Each step the shifted last plan is simulated from the observed poses (single sho
 the cost's residuals and the kept-apart rows are linearised in the voltages along that trajectory
 (condensed: the voltages are the only unknowns), and the exact Hessian of the Lagrangian in the
 voltages is put together from every wire's and stage's own small Hessian (the multipliers of the
-steps are the simulation's adjoints, those of the pair rows the last QP's). A dense convex QP
+steps are the simulation's adjoints, those of the pair rows the last QP's; the one residual not
+linear in the states, the detour, adds only its Gauss-Newton part). A dense convex QP
 (that Hessian, each eigenvalue by its magnitude; the voltage bounds within a trust region; the
 pair rows) gives a step, taken where the true cost falls; the trust region follows how well the
 QP predicted it. Why this and not CasADi's sqpmethod, and why a trust region: docs/controllers.md.
