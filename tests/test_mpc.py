@@ -310,7 +310,7 @@ def test_a_detour_weight_shortens_the_detours():
     """``w_detour`` weighs what each wire's steps spend not approaching its target. In closed loop
     (the RTI) over the first 100 steps of paper-mpc-4 the wires' summed detour falls by 15 % or
     more (0.73 of it when written); the full solve's first plan, from the same start, has less
-    summed squared detour over its horizon (0.52 of it when written)."""
+    summed squared detour over its horizon (0.59 of it when written), the solve converged."""
     s = load_scenario("paper-mpc-4")
     n, T = s.n_wires, s.targets_m() / UM
     targets = np.concatenate([T[:, 0], T[:, 1]])
@@ -329,5 +329,6 @@ def test_a_detour_weight_shortens_the_detours():
         X = ctrl.problem.split(got["r"]["w"])[2][:, : 2 * n]
         start = np.concatenate([obs.x_m, obs.y_m]) / UM
         planned[w] = _summed_detour(np.vstack([start, X]), targets, n, power=2)
+        assert got["r"]["success"], got["r"]["status"]
     assert closed[100.0] < 0.85 * closed[0.0], closed
     assert planned[100.0] < 0.85 * planned[0.0], planned

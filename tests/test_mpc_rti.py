@@ -229,12 +229,16 @@ def test_detour_is_the_step_not_spent_approaching(points, along) -> None:
     assert abs(got - want) <= 2 * DETOUR_SMOOTHING_UM + 1e-9 * max(1.0, float(np.abs(points).max()))
 
 
-def test_detour_derivatives_are_the_linearisations(monkeypatch) -> None:
+@pytest.mark.parametrize("extra", [{}, {"rti_moves": 3, "w_alignment": 10.0, "alignment": "soft"},
+                                   {"heading_model": "ac", "alignment": "soft", "w_alignment": 10.0}])
+def test_detour_derivatives_are_the_linearisations(extra: dict, monkeypatch) -> None:
     """With ``w_detour`` (a residual not linear in the states) the condensed derivatives of the
-    residuals are still theirs: central differences in the voltages, pairs kept apart."""
-    pr, p = _kept_apart_problem({"scheme": "rti", "compile": False, "w_detour": 10.0}, monkeypatch)
-    plain, _ = _kept_apart_problem({"scheme": "rti", "compile": False}, monkeypatch)
-    v = np.random.default_rng(7).uniform(-0.8, 0.8, pr.N * pr.m)
+    residuals are still theirs: central differences in the QP's voltages, pairs kept apart,
+    free or blocked, with the alignment term, either heading model."""
+    settings = {"scheme": "rti", "compile": False, **extra}
+    pr, p = _kept_apart_problem({**settings, "w_detour": 10.0}, monkeypatch)
+    plain, _ = _kept_apart_problem(settings, monkeypatch)
+    v = np.random.default_rng(7).uniform(-0.8, 0.8, pr.blocks.count * pr.m)
     here = pr._linearised(v, p)
     assert here[0].size == plain._linearised(v, p)[0].size + pr.N * pr.n  # a detour a wire and stage
     h = 1e-6

@@ -263,7 +263,9 @@ class MPCProblem:
             cost += q * ca.sumsqr(wq * (sym.X[j][: 2 * n] - sym.T))
             cost += s.r_voltage * ub * ub * ca.sumsqr(sym.U[j])
             if s.w_detour > 0:
-                cost += s.w_detour * ca.sumsqr(dyn.detour(x_prev, sym.X[j]))
+                # to the stage's own prediction, not X[j]: a term joining two stages' variables
+                # would fall outside the stage-wise Hessian fatrop is given
+                cost += s.w_detour * ca.sumsqr(dyn.detour(x_prev, nxt))
             x_prev = sym.X[j]
         if self.P:  # the terminal stage's state
             g.append(dyn.apart(x_prev))

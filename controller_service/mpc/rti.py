@@ -276,7 +276,8 @@ class RTIProblem(MPCProblem):
         return {"w": w, "lam": None, "cost": cost, "success": success, "status": status, "iterations": iterations}
 
     def _model_hessian(self, here: tuple) -> np.ndarray:
-        """The QP's Hessian: the exact one, each eigenvalue by its magnitude (at least MIN_CURVATURE)."""
+        """The QP's Hessian: the exact one (the detour's own curvature Gauss-Newton's), each
+        eigenvalue by its magnitude (at least MIN_CURVATURE)."""
         J = here[1]
         # LAPACK's dsyevd, as numpy's eigh calls it, without the wrapper's 10 us (a quarter at 6 wires)
         w, V, info = lapack.dsyevd(J.T @ J + self._exact_curvature(*here[6:]))
@@ -355,7 +356,8 @@ class RTIProblem(MPCProblem):
     def _exact_curvature(self, HZ: np.ndarray, Z: np.ndarray) -> np.ndarray:
         """The exact Hessian of the Lagrangian in U less Gauss-Newton's J'J, in the QP's scale (half
         the cost's): the sum over the wires and stages of Z_b' H_b Z_b, their small Hessians H_b taken
-        through the derivatives Z_b of their state and field in U."""
+        through the derivatives Z_b of their state and field in U (the cost's residuals' own
+        curvature is none but the detour's, which is left to J'J)."""
         return 0.5 * Z.T @ HZ
 
 
