@@ -12,11 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from controller_service.base import Observation
 from controller_service.mpc import MPCController, MPCSettings, RTIProblem, separation_parameters
 from controller_service.mpc.problem import DETOUR_SMOOTHING_UM, UM, detour
 from controller_service.nominal import NominalModel
 from nanowire_core.scenario import load_scenario
+from test_mpc import first_observation
 from twin.inprocess import run_in_process
 
 STEP_BUDGET_S = 0.05  # a realtime step's budget on the bus at the scenarios' dt
@@ -192,8 +192,7 @@ def test_rti_deadline_counts_from_the_controllers_step() -> None:
     deadline: a step that reaches its solve past rti_time_s takes only the first iteration."""
     sc = load_scenario("paper-mpc-6")
     sc = sc.with_changes(controller={**sc.controller, "scheme": "rti", "rti_iterations": 4, "rti_time_s": 0.2})
-    x0, n = sc.initial_state(), sc.n_wires
-    obs = Observation(0, 0.0, x0[:n], x0[n : 2 * n], x0[2 * n :])
+    obs = first_observation(sc)
     iterations = {}
     for delay in (0.0, 0.3):
         ctrl = MPCController()
